@@ -1,0 +1,79 @@
+"""A small registry of registration methods, so `amr eval` can run any of them by name.
+
+A method is built from `MethodOptions` by a factory and then called on the two
+clouds; the learned models register themselves here the same way as the
+classical baselines.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MethodOptions:
+    """What every method may be told.
+
+    voxel_size: the scale of the data, in its units (for a method with its own
+        preferred voxel, this is the voxel the data should be sampled at).
+    seed: for methods with randomness (RANSAC), so runs repeat.
+    extra: method-specific options by name (for example `steps`).
+    """
+
+    voxel_size: float = 0.025
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class MethodResult:
+    """transform: (4, 4) float64 source into target; info: figures the method reports."""
+
+    transform: np.ndarray
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class RegistrationMethod(Protocol):
+    def __call__(self, src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
+        """Registers source (N, 3) onto target (M, 3), both in the data's units."""
+        ...
+
+
+MethodFactory = Callable[[MethodOptions], RegistrationMethod]
+
+_REGISTRY: dict[str, tuple[MethodFactory, str]] = {}
+
+
+def register_method(name: str, description: str) -> Callable[[MethodFactory], MethodFactory]:
+    """Decorator adding a factory to the registry under `name`."""
+
+    def decorate(factory: MethodFactory) -> MethodFactory:
+        if name in _REGISTRY:
+            raise ValueError(f"method {name!r} is registered twice")
+        _REGISTRY[name] = (factory, description)
+        return factory
+
+    return decorate
+
+
+def _load_builtin_methods() -> None:
+    # Imported for their registrations; kept lazy so `import service` stays light.
+    from . import builtin_methods  # noqa: F401
+
+
+def available_methods() -> dict[str, str]:
+    """Method names and one-line descriptions."""
+    _load_builtin_methods()
+    return {name: description for name, (_, description) in sorted(_REGISTRY.items())}
+
+
+def build_method(name: str, options: MethodOptions) -> RegistrationMethod:
+    """Builds the method `name`; raises KeyError listing the known names."""
+    _load_builtin_methods()
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name][0](options)

@@ -1,0 +1,169 @@
+"""Local-to-global registration (GeoTransformer's LGR) from patch correspondences, in numpy.
+
+Each patch pair proposes a transform from its own fine correspondences; the
+hypothesis with the most inliers over all correspondences wins and is then
+refined by re-solving on its inliers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .kabsch import weighted_kabsch_batch
+from .transforms import apply
+
+
+@dataclass(frozen=True)
+class LGRConfig:
+    """Defaults follow GeoTransformer's 3DMatch model (units: metres at a 2.5 cm voxel).
+
+    acceptance_radius: a correspondence is an inlier within this distance.
+    min_correspondences: a patch pair needs this many to propose a hypothesis.
+    num_refinement_steps: re-weighted re-solves after the best hypothesis.
+    mutual_top_k / score_threshold: fine correspondence extraction from the
+        per-patch score matrices.
+    """
+
+    acceptance_radius: float = 0.1
+    min_correspondences: int = 3
+    num_refinement_steps: int = 5
+    mutual_top_k: int = 3
+    score_threshold: float = 0.05
+
+
+@dataclass(frozen=True)
+class Correspondences:
+    """C fine correspondences grouped by patch pair.
+
+    src_points, tgt_points: (C, 3); scores: (C,) >= 0; patch_ids: (C,) int64
+    index of the patch pair each came from.
+    """
+
+    src_points: np.ndarray
+    tgt_points: np.ndarray
+    scores: np.ndarray
+    patch_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+@dataclass(frozen=True)
+class LGRResult:
+    """transform: (4, 4) source into target; num_inliers / inlier_ratio over all
+    correspondences under it; num_hypotheses tried."""
+
+    transform: np.ndarray
+    num_inliers: int
+    inlier_ratio: float
+    num_hypotheses: int
+
+
+def extract_patch_correspondences(
+    score_matrices: np.ndarray,
+    src_patch_points: np.ndarray,
+    tgt_patch_points: np.ndarray,
+    src_patch_masks: np.ndarray,
+    tgt_patch_masks: np.ndarray,
+    config: LGRConfig = LGRConfig(),
+) -> Correspondences:
+    """Mutual top-k fine correspondences inside each of P matched patch pairs.
+
+    Args:
+        score_matrices: (P, K_s, K_t) matching probabilities (Sinkhorn output,
+            dustbins removed) between the points of the source and target patch.
+        src_patch_points: (P, K_s, 3) source patch points.
+        tgt_patch_points: (P, K_t, 3) target patch points.
+        src_patch_masks / tgt_patch_masks: (P, K_s) / (P, K_t) bool, real points.
+
+    A pair (i, j) is kept when j is among the top-k of row i, i is among the
+    top-k of column j, its score exceeds the threshold and both points are real.
+    """
+    scores = np.where(src_patch_masks[:, :, None] & tgt_patch_masks[:, None, :], score_matrices, 0.0)
+    k_row = min(config.mutual_top_k, scores.shape[2])
+    k_col = min(config.mutual_top_k, scores.shape[1])
+    row_kth = -np.partition(-scores, k_row - 1, axis=2)[:, :, k_row - 1 : k_row]
+    col_kth = -np.partition(-scores, k_col - 1, axis=1)[:, k_col - 1 : k_col, :]
+    selected = (scores >= row_kth) & (scores >= col_kth) & (scores > config.score_threshold)
+    patch_ids, src_rows, tgt_cols = np.nonzero(selected)
+    return Correspondences(
+        src_points=src_patch_points[patch_ids, src_rows],
+        tgt_points=tgt_patch_points[patch_ids, tgt_cols],
+        scores=scores[patch_ids, src_rows, tgt_cols],
+        patch_ids=patch_ids.astype(np.int64),
+    )
+
+
+def _group_by_patch(correspondences: Correspondences, min_count: int):
+    """Pads each patch pair's correspondences into (H, L, 3) arrays with (H, L) weights."""
+    patch_ids = correspondences.patch_ids
+    unique_ids, inverse, counts = np.unique(patch_ids, return_inverse=True, return_counts=True)
+    valid = counts >= min_count
+    if not np.any(valid):
+        return None
+    order = np.argsort(inverse, kind="stable")
+    sorted_groups = inverse[order]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    ranks = np.arange(len(order)) - starts[sorted_groups]
+    width = int(counts.max())
+    src = np.zeros((len(unique_ids), width, 3))
+    tgt = np.zeros((len(unique_ids), width, 3))
+    weights = np.zeros((len(unique_ids), width))
+    src[sorted_groups, ranks] = correspondences.src_points[order]
+    tgt[sorted_groups, ranks] = correspondences.tgt_points[order]
+    weights[sorted_groups, ranks] = correspondences.scores[order]
+    return src[valid], tgt[valid], weights[valid]
+
+
+def count_inliers(
+    transforms: np.ndarray, src_points: np.ndarray, tgt_points: np.ndarray, radius: float
+) -> np.ndarray:
+    """Inlier counts (H,) of transforms (H, 4, 4) over correspondences (C, 3) -> (C, 3)."""
+    moved = np.einsum("hij,cj->hci", transforms[:, :3, :3], src_points) + transforms[:, None, :3, 3]
+    residuals = np.linalg.norm(moved - tgt_points[None], axis=-1)
+    return (residuals < radius).sum(axis=1)
+
+
+def refine_transform(
+    transform: np.ndarray, correspondences: Correspondences, config: LGRConfig
+) -> np.ndarray:
+    """Re-solves weighted Kabsch on the inliers of `transform` (4, 4), num_refinement_steps times."""
+    for _ in range(config.num_refinement_steps):
+        residuals = np.linalg.norm(
+            apply(transform, correspondences.src_points) - correspondences.tgt_points, axis=1
+        )
+        inliers = residuals < config.acceptance_radius
+        if inliers.sum() < 3:
+            break
+        transform = weighted_kabsch_batch(
+            correspondences.src_points[None],
+            correspondences.tgt_points[None],
+            (correspondences.scores * inliers)[None],
+        )[0]
+    return transform
+
+
+def local_to_global_registration(
+    correspondences: Correspondences, config: LGRConfig = LGRConfig(), chunk_size: int = 64
+) -> LGRResult | None:
+    """Best transform from patch-wise hypotheses, refined; None when no patch pair has enough matches.
+
+    chunk_size bounds the (hypotheses x correspondences) residual matrix in memory.
+    """
+    grouped = _group_by_patch(correspondences, config.min_correspondences)
+    if grouped is None:
+        return None
+    hypotheses = weighted_kabsch_batch(*grouped)
+    src, tgt = correspondences.src_points, correspondences.tgt_points
+    inlier_counts = np.concatenate(
+        [
+            count_inliers(hypotheses[i : i + chunk_size], src, tgt, config.acceptance_radius)
+            for i in range(0, len(hypotheses), chunk_size)
+        ]
+    )
+    best = hypotheses[int(np.argmax(inlier_counts))]
+    refined = refine_transform(best, correspondences, config)
+    num_inliers = int(count_inliers(refined[None], src, tgt, config.acceptance_radius)[0])
+    return LGRResult(refined, num_inliers, num_inliers / max(len(correspondences), 1), len(hypotheses))
