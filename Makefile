@@ -29,7 +29,8 @@ lint: setup
 # Until the HTTP service exists (issue 7), `serve` registers the bundled example
 # pair with the best classical method and prints the result.
 serve: setup
-	$(VENV)/bin/amr register-example
+	$(VENV)/bin/amr register examples/bunny/source.npy examples/bunny/target.npy \
+		--voxel-size 0.002 --gt examples/bunny/T_target_source.txt
 
 clean:
 	rm -rf $(VENV) .pytest_cache

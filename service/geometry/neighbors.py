@@ -58,4 +58,6 @@ def calibrate_limit(counts: np.ndarray, keep_ratio: float = 0.8) -> int:
         raise ValueError("no neighbour counts to calibrate from")
     if not 0.0 < keep_ratio <= 1.0:
         raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
-    return max(1, int(np.ceil(np.quantile(counts, keep_ratio, method="higher"))))
+    ordered = np.sort(counts.reshape(-1))
+    needed = int(np.ceil(keep_ratio * len(ordered)))  # points whose neighbours must all fit
+    return max(1, int(ordered[needed - 1]))

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Runs the classical baselines on the real pairs of ../shared/data and writes
+# the tables to runs/real/ (text) and JSON rows beside them. Used for docs/RESULTS.md.
+#   bash bench/eval_real.sh [method ...]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA=${DATA:-../shared/data/real}
+OUT=${OUT:-runs/real}
+AMR=${AMR:-.venv/bin/amr}
+mkdir -p "$OUT"
+methods=("$@")
+[ ${#methods[@]} -eq 0 ] && methods=(fpfh-ransac-icp fpfh-ransac fgr-icp fpfh-ransac-gicp)
+export OMP_NUM_THREADS=1
+for m in "${methods[@]}"; do
+    $AMR eval --quiet --method "$m" --pairs "$DATA/stanford_bunny_scans" --voxel-size 0.002 \
+        --threshold-scale 0.08 --out "$OUT/bunny_$m.json" > "$OUT/bunny_$m.txt"
+    $AMR eval --quiet --method "$m" --pairs "$DATA/7scenes_redkitchen_kinect_frames" --voxel-size 0.025 \
+        --out "$OUT/kinect_$m.json" > "$OUT/kinect_$m.txt"
+    $AMR eval --quiet --method "$m" --pairs "$DATA/7scenes_redkitchen_kinect_frames" --voxel-size 0.025 \
+        --random-rotation 180 --out "$OUT/kinect_rot_$m.json" > "$OUT/kinect_rot_$m.txt"
+    $AMR eval --quiet --method "$m" --pairs "$DATA/lidar_pair_small_gicp" --voxel-size 0.25 \
+        --primary kitti_rre5_rte2 --out "$OUT/lidar_$m.json" > "$OUT/lidar_$m.txt"
+    for f in bunny kinect kinect_rot lidar; do echo "$m $f: $(tail -1 "$OUT/${f}_$m.txt")"; done
+done

@@ -1,0 +1,1 @@
+"""Training data: the synthetic indoor generator (synth/) and loaders of public layouts."""

@@ -1,0 +1,213 @@
+"""The `amr` command line: one entry point, one subcommand per task.
+
+Subcommands that need the torch training side (synth, train, export) import it
+lazily, so the runtime commands work where only the service is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _add_eval(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="run a method on every pair of a pair set and print the table")
+    p.add_argument("--method", required=True, help="method name (see `amr methods`)")
+    p.add_argument("--pairs", required=True, type=Path,
+                   help="pair set: a pairs.json folder, a 3DMatch-style folder or a KITTI odometry folder")
+    p.add_argument("--out", type=Path, help="write the summary and per-pair rows as JSON here")
+    p.add_argument("--voxel-size", type=float, default=0.025,
+                   help="voxel size in the data's units (default 0.025, 3DMatch's 2.5 cm)")
+    p.add_argument("--threshold-scale", type=float, default=1.0,
+                   help="multiply the metric success thresholds (RMSE, RTE) by this, for data not in "
+                        "metres at room scale (e.g. 0.08 for the 15 cm Stanford bunny)")
+    p.add_argument("--primary", help="threshold family of the summary line (default: kitti for KITTI "
+                                     "folders, else 3dmatch_rmse)")
+    p.add_argument("--limit", type=int, help="only the first N pairs")
+    p.add_argument("--random-rotation", type=float, metavar="DEG",
+                   help="rotate each source by a seeded random rotation of up to DEG degrees first "
+                        "(for pair sets whose scans start nearly aligned)")
+    p.add_argument("--seed", type=int, default=0, help="seed for methods with randomness")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="method-specific option, repeatable (e.g. --option steps=5)")
+    p.add_argument("--quiet", action="store_true", help="no per-pair progress lines")
+    p.set_defaults(func=_run_eval)
+
+
+def _parse_options(items: list[str]) -> dict:
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--option needs KEY=VALUE, got {item!r}")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def _run_eval(args) -> int:
+    from .evaluation.methods import MethodOptions, build_method
+    from .evaluation.report import format_table, summarise
+    from .evaluation.runner import evaluate_pair_set
+    from .geometry import DEFAULT_FAMILIES
+    from .io.pairsets import load_pair_set
+
+    pair_set = load_pair_set(args.pairs)
+    options = MethodOptions(voxel_size=args.voxel_size, seed=args.seed, extra=_parse_options(args.option))
+    method = build_method(args.method, options)
+    families = [family.scaled(args.threshold_scale) for family in DEFAULT_FAMILIES]
+    primary = args.primary or ("kitti_rre5_rte2" if pair_set.kind == "kitti" else "3dmatch_rmse")
+    pairs_to_run = pair_set.pairs[: args.limit]
+
+    def progress(row) -> None:
+        if args.quiet:
+            return
+        status = "ok  " if row.success[primary] else ("ERR " if row.error else "fail")
+        done = progress.count = getattr(progress, "count", 0) + 1
+        print(f"[{done}/{len(pairs_to_run)}] {status} {row.id}: RRE={row.rre_deg:.3g} deg "
+              f"RTE={row.rte:.3g} time={row.time_s:.2f}s" + (f" {row.error}" if row.error else ""),
+              file=sys.stderr, flush=True)
+
+    rows = evaluate_pair_set(pair_set, method, options, families, args.limit, on_result=progress,
+                             random_rotation_deg=args.random_rotation)
+    summary = summarise(rows, [f.name for f in families], primary)
+    thresholds = {f.name: _describe(f) for f in families}
+    title = (f"method {args.method} on {pair_set.name} ({pair_set.kind}, {len(rows)} pairs), "
+             f"voxel {args.voxel_size:g}, threshold scale {args.threshold_scale:g}"
+             + (f", source rotated up to {args.random_rotation:g} deg" if args.random_rotation else ""))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        report = {
+            "method": args.method,
+            "pairs": str(args.pairs),
+            "options": {"voxel_size": args.voxel_size, "seed": args.seed, "threshold_scale": args.threshold_scale,
+                        "random_rotation_deg": args.random_rotation, "extra": options.extra},
+            "thresholds": thresholds,
+            "summary": summary.to_json(),
+            "rows": [row.to_json() for row in rows],
+        }
+        args.out.write_text(json.dumps(report, indent=1))
+    print(format_table(summary, title, thresholds))
+    return 0
+
+
+def _describe(family) -> str:
+    parts = []
+    if family.max_rmse is not None:
+        parts.append(f"RMSE<{family.max_rmse:g}")
+    if family.max_rre_deg is not None:
+        parts.append(f"RRE<{family.max_rre_deg:g}deg")
+    if family.max_rte is not None:
+        parts.append(f"RTE<{family.max_rte:g}")
+    return " ".join(parts)
+
+
+def _add_methods(subparsers) -> None:
+    p = subparsers.add_parser("methods", help="list the registration methods")
+    p.set_defaults(func=_run_methods)
+
+
+def _run_methods(args) -> int:
+    from .evaluation.methods import available_methods
+
+    for name, description in available_methods().items():
+        print(f"{name:<22} {description}")
+    return 0
+
+
+def _add_register(subparsers) -> None:
+    p = subparsers.add_parser("register", help="register a source cloud onto a target cloud")
+    p.add_argument("source", type=Path, help="source cloud (PLY, PCD, XYZ/TXT or NPY)")
+    p.add_argument("target", type=Path, help="target cloud (PLY, PCD, XYZ/TXT or NPY)")
+    p.add_argument("--method", default="fpfh-ransac-icp",
+                   help="registration method (default fpfh-ransac-icp until the learned bundle ships)")
+    p.add_argument("--voxel-size", type=float, default=0.025, help="voxel size in the clouds' units")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gt", type=Path, help="optional 4x4 text file with the true transform, to print errors")
+    p.add_argument("--out", type=Path, help="write the result JSON here (else stdout)")
+    p.set_defaults(func=_run_register)
+
+
+def _run_register(args) -> int:
+    import time
+
+    from .evaluation.methods import MethodOptions, build_method
+    from .geometry import relative_rotation_error, relative_translation_error
+    from .io import read_point_cloud
+
+    src, tgt = read_point_cloud(args.source), read_point_cloud(args.target)
+    method = build_method(args.method, MethodOptions(voxel_size=args.voxel_size, seed=args.seed))
+    start = time.perf_counter()
+    result = method(src, tgt)
+    elapsed = time.perf_counter() - start
+    transform = np.asarray(result.transform)
+    output = {
+        "transform": transform.tolist(),
+        "convention": "row-major 4x4, maps source points into the target frame: p_tgt = R @ p_src + t",
+        "method": args.method,
+        "source": str(args.source), "target": str(args.target),
+        "num_points": {"source": len(src), "target": len(tgt)},
+        "time_s": elapsed,
+        "info": result.info,
+    }
+    if args.gt:
+        gt = np.loadtxt(args.gt).reshape(4, 4)
+        output["error_vs_gt"] = {"rre_deg": relative_rotation_error(transform, gt),
+                                 "rte": relative_translation_error(transform, gt)}
+    text = json.dumps(output, indent=1)
+    if args.out:
+        args.out.write_text(text)
+        print(f"wrote {args.out}")
+    else:
+        print(text)
+    return 0
+
+
+def _add_plugin_commands(subparsers) -> None:
+    """Subcommands other packages contribute through the `amr.commands` entry point group.
+
+    The training side (export/) adds synth, train and export this way, so the
+    runtime never imports it by name and works where it is not installed.
+    """
+    from importlib.metadata import entry_points
+
+    for entry in sorted(entry_points(group="amr.commands"), key=lambda e: e.name):
+        try:
+            entry.load()(subparsers)
+        except ImportError as exc:
+            p = subparsers.add_parser(entry.name, help=f"(unavailable: {exc})")
+            p.set_defaults(func=lambda args, name=entry.name, exc=exc: _missing(name, exc))
+
+
+def _missing(command: str, exc: Exception) -> int:
+    print(f"amr {command} is unavailable here: {exc}", file=sys.stderr)
+    return 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="amr", description="AMR point cloud registration")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_register, _add_eval, _add_methods, _add_plugin_commands):
+        add(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .io.errors import PointCloudError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (PointCloudError, FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"amr {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,48 @@
+"""The methods every install has: the classical baselines and an identity reference."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .methods import MethodOptions, MethodResult, register_method
+
+
+@register_method("identity", "returns the identity: the floor any method must clear")
+def _identity(options: MethodOptions):
+    def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
+        return MethodResult(np.eye(4))
+
+    return run
+
+
+def _classical_factory(global_method: str, refine: str | None):
+    def factory(options: MethodOptions):
+        from ..baselines import ClassicalConfig, ClassicalPipeline
+
+        known = {f.name for f in dataclasses.fields(ClassicalConfig)}
+        unknown = set(options.extra) - known
+        if unknown:
+            raise ValueError(f"unknown options for a classical method: {sorted(unknown)}; known: {sorted(known)}")
+        config = ClassicalConfig(voxel_size=options.voxel_size, seed=options.seed, **options.extra)
+        pipeline = ClassicalPipeline(config, global_method, refine)
+
+        def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
+            transform, info = pipeline(src_points, tgt_points)
+            return MethodResult(transform, info)
+
+        return run
+
+    return factory
+
+
+for _global, _global_label in (("ransac", "fpfh-ransac"), ("fgr", "fgr")):
+    for _refine, _refine_label in ((None, ""), ("icp", "-icp"), ("gicp", "-gicp")):
+        _name = _global_label + _refine_label
+        _text = {"ransac": "open3d FPFH + RANSAC", "fgr": "open3d FPFH + FGR"}[_global]
+        if _refine == "icp":
+            _text += ", then point-to-plane ICP"
+        elif _refine == "gicp":
+            _text += ", then small_gicp VGICP"
+        register_method(_name, _text)(_classical_factory(_global, _refine))

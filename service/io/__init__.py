@@ -1,0 +1,80 @@
+"""Point cloud I/O without torch: file formats, validation and evaluation pair sets.
+
+Readers return (N, 3) float64 arrays in the file's unit; errors derive from
+`PointCloudError` and carry an API `code` and `http_status`.
+"""
+
+from .clouds import (
+    SUPPORTED_FORMATS,
+    WRITABLE_FORMATS,
+    decode_point_cloud,
+    decode_velodyne_bin,
+    format_from_path,
+    normalize_format,
+    read_point_cloud,
+    read_velodyne_bin,
+    write_point_cloud,
+)
+from .errors import (
+    InvalidPointCloudError,
+    PointCloudDecodeError,
+    PointCloudError,
+    UnsupportedFormatError,
+)
+from .npy import decode_npy, encode_npy
+from .pairsets import (
+    CONVENTION,
+    Pair,
+    PairSet,
+    check_transform,
+    kitti_distance_pairs,
+    load_3dmatch,
+    load_cloud,
+    load_kitti,
+    load_pair_set,
+    load_pairs_json,
+    save_cloud_npy,
+    write_pair_set,
+)
+from .pcd import decode_pcd, encode_pcd
+from .ply import decode_ply, encode_ply
+from .text import decode_xyz, encode_xyz
+from .validate import principal_spreads, validate_points
+
+__all__ = [
+    "CONVENTION",
+    "SUPPORTED_FORMATS",
+    "WRITABLE_FORMATS",
+    "InvalidPointCloudError",
+    "Pair",
+    "PairSet",
+    "PointCloudDecodeError",
+    "PointCloudError",
+    "UnsupportedFormatError",
+    "check_transform",
+    "decode_npy",
+    "decode_pcd",
+    "decode_ply",
+    "decode_point_cloud",
+    "decode_velodyne_bin",
+    "decode_xyz",
+    "encode_npy",
+    "encode_pcd",
+    "encode_ply",
+    "encode_xyz",
+    "format_from_path",
+    "kitti_distance_pairs",
+    "load_3dmatch",
+    "load_cloud",
+    "load_kitti",
+    "load_pair_set",
+    "load_pairs_json",
+    "normalize_format",
+    "principal_spreads",
+    "read_point_cloud",
+    "read_velodyne_bin",
+    "save_cloud_npy",
+    "validate_points",
+    "write_pair_set",
+    "write_point_cloud",
+]

@@ -1,0 +1,37 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+# Keep the shared 2-core machine responsive and results repeatable.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data" / "real"
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)
+
+
+def structured_cloud(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
+    """A non-symmetric scene (N, 3) in metres: floor, two walls and a box, so registration is well posed."""
+    parts = [
+        np.c_[rng.uniform(0, 3, (n // 4, 2)), np.zeros(n // 4)],  # floor
+        np.c_[rng.uniform(0, 3, n // 4), np.zeros(n // 4), rng.uniform(0, 2, n // 4)],  # wall y=0
+        np.c_[np.zeros(n // 4), rng.uniform(0, 2, n // 4), rng.uniform(0, 2, n // 4)],  # wall x=0
+    ]
+    size = np.array([0.6, 0.4, 0.8])
+    box = rng.uniform(0, 1, (n - 3 * (n // 4), 3)) * size
+    face = rng.integers(0, 3, len(box))  # put each point on one of the box's faces
+    box[np.arange(len(box)), face] = np.where(rng.random(len(box)) < 0.5, 0.0, size[face])
+    parts.append(box + [1.5, 1.0, 0.0])
+    return np.concatenate(parts)
+
+
+@pytest.fixture
+def scene(rng) -> np.ndarray:
+    """A structured scene (3000, 3) in metres."""
+    return structured_cloud(rng)

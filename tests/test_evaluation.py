@@ -1,0 +1,110 @@
+import json
+
+import numpy as np
+import pytest
+
+from conftest import REPO_ROOT
+from service.cli import main
+from service.evaluation.methods import MethodOptions, MethodResult, available_methods, build_method
+from service.evaluation.report import summarise, summary_line
+from service.evaluation.runner import evaluate_pair_set, rotate_source
+from service.geometry import DEFAULT_FAMILIES, apply, random_rotation
+from service.io.pairsets import load_pair_set
+
+FIXTURES = REPO_ROOT / "tests" / "fixtures"
+EXAMPLE = REPO_ROOT / "examples" / "bunny"
+FAMILY_NAMES = [f.name for f in DEFAULT_FAMILIES]
+
+
+def oracle(pair_set, offsets):
+    """A method that answers the ground truth times a known offset per pair, so every score is predictable."""
+    answers = iter(pair.T_target_source @ offset for pair, offset in zip(pair_set.pairs, offsets, strict=True))
+
+    def run(src, tgt):
+        return MethodResult(next(answers), {"calls": 1})
+
+    return run
+
+
+def test_scores_follow_the_errors_of_the_estimates():
+    pair_set = load_pair_set(FIXTURES / "threedmatch_tiny")
+    small = np.eye(4)
+    small[:3, 3] = [0.05, 0.0, 0.0]  # 5 cm off: a success everywhere
+    big = np.eye(4)
+    big[:3, 3] = [0.0, 0.5, 0.0]  # 50 cm off: fails every family but KITTI's
+    offsets = [small, big, np.eye(4)][: len(pair_set.pairs)]
+    rows = evaluate_pair_set(pair_set, oracle(pair_set, offsets), MethodOptions(voxel_size=0.025))
+    assert [round(r.rte, 6) for r in rows] == [0.05, 0.5, 0.0][: len(rows)]
+    assert rows[0].success == {"3dmatch_rmse": True, "rre15_rte0.3": True, "kitti_rre5_rte2": True}
+    assert rows[1].success == {"3dmatch_rmse": False, "rre15_rte0.3": False, "kitti_rre5_rte2": True}
+    summary = summarise(rows, FAMILY_NAMES, "3dmatch_rmse")
+    assert summary.family("3dmatch_rmse").recall == pytest.approx(2 / 3)
+    assert summary.family("kitti_rre5_rte2").recall == 1.0
+    assert summary.family("3dmatch_rmse").rte_median == pytest.approx(0.025)
+    # the fixture's stored overlaps (gt_overlap.log) land in their bins
+    assert sum(n for _, n, _ in summary.overlap_bins) == len(rows)
+    assert summary_line(summary).startswith("RR=0.6667 ")
+
+
+def test_a_failing_method_becomes_a_failed_row():
+    pair_set = load_pair_set(FIXTURES / "threedmatch_tiny")
+
+    def broken(src, tgt):
+        raise RuntimeError("no correspondences")
+
+    rows = evaluate_pair_set(pair_set, broken, MethodOptions())
+    assert all(r.error == "RuntimeError: no correspondences" and not any(r.success.values()) for r in rows)
+    summary = summarise(rows, FAMILY_NAMES, "3dmatch_rmse")
+    assert summary.num_errors == len(rows) and summary.family("3dmatch_rmse").recall == 0.0
+
+
+def test_rotate_source_keeps_the_ground_truth_consistent(rng):
+    src = rng.normal(size=(50, 3))
+    gt = np.eye(4)
+    gt[:3, 3] = [1.0, 2.0, 3.0]
+    rotated, new_gt = rotate_source(src, gt, random_rotation(rng))
+    assert np.allclose(apply(new_gt, rotated), apply(gt, src))
+
+
+def test_registry_lists_and_builds_methods():
+    methods = available_methods()
+    assert {"identity", "fpfh-ransac-icp", "fgr-icp", "fpfh-ransac"} <= set(methods)
+    with pytest.raises(KeyError, match="known"):
+        build_method("no-such-method", MethodOptions())
+    with pytest.raises(ValueError, match="unknown options"):
+        build_method("fpfh-ransac-icp", MethodOptions(extra={"bogus": 1}))
+
+
+def test_amr_eval_on_the_example_pair_with_the_real_baseline(tmp_path, capsys):
+    out = tmp_path / "results.json"
+    code = main(["eval", "--method", "fpfh-ransac-icp", "--pairs", str(EXAMPLE), "--voxel-size", "0.002",
+                 "--threshold-scale", "0.08", "--random-rotation", "180", "--out", str(out), "--quiet"])
+    assert code == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert printed[-1].startswith("RR=1.0000 ") and "n=1" in printed[-1]
+    report = json.loads(out.read_text())
+    row = report["rows"][0]
+    assert row["success"]["3dmatch_rmse"] and row["rre_deg"] < 2.0 and row["rte"] < 0.004
+    assert report["summary"]["families"][0]["name"] == "3dmatch_rmse"
+
+
+def test_amr_eval_reports_bad_input_cleanly(tmp_path, capsys):
+    assert main(["eval", "--method", "identity", "--pairs", str(tmp_path)]) == 2
+    assert "error" in capsys.readouterr().err
+
+
+def test_amr_register_writes_the_transform(tmp_path):
+    out = tmp_path / "result.json"
+    code = main(["register", str(EXAMPLE / "source.npy"), str(EXAMPLE / "target.npy"), "--voxel-size", "0.002",
+                 "--gt", str(EXAMPLE / "T_target_source.txt"), "--out", str(out)])
+    assert code == 0
+    result = json.loads(out.read_text())
+    assert np.array(result["transform"]).shape == (4, 4)
+    assert result["error_vs_gt"]["rre_deg"] < 1.0 and result["error_vs_gt"]["rte"] < 0.002
+
+
+def test_amr_register_refuses_a_bad_file(tmp_path, capsys):
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.full((10, 3), np.nan))
+    assert main(["register", str(bad), str(EXAMPLE / "target.npy")]) == 2
+    assert "NaN" in capsys.readouterr().err
