@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-EXTRAS ?= dev,gicp
+EXTRAS ?= dev,gicp,train
 
 .PHONY: setup syslibs test serve lint clean
 
@@ -21,6 +21,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: setup
+	$(VENV)/bin/ruff check service export tests bench
 	$(PY) -m pytest tests
 
 lint: setup

@@ -2,8 +2,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import REPO_ROOT
+
 from service.cli import main
 from service.evaluation.methods import MethodOptions, MethodResult, available_methods, build_method
 from service.evaluation.report import summarise, summary_line

@@ -168,3 +168,32 @@ def test_overlap_ratio(rng, scene):
     assert overlap_ratio(half, moved, np.eye(4), 0.01) < 0.2
     tree = cKDTree(moved)
     assert overlap_ratio(half, moved, gt, 0.01, tgt_tree=tree) == ratio
+
+
+def test_node_correspondences_match_a_brute_force_count(rng, scene):
+    from service.geometry.supervision import node_correspondences
+
+    points = grid_subsample(scene, 0.05)
+    src = points[points[:, 0] < 2.0]
+    tgt_world = points[points[:, 0] > 1.2]
+    gt = random_transform(rng, 180, 1.0)
+    tgt = apply(gt, tgt_world)
+    src_nodes, tgt_nodes = grid_subsample(src, 0.3), grid_subsample(tgt, 0.3)
+    src_patches = point_to_node_partition(src, src_nodes, 16)
+    tgt_patches = point_to_node_partition(tgt, tgt_nodes, 16)
+    corr = node_correspondences(src, tgt, src_patches, tgt_patches, gt, radius=0.06)
+    assert len(corr) > 0 and np.all(corr.overlaps > 0) and np.all(corr.overlaps <= 1)
+    moved = apply(gt, src)
+    dist = np.linalg.norm(moved[:, None] - tgt[None], axis=-1)
+    for (s, t), overlap in zip(corr.indices[:20], corr.overlaps[:20], strict=True):
+        sp = src_patches.node_knn_indices[s][src_patches.node_knn_masks[s]]
+        tp = tgt_patches.node_knn_indices[t][tgt_patches.node_knn_masks[t]]
+        close = dist[np.ix_(sp, tp)] <= 0.06
+        expected = 0.5 * (close.any(axis=1).mean() + close.any(axis=0).mean())
+        assert np.isclose(overlap, expected)
+    # pairs far apart in the ground truth never appear
+    node_dist = np.linalg.norm(apply(gt, src_nodes)[corr.indices[:, 0]] - tgt_nodes[corr.indices[:, 1]], axis=1)
+    assert node_dist.max() < 2 * 0.3 * np.sqrt(3) + 0.06
+    # under a wrong transform the count collapses
+    wrong = node_correspondences(src, tgt, src_patches, tgt_patches, np.eye(4), radius=0.06)
+    assert len(wrong) < len(corr) / 3

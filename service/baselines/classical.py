@@ -10,6 +10,7 @@ floats (a few dozen at most), never arrays.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import os
 import time
 from collections.abc import Iterator
@@ -27,12 +28,8 @@ _reg = o3d.pipelines.registration
 GLOBAL_METHODS = ("ransac", "fgr")
 REFINE_METHODS = (None, "icp", "gicp")
 
-try:  # optional: `pip install small-gicp` (extra "gicp")
-    import importlib.util
-
-    GICP_AVAILABLE = importlib.util.find_spec("small_gicp") is not None
-except (ImportError, ValueError):  # pragma: no cover
-    GICP_AVAILABLE = False
+# small_gicp is optional (`pip install small-gicp`, the project's extra "gicp"); imported only when used.
+GICP_AVAILABLE = importlib.util.find_spec("small_gicp") is not None
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,6 +53,14 @@ class Features:
     _pcd: Any = field(default=None, repr=False)
     _feature: Any = field(default=None, repr=False)
 
+    def __post_init__(self) -> None:
+        m = len(self.points)
+        if self.points.shape != (m, 3) or self.normals.shape != (m, 3) or self.fpfh.shape != (m, 33):
+            raise ValueError(
+                "Features need points (M, 3), normals (M, 3) and fpfh (M, 33); got "
+                f"{self.points.shape}, {self.normals.shape}, {self.fpfh.shape}"
+            )
+
     def __len__(self) -> int:
         return len(self.points)
 
@@ -78,17 +83,29 @@ class Features:
 
 
 @contextlib.contextmanager
+def _quiet_open3d() -> Iterator[None]:
+    """Open3D prints warnings on stdout (a CLI's JSON output among them): keep only errors while we call it."""
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        yield
+
+
+@contextlib.contextmanager
 def _open3d_threads(num_threads: int) -> Iterator[None]:
-    """Bounds Open3D's threads (process-wide in Open3D) for the duration; 0 leaves the limit as it is."""
-    if num_threads <= 0:
+    """Bounds Open3D's threads for the duration (the limit is process-wide in Open3D), then restores it.
+
+    0 leaves the limit as it is; so does an Open3D without `utility.set_max_threads` (before 0.20).
+    """
+    set_max = getattr(o3d.utility, "set_max_threads", None)
+    get_max = getattr(o3d.utility, "get_max_threads", None)
+    if num_threads <= 0 or set_max is None or get_max is None:
         yield
         return
-    previous = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(int(num_threads))
+    previous = int(get_max())
+    set_max(int(num_threads))
     try:
         yield
     finally:
-        o3d.utility.set_max_threads(int(previous))
+        set_max(previous)
 
 
 def _check_points(points: Any, name: str, min_points: int) -> np.ndarray:
@@ -212,13 +229,15 @@ def fpfh_ransac(
     Args:
         src, tgt: `Features` from `preprocess` (same config) or raw (N, 3) points.
         config: ransac_* fields; mutual filter, edge-length checker and a distance
-            checker at ransac_distance_factor * voxel_size.
+            checker at ransac_distance_factor * voxel_size. Open3D drops the mutual
+            filter by itself (its warning is silenced here) when fewer than 10% of the
+            source points have a mutual match; that happened on the bunny at radius 10.
 
     Returns:
         (4, 4) float64 transform source -> target (identity if RANSAC found nothing),
         and info: ransac_fitness (inlier share of the sampled source points),
         ransac_inlier_rmse (data units), ransac_correspondences (inlier count),
-        time_ransac_s. Repeats exactly for the same seed with num_threads = 1.
+        time_ransac_s. Repeats exactly for the same seed (checked with 1 and 2 threads, Open3D 0.20).
     """
     src_f = _as_features(src, config, "source")
     tgt_f = _as_features(tgt, config, "target")
@@ -231,7 +250,7 @@ def fpfh_ransac(
         int(config.ransac_max_iterations), float(config.ransac_confidence)
     )
     start = time.perf_counter()
-    with _open3d_threads(config.num_threads):
+    with _open3d_threads(config.num_threads), _quiet_open3d():
         o3d.utility.random.seed(int(config.seed))
         result = _reg.registration_ransac_based_on_feature_matching(
             src_f.point_cloud(),
@@ -275,7 +294,7 @@ def fgr(
         tuple_test=True,
     )
     start = time.perf_counter()
-    with _open3d_threads(config.num_threads):
+    with _open3d_threads(config.num_threads), _quiet_open3d():
         o3d.utility.random.seed(int(config.seed))
         result = _reg.registration_fgr_based_on_feature_matching(
             src_f.point_cloud(), tgt_f.point_cloud(), src_f.feature(), tgt_f.feature(), option
@@ -357,8 +376,8 @@ def gicp_refine(
 
     Args:
         src_points, tgt_points: raw (N, 3) points or `Features` (their sampled points are
-            used); small_gicp samples them at config.voxel_size and estimates covariances
-            from 10 neighbours.
+            used); small_gicp samples them (again) at config.voxel_size and estimates
+            covariances from 10 neighbours.
         init: (4, 4) initial transform source -> target.
         config: gicp_voxel_resolution_factor (voxel map cell, in voxels),
             gicp_distance_factor, gicp_max_iterations, num_threads.

@@ -61,7 +61,7 @@ class ClassicalConfig:
         gicp_distance_factor, gicp_voxel_resolution_factor, gicp_max_iterations: small_gicp VGICP.
         seed: seeds Open3D's RANSAC so runs repeat.
         num_threads: threads for Open3D and small_gicp; 0 = the library default (all cores).
-            RANSAC repeats bit for bit only with 1 thread.
+            Open3D's limit is process-wide; it is set for each call and restored after.
         min_points: fewest points a cloud may have after voxel sampling.
     """
 
@@ -69,8 +69,8 @@ class ClassicalConfig:
     normal_radius_factor: float = 2.0
     normal_max_nn: int = 30
     normal_orientation: str = "none"
-    feature_radius_factor: float = 5.0
-    feature_max_nn: int = 100
+    feature_radius_factor: float = 7.5
+    feature_max_nn: int = 225
     ransac_distance_factor: float = 1.5
     ransac_max_iterations: int = 100_000
     ransac_confidence: float = 0.999

@@ -18,8 +18,9 @@ import numpy as np
 class MethodOptions:
     """What every method may be told.
 
-    voxel_size: the scale of the data, in its units (for a method with its own
-        preferred voxel, this is the voxel the data should be sampled at).
+    voxel_size: the scale of the data, in its units: the voxel that plays the
+        role of 3DMatch's 2.5 cm for this data. Classical methods sample at it;
+        learned models scale the data by 0.025 / voxel_size into their own units.
     seed: for methods with randomness (RANSAC), so runs repeat.
     extra: method-specific options by name (for example `steps`).
     """
@@ -60,9 +61,40 @@ def register_method(name: str, description: str) -> Callable[[MethodFactory], Me
     return decorate
 
 
+_PLUGINS_LOADED = False
+
+
 def _load_builtin_methods() -> None:
-    # Imported for their registrations; kept lazy so `import service` stays light.
+    """Imports the built-in methods and the `amr.methods` entry points (the torch models of export/).
+
+    Lazy, so `import service` stays light; a plugin that fails to import is
+    listed with the reason instead of breaking the registry.
+    """
+    global _PLUGINS_LOADED
     from . import builtin_methods  # noqa: F401
+
+    if _PLUGINS_LOADED:
+        return
+    _PLUGINS_LOADED = True
+    from importlib.metadata import entry_points
+
+    for entry in entry_points(group="amr.methods"):
+        if entry.name in _REGISTRY:
+            continue
+        try:
+            factory = entry.load()
+        except ImportError as exc:
+            factory = _unavailable(entry.name, exc)
+            _REGISTRY[entry.name] = (factory, f"(unavailable: {exc})")
+            continue
+        _REGISTRY[entry.name] = (factory, (factory.__doc__ or "").strip().splitlines()[0] if factory.__doc__ else "")
+
+
+def _unavailable(name: str, exc: Exception) -> MethodFactory:
+    def factory(options: MethodOptions):
+        raise RuntimeError(f"method {name!r} cannot be built here: {exc}")
+
+    return factory
 
 
 def available_methods() -> dict[str, str]:

@@ -28,8 +28,10 @@ from .metrics import (
 )
 from .neighbors import calibrate_limit, neighbor_counts, radius_neighbors
 from .patches import Patches, point_to_node_partition
+from .preprocess import PreparedCloud, PreprocessConfig, prepare_cloud, voxelise
 from .pyramid import Pyramid, PyramidConfig, build_pyramid, calibrate_neighbor_limits, stage_points
 from .subsampling import grid_subsample
+from .supervision import NodeCorrespondences, node_correspondences
 from .transforms import (
     apply,
     compose,
@@ -46,4 +48,57 @@ from .transforms import (
     translation_error,
 )
 
-__all__ = [name for name in dir() if not name.startswith("_")]
+__all__ = [
+    "node_correspondences",
+    "NodeCorrespondences",
+    "voxelise",
+    "prepare_cloud",
+    "PreprocessConfig",
+    "PreparedCloud",
+    "Correspondences",
+    "DEFAULT_FAMILIES",
+    "KITTI_RRE_RTE",
+    "LGRConfig",
+    "LGRResult",
+    "Patches",
+    "Pyramid",
+    "PyramidConfig",
+    "RecallThresholds",
+    "THREEDMATCH_RMSE",
+    "THREEDMATCH_RRE_RTE",
+    "apply",
+    "build_pyramid",
+    "calibrate_limit",
+    "calibrate_neighbor_limits",
+    "compose",
+    "compute_anchors",
+    "extract_patch_correspondences",
+    "feature_match_recall",
+    "grid_subsample",
+    "inlier_ratio",
+    "interpolate_transform",
+    "invert",
+    "is_rigid",
+    "local_to_global_registration",
+    "make_transform",
+    "matched_point_mask",
+    "matrix_to_quaternion",
+    "neighbor_counts",
+    "overlap_ratio",
+    "patch_anchor_mask",
+    "point_to_node_partition",
+    "quaternion_to_matrix",
+    "radius_neighbors",
+    "random_rotation",
+    "random_transform",
+    "registration_recall",
+    "registration_rmse",
+    "relative_rotation_error",
+    "relative_translation_error",
+    "rotation_error_deg",
+    "slerp_quaternion",
+    "stage_points",
+    "translation_error",
+    "weighted_kabsch",
+    "weighted_kabsch_batch",
+]

@@ -1,0 +1,92 @@
+"""Registration with the torch model: preprocessing and LGR from service/, the network in between.
+
+Used by validation during training and by the `amr-base` evaluation method;
+the ONNX runtime in service/ follows the same steps without torch.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from service.geometry import (
+    LGRConfig,
+    PreprocessConfig,
+    extract_patch_correspondences,
+    local_to_global_registration,
+    make_transform,
+    prepare_cloud,
+)
+
+from .nn.model import CloudTensors, RegistrationModel, matching_to_numpy
+
+# The model works in metres at 3DMatch's scale: data whose natural voxel is
+# `voxel_size` (in its own units) is scaled by REFERENCE_VOXEL / voxel_size.
+REFERENCE_VOXEL = 0.025
+
+
+@dataclass(frozen=True)
+class ScaledFrame:
+    """Maps a cloud's coordinates to model units: x_model = (x - centre) * scale."""
+
+    centre: np.ndarray
+    scale: float
+
+    def to_model(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, dtype=np.float64) - self.centre) * self.scale
+
+
+def transform_to_data_units(
+    transform_model: np.ndarray, src_frame: ScaledFrame, tgt_frame: ScaledFrame
+) -> np.ndarray:
+    """A transform (4, 4) between the model frames of source and target, back in the data frames."""
+    rotation = transform_model[:3, :3]
+    translation = transform_model[:3, 3] / tgt_frame.scale + tgt_frame.centre - rotation @ src_frame.centre
+    return make_transform(rotation, translation)
+
+
+@torch.no_grad()
+def register_with_model(
+    model: RegistrationModel,
+    preprocess: PreprocessConfig,
+    lgr: LGRConfig,
+    src_points: np.ndarray,
+    tgt_points: np.ndarray,
+    voxel_size: float = REFERENCE_VOXEL,
+) -> tuple[np.ndarray, dict]:
+    """Registers source (N, 3) onto target (M, 3), both in data units; returns (4, 4) and info."""
+    model.eval()
+    timings = {}
+    start = time.perf_counter()
+    scale = REFERENCE_VOXEL / voxel_size
+    src_frame = ScaledFrame(np.asarray(src_points, dtype=np.float64).mean(axis=0), scale)
+    tgt_frame = ScaledFrame(np.asarray(tgt_points, dtype=np.float64).mean(axis=0), scale)
+    src = prepare_cloud(src_frame.to_model(src_points), preprocess)
+    tgt = prepare_cloud(tgt_frame.to_model(tgt_points), preprocess)
+    timings["time_preprocess_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    output = model(CloudTensors.from_prepared(src), CloudTensors.from_prepared(tgt))
+    timings["time_network_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    arrays = matching_to_numpy(output.matching)
+    correspondences = extract_patch_correspondences(
+        arrays["score_matrices"], arrays["src_patch_points"], arrays["tgt_patch_points"],
+        arrays["src_patch_masks"], arrays["tgt_patch_masks"], lgr,
+    )
+    result = local_to_global_registration(correspondences, lgr)
+    timings["time_lgr_s"] = time.perf_counter() - start
+    info = {
+        "num_superpoints": [len(src.points_c), len(tgt.points_c)],
+        "num_fine_points": [len(src.points_f), len(tgt.points_f)],
+        "num_node_correspondences": int(len(output.matching.src_node_corr)),
+        "num_correspondences": len(correspondences),
+        **timings,
+    }
+    if result is None:
+        info["failure"] = "no patch pair had enough fine correspondences"
+        return np.eye(4), info
+    info.update(num_inliers=result.num_inliers, inlier_ratio=result.inlier_ratio)
+    return transform_to_data_units(result.transform, src_frame, tgt_frame), info

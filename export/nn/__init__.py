@@ -1,0 +1,1 @@
+"""The torch networks: KPConv-FPN backbone, geometric transformer, matching heads, losses."""

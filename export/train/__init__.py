@@ -1,0 +1,1 @@
+"""Training loops: the base model (`amr train base`) and, later, the AMR step models."""

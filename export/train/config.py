@@ -1,0 +1,82 @@
+"""The experiment configuration: model, preprocessing, augmentation and optimisation, one JSON file."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from service.geometry import PreprocessConfig
+
+from ..data.samples import AugmentConfig
+from ..nn.config import ModelConfig
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam as GeoTransformer (lr 1e-4, weight decay 1e-6, x0.95 per epoch); epochs become
+    `decay_every` iterations since our pair sets are of any size.
+
+    iterations: total training iterations (one pair each).
+    checkpoint_every_s: wall-clock seconds between checkpoints.
+    validate_every: iterations between validation runs; validation_pairs: how many val pairs.
+    num_workers: DataLoader processes preparing samples (0 = in the training process).
+    torch_threads: intra-op threads of the training process.
+    """
+
+    iterations: int = 40000
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95
+    decay_every: int = 1000
+    grad_clip_norm: float = 10.0
+    checkpoint_every_s: float = 300.0
+    validate_every: int = 1000
+    validation_pairs: int = 40
+    log_every: int = 20
+    num_workers: int = 1
+    torch_threads: int = 1
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything a run needs besides its data. `preprocess.neighbor_limits` may be empty:
+    the trainer then calibrates them on training pairs and stores them."""
+
+    name: str
+    model: ModelConfig
+    preprocess: PreprocessConfig
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "reason": self.reason,
+            "model": self.model.to_dict(),
+            "preprocess": asdict(self.preprocess),
+            "augment": asdict(self.augment),
+            "optim": asdict(self.optim),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ExperimentConfig:
+        preprocess = dict(data["preprocess"])
+        preprocess["neighbor_limits"] = tuple(preprocess.get("neighbor_limits", ()))
+        return cls(
+            name=data["name"],
+            reason=data.get("reason", ""),
+            model=ModelConfig.from_dict(data["model"]),
+            preprocess=PreprocessConfig(**preprocess),
+            augment=AugmentConfig(**data.get("augment", {})),
+            optim=OptimConfig(**data.get("optim", {})),
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> ExperimentConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def with_neighbor_limits(self, limits: tuple[int, ...]) -> ExperimentConfig:
+        return replace(self, preprocess=replace(self.preprocess, neighbor_limits=tuple(limits)))
