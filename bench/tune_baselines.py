@@ -30,6 +30,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
@@ -75,7 +76,9 @@ class PairSet:
         return 0.3 * self.voxel / 0.025
 
 
-def load_pairs(folder: Path, rotate_seed: int | None = None, max_pairs: int | None = None) -> list[Pair]:
+def load_pairs(
+    folder: Path, rotate_seed: int | None = None, max_pairs: int | None = None
+) -> list[Pair]:
     """Pairs of a pairs.json folder; with rotate_seed, each source is rotated at random (seeded per pair)."""
     spec = json.loads((folder / "pairs.json").read_text())
     clouds: dict[str, np.ndarray] = {}
@@ -84,9 +87,15 @@ def load_pairs(folder: Path, rotate_seed: int | None = None, max_pairs: int | No
         for key in (entry["source"], entry["target"]):
             if key not in clouds:
                 clouds[key] = np.load(folder / key).astype(np.float64)
-        src, gt, src_key = clouds[entry["source"]], np.asarray(entry["T_target_source"], float), entry["source"]
+        src, gt, src_key = (
+            clouds[entry["source"]],
+            np.asarray(entry["T_target_source"], float),
+            entry["source"],
+        )
         if rotate_seed is not None:
-            rotation = make_transform(random_rotation(np.random.default_rng(rotate_seed + index)), np.zeros(3))
+            rotation = make_transform(
+                random_rotation(np.random.default_rng(rotate_seed + index)), np.zeros(3)
+            )
             src = src @ rotation[:3, :3].T
             gt = gt @ invert(rotation)
             src_key = f"{entry['source']}@{entry['id']}"
@@ -105,7 +114,11 @@ class FeatureCache:
 
     def get(self, key: str, points: np.ndarray, config: ClassicalConfig) -> Features:
         full_key = (
-            key, config.voxel_size, config.feature_radius_factor, config.feature_max_nn, config.normal_orientation
+            key,
+            config.voxel_size,
+            config.feature_radius_factor,
+            config.feature_max_nn,
+            config.normal_orientation,
         )
         if full_key not in self._store:
             self._store[full_key] = preprocess(points, config, name=key)
@@ -126,6 +139,7 @@ class Row:
     seconds: np.ndarray
     global_transforms: list[np.ndarray]
     success: np.ndarray
+    voxel: float = 1.0
 
     @property
     def rate(self) -> float:
@@ -157,11 +171,15 @@ def run_global(
         rte.append(t)
     rre_a, rte_a = np.array(rre), np.array(rte)
     success = (rre_a < 15.0) & (rte_a < pair_set.max_rte)
-    return Row(label, rre_a, rte_a, np.array(seconds), transforms, success)
+    return Row(label, rre_a, rte_a, np.array(seconds), transforms, success, pair_set.voxel)
 
 
 def run_refine(
-    pair_set: PairSet, config: ClassicalConfig, cache: FeatureCache, starts: list[np.ndarray], refine: str | None
+    pair_set: PairSet,
+    config: ClassicalConfig,
+    cache: FeatureCache,
+    starts: list[np.ndarray],
+    refine: str | None,
 ) -> Row:
     """Refinement alone, from given global estimates."""
     rre, rte, seconds = [], [], []
@@ -180,7 +198,7 @@ def run_refine(
         rte.append(t)
     rre_a, rte_a = np.array(rre), np.array(rte)
     success = (rre_a < 15.0) & (rte_a < pair_set.max_rte)
-    return Row(str(refine), rre_a, rte_a, np.array(seconds), starts, success)
+    return Row(str(refine), rre_a, rte_a, np.array(seconds), starts, success, pair_set.voxel)
 
 
 # --------------------------------------------------------------------------- printing
@@ -239,6 +257,43 @@ def score(rows: dict[str, Row]) -> tuple[float, float, float]:
     return (round(rate, 6), -total_time, -rre)
 
 
+def robust_choice(
+    results: dict[tuple, dict[str, Row]], radii: list[float], distances: list[float], first: int
+) -> tuple:
+    """The (radius, distance, iterations) of `results` to keep; see the rule printed with it."""
+
+    def rate(key: tuple) -> float:
+        return float(np.mean([r.rate for r in results[key].values()]))
+
+    def mean_rate(keys: list[tuple]) -> float:
+        present = [k for k in keys if k in results]
+        return float(np.mean([rate(k) for k in present])) if present else 0.0
+
+    def sort_key(key: tuple) -> tuple:
+        radius, distance, iterations = key
+        rows = results[key]
+        return (
+            round(rate(key), 6),
+            round(mean_rate([(radius, d, first) for d in distances]), 6),
+            round(mean_rate([(r, distance, first) for r in radii]), 6),
+            -iterations,
+            -round(float(np.mean([np.median(r.rte) / r.voxel for r in rows.values()])), 3),
+            -float(sum(r.seconds.sum() for r in rows.values())),
+        )
+
+    return max(results, key=sort_key)
+
+
+def perturb(
+    gt: np.ndarray, centre: np.ndarray, angle_deg: float, shift: float, rng: np.random.Generator
+) -> np.ndarray:
+    """gt @ P: P turns the source by exactly angle_deg (random axis) about `centre` (3,) and shifts it by `shift`."""
+    axis, direction = rng.normal(size=(2, 3))
+    rotation = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(angle_deg)).as_matrix()
+    direction *= shift / np.linalg.norm(direction)
+    return gt @ make_transform(rotation, centre - rotation @ centre + direction)
+
+
 # --------------------------------------------------------------------------- main
 
 
@@ -247,22 +302,47 @@ def parse_floats(text: str) -> list[float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--kinect", type=Path, default=DATA_ROOT / "7scenes_redkitchen_kinect_frames")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--kinect", type=Path, default=DATA_ROOT / "7scenes_redkitchen_kinect_frames"
+    )
     parser.add_argument("--bunny", type=Path, default=DATA_ROOT / "stanford_bunny_scans")
     parser.add_argument("--kinect-voxel", type=float, default=0.025)
-    parser.add_argument("--bunny-voxels", type=parse_floats, default=[0.002, 0.0025, 0.003],
-                        help="candidate bunny voxels (m), compared with the base config")
+    parser.add_argument(
+        "--bunny-voxels",
+        type=parse_floats,
+        default=[0.002, 0.0025, 0.003],
+        help="candidate bunny voxels (m), compared with the base config",
+    )
     parser.add_argument("--radius-factors", type=parse_floats, default=[5.0, 7.5, 10.0])
-    parser.add_argument("--max-nn-per-radius", type=float, default=4.0,
-                        help="feature_max_nn = this * radius_factor**2 (4 -> 100 at 5 voxels, Open3D's recipe), so a "
-                             "larger radius is not cut back by the neighbour cap")
+    parser.add_argument(
+        "--max-nn-per-radius",
+        type=float,
+        default=4.0,
+        help="feature_max_nn = this * radius_factor**2 (4 -> 100 at 5 voxels, Open3D's recipe), so a "
+        "larger radius is not cut back by the neighbour cap",
+    )
     parser.add_argument("--distance-factors", type=parse_floats, default=[1.0, 1.5, 2.0])
-    parser.add_argument("--iterations", type=lambda t: [int(float(v)) for v in t.split(",")],
-                        default=[100_000, 1_000_000])
+    parser.add_argument(
+        "--iterations",
+        type=lambda t: [int(float(v)) for v in t.split(",")],
+        default=[100_000, 1_000_000],
+    )
+    parser.add_argument(
+        "--top",
+        type=int,
+        default=3,
+        help="how many of the best radius/distance pairs get the larger iteration budgets",
+    )
     parser.add_argument("--confidence", type=float, default=0.999)
-    parser.add_argument("--seed", type=int, default=0, help="RANSAC seed and seed of the Kinect rotations")
-    parser.add_argument("--max-pairs", type=int, default=None, help="first pairs of each set only (smoke test)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="RANSAC seed and seed of the Kinect rotations"
+    )
+    parser.add_argument(
+        "--max-pairs", type=int, default=None, help="first pairs of each set only (smoke test)"
+    )
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "tune_baselines.out.txt")
     args = parser.parse_args(argv)
 
@@ -271,15 +351,21 @@ def main(argv: list[str] | None = None) -> int:
     base = ClassicalConfig(seed=args.seed, num_threads=1, ransac_confidence=args.confidence)
     out("# Tuning of the classical baselines (bench/tune_baselines.py)")
     out()
-    out(f"command: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')} python bench/tune_baselines.py "
-        + " ".join(sys.argv[1:] if argv is None else argv))
-    out(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), 1 thread per run; "
-        f"python {platform.python_version()}")
+    out(
+        f"command: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')} python bench/tune_baselines.py "
+        + " ".join(sys.argv[1:] if argv is None else argv)
+    )
+    out(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), 1 thread per run; "
+        f"python {platform.python_version()}"
+    )
     import open3d
 
     out(f"open3d {open3d.__version__}, small_gicp available: {GICP_AVAILABLE}")
-    out("success: RRE < 15 deg and RTE < 0.3 m * voxel / 0.025 (12 voxels); RRE/RTE medians over all pairs of a set, "
-        "RTE in voxels; s/pair = median seconds of global + ICP per pair (features cached)")
+    out(
+        "success: RRE < 15 deg and RTE < 0.3 m * voxel / 0.025 (12 voxels); RRE/RTE medians over all pairs of a set, "
+        "RTE in voxels; s/pair = median seconds of global + ICP per pair (features cached)"
+    )
     out()
 
     kinect_pairs = load_pairs(args.kinect, rotate_seed=args.seed, max_pairs=args.max_pairs)
@@ -287,7 +373,10 @@ def main(argv: list[str] | None = None) -> int:
     cache = FeatureCache()
 
     def feat(radius: float) -> dict:
-        return {"feature_radius_factor": radius, "feature_max_nn": int(round(args.max_nn_per_radius * radius**2))}
+        return {
+            "feature_radius_factor": radius,
+            "feature_max_nn": int(round(args.max_nn_per_radius * radius**2)),
+        }
 
     # 1. Bunny voxel, by measurement with the base config (thresholds fixed at the middle voxel).
     voxel_rows = []
@@ -300,11 +389,17 @@ def main(argv: list[str] | None = None) -> int:
         counts = [len(cache.get(p.src_key, p.src, config)) for p in bunny_pairs]
         pre = (time.perf_counter() - t0) / max(len({p.src_key for p in bunny_pairs}), 1)
         row = run_global(pair_set, config, cache)
-        voxel_rows.append([
-            f"{voxel:g}", f"{int(np.median(counts))}", f"{pre:.2f}",
-            f"{int(row.success.sum())}/{len(row.success)}", f"{np.median(row.rre):.2f}",
-            f"{np.median(row.rte) * 1000:.2f}", f"{np.median(row.seconds):.2f}",
-        ])
+        voxel_rows.append(
+            [
+                f"{voxel:g}",
+                f"{int(np.median(counts))}",
+                f"{pre:.2f}",
+                f"{int(row.success.sum())}/{len(row.success)}",
+                f"{np.median(row.rre):.2f}",
+                f"{np.median(row.rte) * 1000:.2f}",
+                f"{np.median(row.seconds):.2f}",
+            ]
+        )
         candidate = score({"bunny": row})
         if best_voxel_score is None or candidate > best_voxel_score:
             best_voxel, best_voxel_score = voxel, candidate
@@ -319,7 +414,10 @@ def main(argv: list[str] | None = None) -> int:
     out(f"chosen bunny voxel: {best_voxel:g} m")
     out()
 
-    sets = [PairSet("kinect", args.kinect_voxel, kinect_pairs), PairSet("bunny", best_voxel, bunny_pairs)]
+    sets = [
+        PairSet("kinect", args.kinect_voxel, kinect_pairs),
+        PairSet("bunny", best_voxel, bunny_pairs),
+    ]
 
     # Preprocessing cost per radius.
     pre_rows = []
@@ -332,7 +430,10 @@ def main(argv: list[str] | None = None) -> int:
                 keys[p.src_key] = p.src
                 keys[p.tgt_key] = p.tgt
             feats = [cache.get(k, v, config) for k, v in keys.items()]
-            cells += [f"{int(np.median([len(f) for f in feats]))}", f"{np.median([f.time_s for f in feats]):.2f}"]
+            cells += [
+                f"{int(np.median([len(f) for f in feats]))}",
+                f"{np.median([f.time_s for f in feats]):.2f}",
+            ]
         pre_rows.append(cells)
     fmt_rows(
         f"## 2. Preprocessing (voxel sampling + normals + FPFH), per scan; feature_max_nn = "
@@ -342,11 +443,11 @@ def main(argv: list[str] | None = None) -> int:
         out,
     )
 
-    # 3. RANSAC grid.
+    # 3. RANSAC grid: every radius x distance at the first iteration budget, the larger budgets only
+    #    for the best `--top` pairs of that stage (1M iterations cost up to 10x on the hard pairs).
     grid_rows, results = [], {}
-    for radius, distance, iterations in itertools.product(
-        args.radius_factors, args.distance_factors, args.iterations
-    ):
+
+    def run_cell(radius: float, distance: float, iterations: int) -> None:
         rows = {}
         for s in sets:
             config = base.replace(
@@ -358,19 +459,41 @@ def main(argv: list[str] | None = None) -> int:
             rows[s.name] = run_global(s, config, cache, label="")
         key = (radius, distance, iterations)
         results[key] = rows
-        grid_rows.append([f"{radius:g}", f"{distance:g}", f"{iterations // 1000}k"] + summary_cells(rows, sets))
-        print(f"  done {key} after {time.perf_counter() - wall_start:.0f} s", file=sys.stderr, flush=True)
+        grid_rows.append(
+            [f"{radius:g}", f"{distance:g}", f"{iterations // 1000}k"] + summary_cells(rows, sets)
+        )
+        print(
+            f"  done {key} after {time.perf_counter() - wall_start:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    first, *larger = args.iterations
+    for radius, distance in itertools.product(args.radius_factors, args.distance_factors):
+        run_cell(radius, distance, first)
+    top = sorted(results, key=lambda k: score(results[k]), reverse=True)[: args.top]
+    for iterations in larger:
+        for radius, distance, _ in top:
+            run_cell(radius, distance, iterations)
     fmt_rows(
-        f"## 3. FPFH + RANSAC (+ point-to-plane ICP, {base.icp_distance_factor} voxels), confidence {args.confidence}",
+        f"## 3. FPFH + RANSAC (+ point-to-plane ICP, {base.icp_distance_factor} voxels), confidence {args.confidence}; "
+        f"{first // 1000}k iterations on the full grid, {', '.join(f'{i // 1000}k' for i in larger) or 'nothing'} "
+        f"more for its best {args.top}",
         ["radius/vox", "dist/vox", "iters"] + summary_header(sets),
         grid_rows,
         out,
     )
-    best_key = max(results, key=lambda k: score(results[k]))
+    best_key = robust_choice(results, args.radius_factors, args.distance_factors, first)
     radius, distance, iterations = best_key
-    out(f"chosen: feature_radius_factor={radius:g} (feature_max_nn={feat(radius)['feature_max_nn']}), ransac_distance_factor={distance:g}, "
-        f"ransac_max_iterations={iterations} (rule: highest mean success rate over the two sets, then least "
-        "total time, then lowest median RRE)")
+    out(
+        f"chosen: feature_radius_factor={radius:g} (feature_max_nn={feat(radius)['feature_max_nn']}), "
+        f"ransac_distance_factor={distance:g}, ransac_max_iterations={iterations}"
+    )
+    out(
+        "rule: highest mean success rate over the two sets; ties -> highest success over the same radius at every "
+        f"distance ({first // 1000}k), then over the same distance at every radius (a choice inside a plateau, not on "
+        "its edge), then fewer iterations, then lower median RTE; time last (it is noisy on this shared machine)"
+    )
     out()
 
     def chosen(s: PairSet, **changes) -> ClassicalConfig:
@@ -385,7 +508,9 @@ def main(argv: list[str] | None = None) -> int:
     # 4. Normal orientation at the chosen config (an option, not a default: it assumes sensor-frame scans).
     orient_rows = []
     for orientation in ("none", "origin"):
-        rows = {s.name: run_global(s, chosen(s, normal_orientation=orientation), cache) for s in sets}
+        rows = {
+            s.name: run_global(s, chosen(s, normal_orientation=orientation), cache) for s in sets
+        }
         orient_rows.append([orientation] + summary_cells(rows, sets))
     fmt_rows(
         "## 4. Normal orientation at the chosen RANSAC config ('origin' assumes scans in their sensor's frame)",
@@ -399,7 +524,13 @@ def main(argv: list[str] | None = None) -> int:
     for fgr_radius, fgr_distance in itertools.product(args.radius_factors, (0.5, 1.0)):
         rows = {
             s.name: run_global(
-                s, base.replace(voxel_size=s.voxel, fgr_distance_factor=fgr_distance, **feat(fgr_radius)), cache, method="fgr")
+                s,
+                base.replace(
+                    voxel_size=s.voxel, fgr_distance_factor=fgr_distance, **feat(fgr_radius)
+                ),
+                cache,
+                method="fgr",
+            )
             for s in sets
         }
         fgr_rows.append([f"{fgr_radius:g}", f"{fgr_distance:g}"] + summary_cells(rows, sets))
@@ -417,9 +548,12 @@ def main(argv: list[str] | None = None) -> int:
     variants += [(f"icp {f:g}", "icp", {"icp_distance_factor": f}) for f in (1.0, 2.0, 3.0)]
     if GICP_AVAILABLE:
         variants += [(f"vgicp {f:g}", "gicp", {"gicp_distance_factor": f}) for f in (1.0, 2.0, 3.0)]
+    refine_rre: dict[str, float] = {}
     for label, refine, changes in variants:
         rows = {
-            s.name: run_refine(s, chosen(s, **changes), cache, chosen_rows[s.name].global_transforms, refine)
+            s.name: run_refine(
+                s, chosen(s, **changes), cache, chosen_rows[s.name].global_transforms, refine
+            )
             for s in sets
         }
         cells = []
@@ -433,19 +567,70 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.median(row.seconds) * 1000:.0f}",
             ]
         refine_rows.append([label] + cells)
+        refine_rre[label] = float(
+            np.mean([np.median(r.rre[r.success]) for r in rows.values() if r.success.any()])
+        )
     fmt_rows(
         "## 6. Refinement of the chosen RANSAC estimates (distance in voxels); RRE/RTE medians over successful "
         "pairs only, ms = refinement alone",
-        ["refine"] + [c for s in sets for c in (f"{s.name} ok", f"{s.name} RRE°", f"{s.name} RTE/vox",
-                                                f"{s.name} ms")],
+        ["refine"]
+        + [
+            c
+            for s in sets
+            for c in (f"{s.name} ok", f"{s.name} RRE°", f"{s.name} RTE/vox", f"{s.name} ms")
+        ],
         refine_rows,
         out,
     )
 
+    # 6b. Capture range: refinement from the ground truth moved by a known amount about the source centroid.
+    levels = [(2.0, 1.0), (5.0, 2.0), (10.0, 4.0)]  # (degrees, voxels)
+    capture_rows, captures = [], {}
+    for label, refine, changes in variants[1:]:
+        cells, captures[label] = [], 0
+        for angle, shift in levels:
+            captured, total = 0, 0
+            for s in sets:
+                config = chosen(s, **changes)
+                for index, pair in enumerate(s.pairs):
+                    src_f = cache.get(pair.src_key, pair.src, config)
+                    tgt_f = cache.get(pair.tgt_key, pair.tgt, config)
+                    rng = np.random.default_rng([args.seed, index, int(angle)])
+                    start = perturb(pair.gt, src_f.points.mean(axis=0), angle, shift * s.voxel, rng)
+                    refine_stage = icp_refine if refine == "icp" else gicp_refine
+                    estimate, _ = refine_stage(src_f, tgt_f, start, config)
+                    r, t = errors(estimate, pair.gt)
+                    captured += int(r < 1.0 and t < s.voxel)
+                    total += 1
+            cells.append(f"{captured}/{total}")
+            captures[label] += captured
+        capture_rows.append([label] + cells)
+    fmt_rows(
+        "## 6b. Capture range: refinement started from the ground truth turned about the source centroid and "
+        "shifted; pairs (both sets) ending within RRE < 1 deg and RTE < 1 voxel",
+        ["refine"] + [f"{a:g} deg + {v:g} vox" for a, v in levels],
+        capture_rows,
+        out,
+    )
+
+    def pick(kind: str, field: str) -> float:
+        candidates = [(label, ch[field]) for label, refine, ch in variants if refine == kind]
+        return max(candidates, key=lambda c: (captures[c[0]], -refine_rre[c[0]]))[1]
+
+    refine_choice = {"icp_distance_factor": pick("icp", "icp_distance_factor")}
+    if GICP_AVAILABLE:
+        refine_choice["gicp_distance_factor"] = pick("gicp", "gicp_distance_factor")
+    out(
+        "chosen refinement: "
+        + ", ".join(f"{k}={v:g}" for k, v in refine_choice.items())
+        + " (rule: most captures in 6b, then lowest median RRE in 6)"
+    )
+    out()
+
     # 7. Per pair, chosen config.
     pair_rows = []
     for s in sets:
-        config = chosen(s)
+        config = chosen(s, **refine_choice)
         for pair in s.pairs:
             src_f = cache.get(pair.src_key, pair.src, config)
             tgt_f = cache.get(pair.tgt_key, pair.tgt, config)
@@ -455,28 +640,66 @@ def main(argv: list[str] | None = None) -> int:
             t_fgr_icp, info_fi = icp_refine(src_f, tgt_f, t_fgr, config)
             r1, e1 = errors(t_icp, pair.gt)
             r2, e2 = errors(t_fgr_icp, pair.gt)
-            pair_rows.append([
-                s.name, pair.pair_id, f"{len(src_f)}/{len(tgt_f)}",
-                f"{src_f.time_s + tgt_f.time_s:.2f}", f"{info_r['time_ransac_s']:.2f}",
-                f"{info_i['time_icp_s'] * 1000:.0f}", f"{r1:.2f}", f"{e1 / s.voxel:.2f}",
-                f"{info_f['time_fgr_s']:.2f}", f"{r2:.2f}", f"{e2 / s.voxel:.2f}",
-            ])
+            cells = [
+                s.name,
+                pair.pair_id,
+                f"{len(src_f)}/{len(tgt_f)}",
+                f"{src_f.time_s + tgt_f.time_s:.2f}",
+                f"{info_r['time_ransac_s']:.2f}",
+                f"{info_i['time_icp_s'] * 1000:.0f}",
+                f"{r1:.2f}",
+                f"{e1 / s.voxel:.2f}",
+                f"{info_f['time_fgr_s']:.2f}",
+                f"{r2:.2f}",
+                f"{e2 / s.voxel:.2f}",
+            ]
+            if GICP_AVAILABLE:
+                t_gicp, info_g = gicp_refine(src_f, tgt_f, t_ransac, config)
+                r3, e3 = errors(t_gicp, pair.gt)
+                cells += [f"{info_g['time_gicp_s'] * 1000:.0f}", f"{r3:.2f}", f"{e3 / s.voxel:.2f}"]
+            pair_rows.append(cells)
     fmt_rows(
         "## 7. Per pair at the chosen config (features of both clouds computed once: preprocess s = both clouds)",
-        ["set", "pair", "points src/tgt", "preprocess s", "ransac s", "icp ms", "R+ICP RRE°", "R+ICP RTE/vox",
-         "fgr s", "F+ICP RRE°", "F+ICP RTE/vox"],
+        [
+            "set",
+            "pair",
+            "points src/tgt",
+            "preprocess s",
+            "ransac s",
+            "icp ms",
+            "R+ICP RRE°",
+            "R+ICP RTE/vox",
+            "fgr s",
+            "F+ICP RRE°",
+            "F+ICP RTE/vox",
+        ]
+        + (["vgicp ms", "R+VGICP RRE°", "R+VGICP RTE/vox"] if GICP_AVAILABLE else []),
         pair_rows,
         out,
     )
 
-    out(f"defaults chosen: ClassicalConfig(feature_radius_factor={radius:g}, "
-        f"feature_max_nn={feat(radius)['feature_max_nn']}, ransac_distance_factor={distance:g}, "
-        f"ransac_max_iterations={iterations}, ransac_confidence={args.confidence}); bunny voxel {best_voxel:g} m")
+    chosen_fields = {
+        "feature_radius_factor": radius,
+        "feature_max_nn": feat(radius)["feature_max_nn"],
+        "ransac_distance_factor": distance,
+        "ransac_max_iterations": iterations,
+        "ransac_confidence": args.confidence,
+        **refine_choice,
+    }
+    out(
+        "defaults chosen: ClassicalConfig("
+        + ", ".join(f"{k}={v:g}" for k, v in chosen_fields.items())
+        + f"); bunny voxel {best_voxel:g} m"
+    )
     current = ClassicalConfig()
-    matches = (current.feature_radius_factor, current.feature_max_nn, current.ransac_distance_factor,
-               current.ransac_max_iterations) == (radius, feat(radius)["feature_max_nn"], distance, iterations)
-    out(f"service/baselines/config.py defaults match: {matches}")
-    out(f"total: {time.perf_counter() - wall_start:.0f} s wall, {time.process_time() - cpu_start:.0f} s CPU")
+    mismatched = [k for k, v in chosen_fields.items() if getattr(current, k) != v]
+    out(
+        f"service/baselines/config.py defaults match: {not mismatched}"
+        + (f" (differ: {mismatched})" if mismatched else "")
+    )
+    out(
+        f"total: {time.perf_counter() - wall_start:.0f} s wall, {time.process_time() - cpu_start:.0f} s CPU"
+    )
     out.save()
     return 0
 

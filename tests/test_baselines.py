@@ -62,7 +62,11 @@ def _sphere_cap(rng, centre, radius, density):
 def _cylinder(rng, centre_xy, radius, height, density):
     n = int(density * 2 * np.pi * radius * height)
     angle = rng.uniform(0, 2 * np.pi, n)
-    return np.c_[centre_xy[0] + radius * np.cos(angle), centre_xy[1] + radius * np.sin(angle), rng.uniform(0, height, n)]
+    return np.c_[
+        centre_xy[0] + radius * np.cos(angle),
+        centre_xy[1] + radius * np.sin(angle),
+        rng.uniform(0, height, n),
+    ]
 
 
 def _plane(rng, origin, u, v, density):
@@ -86,14 +90,24 @@ def _scene(rng: np.random.Generator, density: float = 1500.0, noise: float = 0.0
         _plane(rng, (0, 0, 0), (4, 0, 0), (0, 0, 1.5), density),  # wall y = 0
         _plane(rng, (2.6, 2.0, 0), (0.8, 0, 0), (0, 0.6, 0.45), density),  # ramp
     ]
-    boxes = [((0.4, 0.5, 0.0), (0.6, 0.4, 0.8)), ((2.2, 1.2, 0.0), (0.9, 0.5, 0.45)),
-             ((1.2, 2.1, 0.0), (0.3, 0.3, 1.1)), ((3.1, 0.3, 0.0), (0.5, 0.9, 0.3)),
-             ((2.5, 1.3, 0.45), (0.25, 0.25, 0.25))]
+    boxes = [
+        ((0.4, 0.5, 0.0), (0.6, 0.4, 0.8)),
+        ((2.2, 1.2, 0.0), (0.9, 0.5, 0.45)),
+        ((1.2, 2.1, 0.0), (0.3, 0.3, 1.1)),
+        ((3.1, 0.3, 0.0), (0.5, 0.9, 0.3)),
+        ((2.5, 1.3, 0.45), (0.25, 0.25, 0.25)),
+    ]
     parts += [_box_surface(rng, lo, size, density) for lo, size in boxes]
-    parts += [_sphere_cap(rng, (1.6, 1.0, 0.3), 0.3, density), _sphere_cap(rng, (0.5, 2.4, 0.0), 0.2, density),
-              _sphere_cap(rng, (3.5, 1.5, 0.3), 0.12, density)]
-    parts += [_cylinder(rng, (3.3, 2.6), 0.15, 0.9, density), _cylinder(rng, (0.9, 1.4), 0.08, 0.5, density),
-              _cylinder(rng, (2.0, 0.4), 0.25, 0.35, density)]
+    parts += [
+        _sphere_cap(rng, (1.6, 1.0, 0.3), 0.3, density),
+        _sphere_cap(rng, (0.5, 2.4, 0.0), 0.2, density),
+        _sphere_cap(rng, (3.5, 1.5, 0.3), 0.12, density),
+    ]
+    parts += [
+        _cylinder(rng, (3.3, 2.6), 0.15, 0.9, density),
+        _cylinder(rng, (0.9, 1.4), 0.08, 0.5, density),
+        _cylinder(rng, (2.0, 0.4), 0.25, 0.35, density),
+    ]
     points = np.concatenate(parts)
     return points + rng.normal(scale=noise, size=points.shape)
 
@@ -134,7 +148,11 @@ def test_preprocess_shapes(synthetic_pair, features, config):
     src_f, _ = features
     m = len(src_f)
     assert 100 < m < len(src)
-    assert src_f.points.shape == (m, 3) and src_f.normals.shape == (m, 3) and src_f.fpfh.shape == (m, 33)
+    assert (
+        src_f.points.shape == (m, 3)
+        and src_f.normals.shape == (m, 3)
+        and src_f.fpfh.shape == (m, 33)
+    )
     assert src_f.points.dtype == np.float64 and src_f.fpfh.dtype == np.float64
     np.testing.assert_allclose(np.linalg.norm(src_f.normals, axis=1), 1.0, atol=1e-6)
     assert np.all(np.isfinite(src_f.fpfh)) and src_f.fpfh.sum(axis=1).min() > 0
@@ -167,14 +185,20 @@ def test_fgr_then_icp_recovers_the_transform(synthetic_pair, features, config):
     assert rre < 2.0 and rte < 2 * VOXEL, (rre, rte, _errors(coarse, gt))
 
 
-@pytest.mark.parametrize("kind", ["point_to_plane", "point_to_point"])
-def test_icp_from_a_perturbed_start_converges(synthetic_pair, config, kind):
+# Point-to-point settles ~1 voxel off with a 3-voxel gate on these voxel-sampled partial scans
+# (border points pull it), so it gets a 2-voxel gate; point-to-plane is the default for that reason.
+@pytest.mark.parametrize(("kind", "distance"), [("point_to_plane", 3.0), ("point_to_point", 2.0)])
+def test_icp_from_a_perturbed_start_converges(synthetic_pair, config, kind, distance):
     src, tgt, gt = synthetic_pair
-    perturbation = make_transform(random_rotation(np.random.default_rng(3), 3.0), [0.12, -0.08, 0.06])
+    perturbation = make_transform(
+        random_rotation(np.random.default_rng(3), 3.0), [0.12, -0.08, 0.06]
+    )
     init = compose(perturbation, gt)
     assert _errors(init, gt)[1] > VOXEL
     # Raw points: icp_refine samples them (and the target's normals) itself.
-    fine, info = icp_refine(src, tgt, init, config.replace(icp_kind=kind, icp_distance_factor=3.0))
+    fine, info = icp_refine(
+        src, tgt, init, config.replace(icp_kind=kind, icp_distance_factor=distance)
+    )
     rre, rte = _errors(fine, gt)
     assert rre < 1.0 and rte < VOXEL, (rre, rte)
     assert info["icp_inlier_rmse"] < VOXEL
@@ -185,7 +209,9 @@ def test_gicp_refine_converges(synthetic_pair, features, config):
     assert GICP_AVAILABLE
     _, _, gt = synthetic_pair
     src_f, tgt_f = features
-    init = compose(make_transform(random_rotation(np.random.default_rng(4), 3.0), [0.1, 0.1, -0.06]), gt)
+    init = compose(
+        make_transform(random_rotation(np.random.default_rng(4), 3.0), [0.1, 0.1, -0.06]), gt
+    )
     assert _errors(init, gt)[1] > VOXEL
     fine, info = gicp_refine(src_f, tgt_f, init, config.replace(gicp_distance_factor=3.0))
     rre, rte = _errors(fine, gt)
@@ -210,6 +236,8 @@ def test_same_seed_repeats(features, config):
     second, info_b = fpfh_ransac(src_f, tgt_f, cheap)
     np.testing.assert_array_equal(first, second)
     assert info_a["ransac_correspondences"] == info_b["ransac_correspondences"]
+    # (With num_threads > 1 Open3D's RANSAC threads race for the best hypothesis: not bit-repeatable.)
+    np.testing.assert_array_equal(fgr(src_f, tgt_f, config)[0], fgr(src_f, tgt_f, config)[0])
 
 
 def test_pipeline_info_is_small_and_json(synthetic_pair, features, config):
@@ -239,7 +267,9 @@ def test_bad_inputs_raise_value_error(config, features):
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         preprocess(bad, config)
-    with pytest.raises(ValueError, match="after voxel sampling"):  # 100 points inside one voxel of 5 cm
+    with pytest.raises(
+        ValueError, match="after voxel sampling"
+    ):  # 100 points inside one voxel of 5 cm
         preprocess(rng.uniform(0, 0.01, (100, 3)), config)
     with pytest.raises(ValueError, match="voxel"):
         fpfh_ransac(*features, config.replace(voxel_size=0.1))
@@ -267,7 +297,9 @@ def test_config_distances_scale_with_the_voxel():
 def test_config_from_method_options():
     from service.evaluation.methods import MethodOptions
 
-    options = MethodOptions(voxel_size=0.003, seed=9, extra={"feature_radius_factor": 7.5, "steps": 3})
+    options = MethodOptions(
+        voxel_size=0.003, seed=9, extra={"feature_radius_factor": 7.5, "steps": 3}
+    )
     config = ClassicalConfig.from_options(options)
     assert config.voxel_size == 0.003 and config.seed == 9 and config.feature_radius_factor == 7.5
 

@@ -60,7 +60,6 @@ class MatchingConfig:
 
     num_correspondences: top-k superpoint pairs at inference (GeoTransformer 256).
     dual_normalization: dual-normalise the superpoint similarity.
-    num_points_in_patch: K, points kept per patch (point-to-node).
     sinkhorn_iterations: log-domain Sinkhorn iterations (GeoTransformer 100).
     max_train_correspondences: ground-truth superpoint pairs sampled per training
         pair (GeoTransformer 128), with overlap above positive_overlap.
@@ -68,7 +67,6 @@ class MatchingConfig:
 
     num_correspondences: int = 256
     dual_normalization: bool = True
-    num_points_in_patch: int = 64
     sinkhorn_iterations: int = 100
     max_train_correspondences: int = 128
     positive_overlap: float = 0.1

@@ -55,7 +55,11 @@ class Features:
 
     def __post_init__(self) -> None:
         m = len(self.points)
-        if self.points.shape != (m, 3) or self.normals.shape != (m, 3) or self.fpfh.shape != (m, 33):
+        if (
+            self.points.shape != (m, 3)
+            or self.normals.shape != (m, 3)
+            or self.fpfh.shape != (m, 33)
+        ):
             raise ValueError(
                 "Features need points (M, 3), normals (M, 3) and fpfh (M, 33); got "
                 f"{self.points.shape}, {self.normals.shape}, {self.fpfh.shape}"
@@ -116,7 +120,9 @@ def _check_points(points: Any, name: str, min_points: int) -> np.ndarray:
     if not np.issubdtype(array.dtype, np.number):
         raise ValueError(f"{name} must hold numbers, got dtype {array.dtype}")
     if len(array) < min_points:
-        raise ValueError(f"{name} has {len(array)} points; the classical baselines need at least {min_points}")
+        raise ValueError(
+            f"{name} has {len(array)} points; the classical baselines need at least {min_points}"
+        )
     array = array.astype(np.float64, copy=False)
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} holds NaN or infinite coordinates")
@@ -131,7 +137,9 @@ def _check_transform(transform: Any, name: str = "init") -> np.ndarray:
 
 
 def _to_pcd(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+    pcd = o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    )
     if normals is not None:
         pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, dtype=np.float64))
     return pcd
@@ -162,7 +170,9 @@ def _downsample(points: np.ndarray, config: ClassicalConfig, name: str) -> np.nd
 
 def _estimate_normals(pcd: o3d.geometry.PointCloud, config: ClassicalConfig) -> None:
     pcd.estimate_normals(
-        o3d.geometry.KDTreeSearchParamHybrid(radius=config.normal_radius, max_nn=int(config.normal_max_nn))
+        o3d.geometry.KDTreeSearchParamHybrid(
+            radius=config.normal_radius, max_nn=int(config.normal_max_nn)
+        )
     )
     if config.normal_orientation == "origin":
         pcd.orient_normals_towards_camera_location(np.zeros(3))
@@ -237,7 +247,8 @@ def fpfh_ransac(
         (4, 4) float64 transform source -> target (identity if RANSAC found nothing),
         and info: ransac_fitness (inlier share of the sampled source points),
         ransac_inlier_rmse (data units), ransac_correspondences (inlier count),
-        time_ransac_s. Repeats exactly for the same seed (checked with 1 and 2 threads, Open3D 0.20).
+        time_ransac_s. Repeats exactly for the same seed with num_threads = 1 only
+        (with more threads the result may change from run to run).
     """
     src_f = _as_features(src, config, "source")
     tgt_f = _as_features(tgt, config, "target")
@@ -265,7 +276,9 @@ def fpfh_ransac(
             criteria,
         )
     elapsed = time.perf_counter() - start
-    return np.array(result.transformation, dtype=np.float64), _registration_info(result, "ransac", elapsed)
+    return np.array(result.transformation, dtype=np.float64), _registration_info(
+        result, "ransac", elapsed
+    )
 
 
 def fgr(
@@ -300,7 +313,9 @@ def fgr(
             src_f.point_cloud(), tgt_f.point_cloud(), src_f.feature(), tgt_f.feature(), option
         )
     elapsed = time.perf_counter() - start
-    return np.array(result.transformation, dtype=np.float64), _registration_info(result, "fgr", elapsed)
+    return np.array(result.transformation, dtype=np.float64), _registration_info(
+        result, "fgr", elapsed
+    )
 
 
 def _sampled_cloud(
@@ -350,9 +365,13 @@ def icp_refine(
         criteria = _reg.ICPConvergenceCriteria(
             relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=int(config.icp_max_iterations)
         )
-        result = _reg.registration_icp(src_pcd, tgt_pcd, config.icp_distance, init, estimation, criteria)
+        result = _reg.registration_icp(
+            src_pcd, tgt_pcd, config.icp_distance, init, estimation, criteria
+        )
     elapsed = time.perf_counter() - start
-    return np.array(result.transformation, dtype=np.float64), _registration_info(result, "icp", elapsed)
+    return np.array(result.transformation, dtype=np.float64), _registration_info(
+        result, "icp", elapsed
+    )
 
 
 def _import_small_gicp() -> Any:
@@ -453,7 +472,9 @@ class ClassicalPipeline:
 
     def __post_init__(self) -> None:
         if self.global_method not in GLOBAL_METHODS:
-            raise ValueError(f"global_method must be one of {GLOBAL_METHODS}, got {self.global_method!r}")
+            raise ValueError(
+                f"global_method must be one of {GLOBAL_METHODS}, got {self.global_method!r}"
+            )
         if self.refine not in REFINE_METHODS:
             raise ValueError(f"refine must be one of {REFINE_METHODS}, got {self.refine!r}")
         if self.refine == "gicp":
@@ -502,4 +523,6 @@ def register_classical(
     refine: str | None = "icp",
 ) -> tuple[np.ndarray, dict[str, float | int]]:
     """One-call form of `ClassicalPipeline(config, global_method, refine)(src_points, tgt_points)`."""
-    return ClassicalPipeline(config or ClassicalConfig(), global_method, refine)(src_points, tgt_points)
+    return ClassicalPipeline(config or ClassicalConfig(), global_method, refine)(
+        src_points, tgt_points
+    )

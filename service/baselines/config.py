@@ -20,29 +20,37 @@ class ClassicalConfig:
     """FPFH features, global registration and local refinement, distances relative to the voxel.
 
     Defaults: chosen once by `bench/tune_baselines.py` on the validation pairs
-    (7-Scenes redkitchen Kinect frames with a random rotation added, voxel
-    0.025 m; Stanford Bunny scans, voxel 0.0025 m); the table is in
-    `bench/tune_baselines.out.txt`. Command:
+    (4 7-Scenes redkitchen Kinect pairs, each source given a seeded random
+    rotation, voxel 0.025 m; 22 Stanford Bunny pairs, voxel 0.002 m, picked by
+    the same script from 0.002 / 0.0025 / 0.003); success = RRE < 15 deg and
+    RTE < 12 voxels. The tables are in `bench/tune_baselines.out.txt`. Command:
 
         OMP_NUM_THREADS=1 nice .venv/bin/python bench/tune_baselines.py
 
     Reasons, per group:
-    - feature radius 5 voxels / RANSAC distance 1.5 voxels / 100k iterations:
-      on Kinect (rotated) every radius and distance of the grid registers all
-      4 pairs; on the bunny radius 5 and distance 1.5 register 21/22 pairs
-      (radius 10: 22/22 but 3x slower per pair). Distance 1.5 lies in the
-      middle of the plateau (1.0 - 2.0 all register the same pairs). 1M
-      iterations (confidence 0.999) rescued no pair on top of 100k and cost up
-      to 10x the time, so 100k stays (Open3D's and the 3DMatch papers' usual
-      order of magnitude).
-    - normals from 2 voxels / 30 neighbours and FPFH with at most 100
-      neighbours: Open3D's documented recipe for FPFH at a given voxel.
-    - FGR distance 0.5 voxel, 64 iterations: Open3D's documented defaults.
-    - ICP point-to-plane with 2 voxels: catches the 1-voxel errors that RANSAC
-      leaves, without pulling in the wrong surfaces of small overlaps.
-    - VGICP voxel 2x the sampling voxel and distance 2 voxels: small_gicp's
-      recommended ratio of voxel map resolution to downsampling (it documents
-      1.0 / 0.25 for outdoor LiDAR) cut to 2x so indoor detail survives.
+    - FPFH radius 7.5 voxels (225 neighbours at most, i.e. the cap grows with the
+      radius squared: with Open3D's 100 the cap, not the radius, sets the support
+      beyond ~5.6 voxels), RANSAC distance 2 voxels, 100k iterations, confidence
+      0.999: every cell of the grid registers the 4 Kinect pairs; on the bunny
+      radius 7.5 registers 22/22 at every distance 1 / 1.5 / 2, radius 5 loses a
+      pair at distance 1, radius 10 loses 2-4 (there Open3D dropped the mutual
+      filter on several pairs: under 10% of the points had a mutual match).
+      Distance 2 won the tie-break on robustness (its radius column lost fewest
+      pairs). 1M iterations rescued no pair (early stopping at confidence 0.999
+      keeps its median cost at 1-2x, not 10x), so 100k stays.
+    - normals from 2 voxels / 30 neighbours: Open3D's recipe, not tuned.
+      normal_orientation "origin" registered the same pairs ~1.5-2x faster, but it
+      assumes sensor-frame scans, so the default makes no such assumption.
+    - FGR distance 0.5 voxel, 64 iterations (Open3D's defaults): 0.5 and 1.0 tie;
+      FGR + ICP registers 4/4 Kinect but only 16-18/22 bunny pairs (RANSAC 22/22).
+    - ICP point-to-plane, 1 voxel: from the RANSAC estimates it is the most accurate
+      gate (median RRE 0.28 deg Kinect, 0.14 deg bunny, vs 0.34 / 0.20 at 2 voxels)
+      and, started from the ground truth turned by up to 10 deg and shifted by 4
+      voxels, it returned all 26 pairs to RRE < 1 deg and RTE < 1 voxel (2 voxels:
+      23-24, 3 voxels: 18; the wide gates settle on biased minima).
+    - VGICP distance 2 voxels (1 and 2 capture all 26 pairs, 2 is slightly more
+      accurate); its voxel map cell of 2 sampling voxels is not tuned (small_gicp's
+      own example uses 4: 1.0 over 0.25).
 
     Fields (distances in voxels unless stated otherwise):
         voxel_size: sampling voxel edge, in the units of the data (0.025 m = 3DMatch).
@@ -62,6 +70,7 @@ class ClassicalConfig:
         seed: seeds Open3D's RANSAC so runs repeat.
         num_threads: threads for Open3D and small_gicp; 0 = the library default (all cores).
             Open3D's limit is process-wide; it is set for each call and restored after.
+            RANSAC repeats bit for bit (same seed) only with 1 thread, hence the default.
         min_points: fewest points a cloud may have after voxel sampling.
     """
 
@@ -71,7 +80,7 @@ class ClassicalConfig:
     normal_orientation: str = "none"
     feature_radius_factor: float = 7.5
     feature_max_nn: int = 225
-    ransac_distance_factor: float = 1.5
+    ransac_distance_factor: float = 2.0
     ransac_max_iterations: int = 100_000
     ransac_confidence: float = 0.999
     ransac_n: int = 3
@@ -81,7 +90,7 @@ class ClassicalConfig:
     fgr_iterations: int = 64
     fgr_tuple_scale: float = 0.95
     fgr_max_tuple_count: int = 1000
-    icp_distance_factor: float = 2.0
+    icp_distance_factor: float = 1.0
     icp_max_iterations: int = 50
     icp_kind: str = "point_to_plane"
     gicp_distance_factor: float = 2.0
@@ -123,16 +132,22 @@ class ClassicalConfig:
         if self.min_points < 3:
             raise ValueError(f"ClassicalConfig.min_points must be >= 3, got {self.min_points}")
         if not 0.0 < self.ransac_confidence < 1.0:
-            raise ValueError(f"ClassicalConfig.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+            raise ValueError(
+                f"ClassicalConfig.ransac_confidence must be in (0, 1), got {self.ransac_confidence}"
+            )
         if not 0.0 < self.ransac_edge_length_checker < 1.0:
             raise ValueError(
                 "ClassicalConfig.ransac_edge_length_checker must be in (0, 1), "
                 f"got {self.ransac_edge_length_checker}"
             )
         if not 0.0 < self.fgr_tuple_scale < 1.0:
-            raise ValueError(f"ClassicalConfig.fgr_tuple_scale must be in (0, 1), got {self.fgr_tuple_scale}")
+            raise ValueError(
+                f"ClassicalConfig.fgr_tuple_scale must be in (0, 1), got {self.fgr_tuple_scale}"
+            )
         if self.icp_kind not in ICP_KINDS:
-            raise ValueError(f"ClassicalConfig.icp_kind must be one of {ICP_KINDS}, got {self.icp_kind!r}")
+            raise ValueError(
+                f"ClassicalConfig.icp_kind must be one of {ICP_KINDS}, got {self.icp_kind!r}"
+            )
         if self.normal_orientation not in NORMAL_ORIENTATIONS:
             raise ValueError(
                 f"ClassicalConfig.normal_orientation must be one of {NORMAL_ORIENTATIONS}, "
@@ -183,7 +198,10 @@ class ClassicalConfig:
         are left to the caller.
         """
         fields = {f.name for f in dataclasses.fields(cls)}
-        changes: dict[str, Any] = {"voxel_size": float(options.voxel_size), "seed": int(options.seed)}
+        changes: dict[str, Any] = {
+            "voxel_size": float(options.voxel_size),
+            "seed": int(options.seed),
+        }
         extra = getattr(options, "extra", None) or {}
         changes.update({key: value for key, value in extra.items() if key in fields})
         return cls(**changes)

@@ -23,9 +23,9 @@ def _classical_factory(global_method: str, refine: str | None):
 
         known = {f.name for f in dataclasses.fields(ClassicalConfig)}
         unknown = set(options.extra) - known
-        if unknown:
+        if unknown:  # a typo in --option must not be ignored silently
             raise ValueError(f"unknown options for a classical method: {sorted(unknown)}; known: {sorted(known)}")
-        config = ClassicalConfig(voxel_size=options.voxel_size, seed=options.seed, **options.extra)
+        config = ClassicalConfig.from_options(options)
         pipeline = ClassicalPipeline(config, global_method, refine)
 
         def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
