@@ -40,6 +40,8 @@ class TransformerConfig:
     the training scale; GeoTransformer uses 0.2 m = one superpoint voxel).
     sigma_a_deg: angle scale in degrees; angle_k: nearest neighbours for the
     triplet angles; reduction over them: "max" or "mean".
+    sinusoid_dim: frequencies of the embedding's sinusoidal codes before their
+    projection to hidden_dim (0: hidden_dim, as GeoTransformer).
     """
 
     input_dim: int = 256
@@ -52,6 +54,7 @@ class TransformerConfig:
     angle_k: int = 3
     reduction: str = "max"
     dropout: float = 0.0
+    sinusoid_dim: int = 0
 
 
 @dataclass(frozen=True)

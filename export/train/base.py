@@ -145,7 +145,7 @@ class BaseTrainer:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
         self.optimizer.step()
-        return StepLosses(float(loss_c), float(loss_f), float(loss))
+        return StepLosses(float(loss_c.detach()), float(loss_f.detach()), float(loss.detach()))
 
     def validate(self) -> dict:
         """Registers the first validation pairs with the current model: RR (RMSE < 0.2 m) and medians."""

@@ -51,6 +51,15 @@ class ExperimentConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     reason: str = ""
 
+    def __post_init__(self) -> None:
+        backbone, preprocess = self.model.backbone, self.preprocess
+        for name in ("voxel_size", "num_stages", "fine_stage"):
+            if getattr(backbone, name) != getattr(preprocess, name):
+                raise ValueError(
+                    f"model.backbone.{name} ({getattr(backbone, name)}) must equal "
+                    f"preprocess.{name} ({getattr(preprocess, name)})"
+                )
+
     def to_dict(self) -> dict:
         return {
             "name": self.name,
