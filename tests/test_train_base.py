@@ -4,9 +4,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-import torch
-
 from conftest import structured_cloud
+
 from export.data.samples import AugmentConfig, PairSampleSource
 from export.inference import register_with_model
 from export.nn.config import BackboneConfig, MatchingConfig, ModelConfig, TransformerConfig
