@@ -36,8 +36,8 @@ def tiny_config(**optim) -> ExperimentConfig:
 @pytest.fixture
 def tiny_pair_set(tmp_path, rng):
     """Two overlapping crops of one structured scene, the source moved by a known transform."""
-    scene = structured_cloud(rng, 20000)
-    src_world, tgt = scene[scene[:, 0] < 2.2], scene[scene[:, 0] > 0.8]
+    scene = structured_cloud(rng, 8000) * 0.5  # a 1.5 m room: about 150 superpoints keep the test fast
+    src_world, tgt = scene[scene[:, 0] < 1.1], scene[scene[:, 0] > 0.4]
     gt = random_transform(rng, 45, 0.5)
     src = apply(invert(gt), src_world)  # so that gt maps source into target
     pairs = [{"id": "tiny", "source": save_cloud_npy(tmp_path, "src.npy", src),
