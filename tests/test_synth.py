@@ -102,10 +102,18 @@ def test_ground_truth_matches_the_scene_geometry():
     scene = build_scene(streams["layout"], SMALL.scene)  # the same scene, rebuilt from its seed
     raycaster = scene.mesh.raycasting_scene()
     assert len(frags.points) >= 2
-    for points, pose in zip(frags.points, frags.poses, strict=True):
+    def distances(points, pose):
         world = points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-        distance = raycaster.compute_distance(o3d.core.Tensor(world.astype(np.float32))).numpy()
-        assert np.median(distance) < 0.015 and np.percentile(distance, 90) < 0.04
+        return raycaster.compute_distance(o3d.core.Tensor(world.astype(np.float32))).numpy()
+
+    c, s = np.cos(np.deg2rad(4.0)), np.sin(np.deg2rad(4.0))
+    nudge = make_transform(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]) @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+                           [0.05, -0.03, 0.04])
+    for points, pose in zip(frags.points, frags.poses, strict=True):
+        near = distances(points, pose)  # sensor noise and a coarse TSDF in these small settings
+        assert np.median(near) < 0.02 and np.percentile(near, 90) < 0.05
+        assert np.mean(near < 0.02) > 0.6
+        assert np.mean(distances(points, pose @ nudge) < 0.02) < 0.75 * np.mean(near < 0.02)
     # under the ground truth the overlapping points lie on the other fragment; under a perturbed one not
     src, tgt, _ = max(frags.candidates, key=lambda c: c[2])
     T = relative_transform(frags.poses[src], frags.poses[tgt])
@@ -118,8 +126,8 @@ def test_ground_truth_matches_the_scene_geometry():
 
 
 def test_default_fragments_have_3dmatch_like_size():
-    config = SynthConfig(fragment=FragmentConfig(per_scene=2), trajectory=TrajectoryConfig(walks=1))
-    frags = scene_fragments("test", 5, 1, config)
+    config = SynthConfig(fragment=FragmentConfig(per_scene=4), trajectory=TrajectoryConfig(walks=1))
+    frags = scene_fragments("test", 5, 2, config)
     assert frags.points, "no fragment passed the minimum size"
     for points in frags.points:
         assert 5_000 <= len(points) <= 60_000

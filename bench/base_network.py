@@ -1,0 +1,76 @@
+"""Measures the base network on this machine: parameters, training step and inference times.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/base_network.py --config export/configs/base_cpu.json \
+        --train data/synth/train --pairs data/benchmarks/synth-match/test [--checkpoint CKPT]
+
+Prints medians over a few repetitions, one thread. Inference runs on test pairs
+of the benchmark (3DMatch-size fragments: 2.5 cm input, the model voxelises
+them to its own 5 cm grid itself), with the stage split (preprocess, network,
+LGR) measured in one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from export.inference import register_with_model
+from export.nn.backbone import count_parameters
+from export.train.base import BaseTrainer
+from export.train.config import ExperimentConfig
+from service.geometry import LGRConfig, grid_subsample
+from service.io.pairsets import load_pair_set
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--config", required=True)
+    parser.add_argument("--train", required=True)
+    parser.add_argument("--pairs", required=True)
+    parser.add_argument("--checkpoint")
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    config = ExperimentConfig.load(args.config)
+    trainer = BaseTrainer(config, load_pair_set(args.train), None, "/tmp/bench_base_network")
+    if args.checkpoint:
+        trainer.load(args.checkpoint)
+    model = trainer.model
+    print(f"parameters: total {count_parameters(model):,}, backbone {count_parameters(model.backbone):,}, "
+          f"transformer {count_parameters(model.transformer):,}")
+    print(f"neighbour limits: {trainer.config.preprocess.neighbor_limits}")
+
+    source = trainer.sample_source()
+    data_times, step_times = [], []
+    for i in range(args.repeats + 1):
+        start = time.perf_counter()
+        sample = source[1000 + i]
+        data_times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        trainer.train_step(sample)
+        step_times.append(time.perf_counter() - start)
+    print(f"training: sample preparation {statistics.median(data_times[1:]):.2f} s, "
+          f"forward+backward+step {statistics.median(step_times[1:]):.2f} s per pair (median of {args.repeats})")
+
+    pairs = load_pair_set(args.pairs).pairs[: args.repeats]
+    rows = []
+    for pair in pairs:
+        src, tgt = pair.load_source(), pair.load_target()
+        n_src = len(grid_subsample(src, 0.025))
+        start = time.perf_counter()
+        _, info = register_with_model(model, trainer.config.preprocess, LGRConfig(), src, tgt)
+        rows.append((n_src, time.perf_counter() - start, info["time_preprocess_s"], info["time_network_s"],
+                     info["time_lgr_s"], info["num_superpoints"][0]))
+    rows = np.array(rows)
+    median = np.median(rows, axis=0)
+    print(f"inference on {len(rows)} test pairs ({median[0]:.0f} points per cloud at 2.5 cm, "
+          f"{median[5]:.0f} superpoints): total {median[1]:.2f} s = preprocess {median[2]:.2f} + "
+          f"network {median[3]:.2f} + LGR {median[4]:.2f} (medians)")
+
+
+if __name__ == "__main__":
+    main()

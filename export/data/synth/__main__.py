@@ -1,0 +1,7 @@
+"""`python -m export.data.synth --out DIR --split train --pairs N --seed S` (see cli.py)."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

@@ -1,0 +1,56 @@
+"""Named synthetic benchmarks with fixed seeds, one command each.
+
+| name          | overlap   | test pairs | val pairs | seed |
+|---------------|-----------|------------|-----------|------|
+| synth-match   | 0.3 - 0.9 | 200        | 100       | 1001 |
+| synth-lomatch | 0.1 - 0.3 | 200        | 100       | 1002 |
+
+(3DMatch / 3DLoMatch split their pairs at 30 % overlap the same way.) The
+seed is the scene seed inside each split; scenes of different splits never
+coincide (see seeds.py) and the two benchmarks use different seeds, so no
+scene is shared between any two of the four sets. Benchmarks always use the
+default SynthConfig, so a benchmark name means one fixed set of files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .config import SynthConfig
+from .generate import Summary, generate_pair_set
+
+
+@dataclass(frozen=True)
+class BenchmarkSpec:
+    name: str
+    seed: int
+    min_overlap: float
+    max_overlap: float
+    pairs: dict[str, int] = field(default_factory=lambda: {"test": 200, "val": 100})
+
+
+BENCHMARKS = {
+    "synth-match": BenchmarkSpec("synth-match", 1001, 0.3, 0.9),
+    "synth-lomatch": BenchmarkSpec("synth-lomatch", 1002, 0.1, 0.3),
+}
+
+
+def benchmark_dir(name: str, out: str | Path, split: str) -> Path:
+    """Where build_benchmark writes: out/<name>/<split>/ (pairs.json, fragments/, synth.json)."""
+    return Path(out) / name / split
+
+
+def build_benchmark(name: str, out: str | Path, split: str, workers: int = 1, threads: int = 1,
+                    progress=None) -> Summary:
+    """Builds benchmark `name` ('synth-match' or 'synth-lomatch') for split 'test' or 'val' under out/."""
+    if name not in BENCHMARKS:
+        raise ValueError(f"unknown benchmark {name!r}; known: {', '.join(sorted(BENCHMARKS))}")
+    spec = BENCHMARKS[name]
+    if split not in spec.pairs:
+        raise ValueError(f"benchmark {name} has splits {sorted(spec.pairs)}, not {split!r}")
+    return generate_pair_set(
+        benchmark_dir(name, out, split), split, spec.pairs[split], spec.seed,
+        spec.min_overlap, spec.max_overlap, config=SynthConfig(), workers=workers, threads=threads,
+        name=f"{name}-{split}", progress=progress,
+    )
