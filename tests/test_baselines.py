@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 
 from service.baselines import (
     GICP_AVAILABLE,
@@ -28,7 +28,7 @@ from service.geometry.metrics import relative_rotation_error, relative_translati
 from service.geometry.transforms import apply, compose, invert, make_transform, random_rotation
 
 VOXEL = 0.08
-BUNNY = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "stanford_bunny_scans"
+BUNNY = SHARED_DATA / "stanford_bunny_scans"
 
 
 # --------------------------------------------------------------------------- synthetic scene

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import io
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 
 from service.io import (
     SUPPORTED_FORMATS,
@@ -24,7 +24,7 @@ from service.io import (
 )
 from service.io.pcd import lzf_decompress
 
-REAL = Path("/work/shared/data/real")
+REAL = SHARED_DATA
 BUNNY = REAL / "stanford_bunny_scans"
 LIDAR = REAL / "lidar_pair_small_gicp"
 

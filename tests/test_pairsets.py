@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 from scipy.spatial import cKDTree
 
 from service.io import (
@@ -25,7 +26,7 @@ from service.io import (
 FIXTURES = Path(__file__).parent / "fixtures"
 THREEDMATCH = FIXTURES / "threedmatch_tiny"
 KITTI = FIXTURES / "kitti_tiny"
-SEVEN_SCENES = Path("/work/shared/data/real/7scenes_redkitchen_kinect_frames")
+SEVEN_SCENES = SHARED_DATA / "7scenes_redkitchen_kinect_frames"
 LANDMARKS = 24  # leading points shared by every KITTI fixture scan, see make_fixtures.py
 
 
