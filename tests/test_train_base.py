@@ -103,3 +103,17 @@ def test_config_round_trips_through_json():
     assert ExperimentConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="must equal"):
         dataclasses.replace(config, preprocess=dataclasses.replace(config.preprocess, voxel_size=0.1))
+
+
+def test_amr_base_method_runs_a_checkpoint_through_the_registry(tiny_pair_set, tmp_path):
+    from service.evaluation.methods import MethodOptions, available_methods, build_method
+
+    assert "amr-base" in available_methods()
+    trainer = BaseTrainer(tiny_config(), tiny_pair_set, None, tmp_path / "run")
+    checkpoint = trainer.save()
+    method = build_method("amr-base", MethodOptions(voxel_size=0.025, extra={"checkpoint": str(checkpoint)}))
+    pair = tiny_pair_set.pairs[0]
+    result = method(pair.load_source(), pair.load_target())
+    assert result.transform.shape == (4, 4) and "time_network_s" in result.info
+    with pytest.raises(FileNotFoundError, match="amr train base"):
+        build_method("amr-base", MethodOptions(extra={"checkpoint": str(tmp_path / "missing.pt")}))
