@@ -21,7 +21,8 @@ def row(path: Path) -> str:
     summary = report["summary"]
     families = {f["name"]: f for f in summary["families"]}
     primary = families[summary["primary"]]
-    pairs = Path(report["pairs"]).name
+    path_parts = Path(report["pairs"]).parts
+    pairs = "/".join(path_parts[-2:]) if path_parts[-1] in ("test", "val", "train") else path_parts[-1]
     if report["options"].get("random_rotation_deg"):
         pairs += f" (source rotated <= {report['options']['random_rotation_deg']:g} deg)"
     recalls = " | ".join(fmt(100 * families[name]["recall"], ".1f") for name in FAMILIES)
