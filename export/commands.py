@@ -27,6 +27,8 @@ def add_train_command(subparsers) -> None:
     base.add_argument("--out", type=Path, required=True, help="run folder: latest.pt and log.jsonl")
     base.add_argument("--resume", type=Path, help="checkpoint to resume from (exactly)")
     base.add_argument("--iterations", type=int, help="override the configured total iterations")
+    base.add_argument("--optim", action="append", metavar="KEY=VALUE",
+                      help="change an optim setting (on resume: from here on), e.g. learning_rate=1e-3")
     base.add_argument("--max-hours", type=float, help="stop (with a checkpoint) after this much wall time")
 
     def run(args):

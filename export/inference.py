@@ -13,11 +13,15 @@ import numpy as np
 import torch
 
 from service.geometry import (
+    Correspondences,
     LGRConfig,
+    PreparedCloud,
     PreprocessConfig,
+    apply,
     extract_patch_correspondences,
     local_to_global_registration,
     make_transform,
+    node_correspondences,
     prepare_cloud,
 )
 
@@ -48,6 +52,46 @@ def transform_to_data_units(
     return make_transform(rotation, translation)
 
 
+def transform_to_model_units(
+    transform_data: np.ndarray, src_frame: ScaledFrame, tgt_frame: ScaledFrame
+) -> np.ndarray:
+    """The inverse of transform_to_data_units: a data-frame transform (4, 4) between the model frames."""
+    rotation = transform_data[:3, :3]
+    translation = tgt_frame.scale * (rotation @ src_frame.centre + transform_data[:3, 3] - tgt_frame.centre)
+    return make_transform(rotation, translation)
+
+
+def ground_truth_match_ratios(
+    src: PreparedCloud,
+    tgt: PreparedCloud,
+    src_node_corr: np.ndarray,
+    tgt_node_corr: np.ndarray,
+    correspondences: Correspondences,
+    gt_model: np.ndarray,
+    positive_radius: float,
+    acceptance_radius: float,
+) -> dict[str, float]:
+    """GeoTransformer's matching diagnostics, far less noisy than RR on a few pairs.
+
+    patch_inlier_ratio: share of the P predicted superpoint pairs (src_node_corr, tgt_node_corr:
+    (P,) int) whose patches overlap under the ground truth gt_model (4, 4, model units);
+    inlier_ratio: share of the fine correspondences within acceptance_radius (model units) of
+    their partner under gt_model.
+    """
+    gt_nodes = node_correspondences(src.points_f, tgt.points_f, src.patches, tgt.patches, gt_model,
+                                    positive_radius)
+    num_tgt_nodes = len(tgt.patches.node_masks)
+    gt_keys = set((gt_nodes.indices[:, 0] * num_tgt_nodes + gt_nodes.indices[:, 1]).tolist())
+    pred_keys = (np.asarray(src_node_corr) * num_tgt_nodes + np.asarray(tgt_node_corr)).tolist()
+    pir = float(np.mean([k in gt_keys for k in pred_keys])) if pred_keys else 0.0
+    if len(correspondences):
+        residuals = np.linalg.norm(apply(gt_model, correspondences.src_points) - correspondences.tgt_points, axis=1)
+        ir = float(np.mean(residuals < acceptance_radius))
+    else:
+        ir = 0.0
+    return {"gt_patch_inlier_ratio": pir, "gt_inlier_ratio": ir}
+
+
 @torch.no_grad()
 def register_with_model(
     model: RegistrationModel,
@@ -56,8 +100,14 @@ def register_with_model(
     src_points: np.ndarray,
     tgt_points: np.ndarray,
     voxel_size: float = REFERENCE_VOXEL,
+    gt_transform: np.ndarray | None = None,
+    positive_radius: float = 0.05,
 ) -> tuple[np.ndarray, dict]:
-    """Registers source (N, 3) onto target (M, 3), both in data units; returns (4, 4) and info."""
+    """Registers source (N, 3) onto target (M, 3), both in data units; returns (4, 4) and info.
+
+    With gt_transform (4, 4, data units) the info also holds the ground-truth matching ratios
+    (`ground_truth_match_ratios`, positive_radius in model units) for validation.
+    """
     model.eval()
     timings = {}
     start = time.perf_counter()
@@ -85,6 +135,12 @@ def register_with_model(
         "num_correspondences": len(correspondences),
         **timings,
     }
+    if gt_transform is not None:
+        info.update(ground_truth_match_ratios(
+            src, tgt, output.matching.src_node_corr.numpy(), output.matching.tgt_node_corr.numpy(),
+            correspondences, transform_to_model_units(gt_transform, src_frame, tgt_frame),
+            positive_radius, lgr.acceptance_radius,
+        ))
     if result is None:
         info["failure"] = "no patch pair had enough fine correspondences"
         return np.eye(4), info

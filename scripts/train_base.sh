@@ -3,14 +3,16 @@
 #   nohup bash scripts/train_base.sh [HOURS] > runs/base/nohup.log 2>&1 &
 # It trains on data/synth/train for HOURS of wall time (default 1), validates on
 # data/benchmarks/synth-match/val, checkpoints every 5 minutes into runs/base/,
-# and copies the checkpoint to export/checkpoints/base/latest.pt for committing.
+# and copies the checkpoint to export/checkpoints/base/latest.pt for committing
+# (RUN and CKPT in the environment override both places).
 # Build the data first: `amr synth --out data/synth/train --split train --pairs 1200 --seed 0`
 # and `amr synth --benchmark all --out data/benchmarks`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 HOURS=${1:-1}
-RUN=runs/base
-CKPT=export/checkpoints/base/latest.pt
+shift || true  # the rest goes to `amr train base` (for example --optim learning_rate=1e-3)
+RUN=${RUN:-runs/base}
+CKPT=${CKPT:-export/checkpoints/base/latest.pt}
 mkdir -p "$RUN" "$(dirname "$CKPT")"
 resume=()
 if [ -f "$RUN/latest.pt" ]; then
@@ -20,12 +22,12 @@ elif [ -f "$CKPT" ]; then
 fi
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 .venv/bin/amr train base --config export/configs/base_cpu.json --data data/synth/train \
-    --val data/benchmarks/synth-match/val --out "$RUN" --max-hours "$HOURS" "${resume[@]}"
+    --val data/benchmarks/synth-match/val --out "$RUN" --max-hours "$HOURS" "${resume[@]}" "$@"
 cp "$RUN/latest.pt" "$CKPT"
 # The checkpoint carries the whole history across resumed sessions; keep a readable copy.
 .venv/bin/python -c "
 import json, sys, torch
 state = torch.load('$CKPT', map_location='cpu', weights_only=False)
-with open('export/checkpoints/base/log.jsonl', 'w') as f:
+with open('$(dirname "$CKPT")/log.jsonl', 'w') as f:
     f.writelines(json.dumps(r) + '\\n' for r in state['history'])
 "

@@ -117,3 +117,43 @@ def test_amr_base_method_runs_a_checkpoint_through_the_registry(tiny_pair_set, t
     assert result.transform.shape == (4, 4) and "time_network_s" in result.info
     with pytest.raises(FileNotFoundError, match="amr train base"):
         build_method("amr-base", MethodOptions(extra={"checkpoint": str(tmp_path / "missing.pt")}))
+
+
+def test_ground_truth_match_ratios_separate_the_truth_from_a_wrong_transform(tiny_pair_set):
+    from export.inference import ScaledFrame, ground_truth_match_ratios, transform_to_model_units
+    from service.geometry import Correspondences, node_correspondences, prepare_cloud
+
+    config = tiny_config().with_neighbor_limits((30, 30, 30))
+    pair = tiny_pair_set.pairs[0]
+    src_points, tgt_points, gt = pair.load_source(), pair.load_target(), pair.T_target_source
+    src_frame = ScaledFrame(src_points.mean(axis=0), 1.0)
+    tgt_frame = ScaledFrame(tgt_points.mean(axis=0), 1.0)
+    src = prepare_cloud(src_frame.to_model(src_points), config.preprocess)
+    tgt = prepare_cloud(tgt_frame.to_model(tgt_points), config.preprocess)
+    gt_model = transform_to_model_units(gt, src_frame, tgt_frame)
+    # the model-frame truth really aligns the model-frame clouds
+    assert np.allclose(apply(gt_model, src_frame.to_model(src_points[:5])), tgt_frame.to_model(apply(gt, src_points[:5])))
+    truth = node_correspondences(src.points_f, tgt.points_f, src.patches, tgt.patches, gt_model, 0.05)
+    true_src, true_tgt = truth.indices[:40, 0], truth.indices[:40, 1]
+    moved = apply(gt_model, src.points_f[:50])
+    exact = Correspondences(src.points_f[:50], moved, np.ones(50), np.zeros(50, dtype=np.int64))
+    ratios = ground_truth_match_ratios(src, tgt, true_src, true_tgt, exact, gt_model, 0.05, 0.1)
+    assert ratios == {"gt_patch_inlier_ratio": 1.0, "gt_inlier_ratio": 1.0}
+    shifted = Correspondences(src.points_f[:50], moved + np.array([0.3, 0.0, 0.0]), np.ones(50),
+                              np.zeros(50, dtype=np.int64))
+    wrong_tgt = (true_tgt + len(tgt.points_c) // 2) % len(tgt.points_c)
+    ratios = ground_truth_match_ratios(src, tgt, true_src, wrong_tgt, shifted, gt_model, 0.05, 0.1)
+    assert ratios["gt_inlier_ratio"] == 0.0 and ratios["gt_patch_inlier_ratio"] < 0.3
+
+
+def test_optim_override_on_resume_changes_the_learning_rate_and_is_logged(tiny_pair_set, tmp_path):
+    trainer = BaseTrainer(tiny_config(iterations=2, decay_every=1, lr_decay=0.5), tiny_pair_set, None, tmp_path / "a")
+    trainer.run()
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * 0.25)
+    trainer.override_optim(learning_rate=2e-3, validate_every=7)
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(2e-3 * 0.25)
+    assert trainer.config.optim.validate_every == 7 and trainer.history[-1]["event"] == "optim_override"
+    trainer.scheduler.step()
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(2e-3 * 0.125)
+    with pytest.raises(ValueError, match="unknown optim"):
+        trainer.override_optim(learnin_rate=1.0)

@@ -102,6 +102,25 @@ class BaseTrainer:
         os.replace(tmp, path)  # never leave a half-written checkpoint behind
         return path
 
+    def override_optim(self, **changes) -> None:
+        """Changes optimisation settings of a (resumed) run from this iteration on.
+
+        A new learning_rate becomes the schedule's base: the decay goes on from here. Every
+        change is recorded in the configuration and the history, so the curve says where.
+        """
+        self.config = self.config.with_optim(**changes)
+        optim = self.config.optim
+        if "learning_rate" in changes:
+            decayed = optim.learning_rate * optim.lr_decay ** (self.iteration // optim.decay_every)
+            for group in self.optimizer.param_groups:
+                group["lr"] = decayed
+            self.scheduler.base_lrs = [optim.learning_rate for _ in self.optimizer.param_groups]
+            self.scheduler._last_lr = [decayed for _ in self.optimizer.param_groups]
+        self.scheduler.step_size = optim.decay_every
+        self.scheduler.gamma = optim.lr_decay
+        self.log({"iteration": self.iteration, "hours": self.elapsed_s / 3600, "event": "optim_override",
+                  **{key: getattr(optim, key) for key in changes}})
+
     def load(self, path: Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)
         saved = ExperimentConfig.from_dict(state["config"])
@@ -155,17 +174,24 @@ class BaseTrainer:
         start = time.perf_counter()
         for pair in self.val_set.pairs[: self.config.optim.validation_pairs]:
             src, tgt = pair.load_source(), pair.load_target()
-            est, info = register_with_model(self.model, self.config.preprocess, self.lgr, src, tgt)
             gt = pair.T_target_source
+            est, info = register_with_model(self.model, self.config.preprocess, self.lgr, src, tgt,
+                                            gt_transform=gt,
+                                            positive_radius=self.config.model.loss.positive_radius)
             rows.append((registration_rmse(src, est, gt), relative_rotation_error(est, gt),
-                         relative_translation_error(est, gt), info.get("inlier_ratio", 0.0)))
-        rmse, rre, rte, ir = (np.array(c) for c in zip(*rows, strict=True))
+                         relative_translation_error(est, gt), info.get("inlier_ratio", 0.0),
+                         info["gt_patch_inlier_ratio"], info["gt_inlier_ratio"]))
+        rmse, rre, rte, ir, gt_pir, gt_ir = (np.array(c) for c in zip(*rows, strict=True))
         ok = rmse < 0.2
         return {
             "val_rr": float(ok.mean()),
             "val_rre_med": float(np.median(rre[ok])) if ok.any() else math.nan,
             "val_rte_med": float(np.median(rte[ok])) if ok.any() else math.nan,
             "val_inlier_ratio": float(np.mean(ir)),
+            # against the ground truth: superpoint matches whose patches overlap (PIR), fine
+            # correspondences within the acceptance radius (IR); GeoTransformer's diagnostics
+            "val_pir": float(np.mean(gt_pir)),
+            "val_ir": float(np.mean(gt_ir)),
             "val_pairs": len(rows),
             "val_time_s": time.perf_counter() - start,
         }
@@ -228,6 +254,14 @@ def run_train_base(args) -> int:
     if args.resume:
         trainer.load(args.resume)
         print(f"resumed from {args.resume} at iteration {trainer.iteration}", flush=True)
+    if args.optim:
+        changes = dict(item.split("=", 1) for item in args.optim)
+        # only the changes the checkpoint does not already carry, so re-running a resume is quiet
+        current = trainer.config.to_dict()["optim"]
+        changes = {k: v for k, v in changes.items() if k not in current or str(current[k]) != v
+                   and type(current[k])(v) != current[k]}
+        if changes:
+            trainer.override_optim(**changes)
     if args.iterations:
         trainer.config = type(trainer.config).from_dict(
             {**trainer.config.to_dict(), "optim": {**trainer.config.to_dict()["optim"], "iterations": args.iterations}}

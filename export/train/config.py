@@ -87,5 +87,14 @@ class ExperimentConfig:
     def load(cls, path: Path) -> ExperimentConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
+    def with_optim(self, **changes) -> ExperimentConfig:
+        """A copy with some OptimConfig fields changed (values cast to the fields' types)."""
+        current = asdict(self.optim)
+        unknown = sorted(set(changes) - set(current))
+        if unknown:
+            raise ValueError(f"unknown optim setting(s) {unknown}; known: {sorted(current)}")
+        cast = {key: type(current[key])(value) for key, value in changes.items()}
+        return replace(self, optim=replace(self.optim, **cast))
+
     def with_neighbor_limits(self, limits: tuple[int, ...]) -> ExperimentConfig:
         return replace(self, preprocess=replace(self.preprocess, neighbor_limits=tuple(limits)))
