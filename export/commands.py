@@ -37,3 +37,30 @@ def add_train_command(subparsers) -> None:
         return run_train_base(args)
 
     base.set_defaults(func=run)
+
+    steps = kinds.add_parser("steps", help="train the AMR step models f_1..f_K over a frozen base model")
+    steps.add_argument("--base", type=Path, required=True, help="base checkpoint (amr train base)")
+    steps.add_argument("--data", type=Path, required=True, help="training pair set")
+    steps.add_argument("--val", type=Path, help="validation pair set")
+    steps.add_argument("--out", type=Path, required=True, help="folder of step_1..step_K/ (or peal/) runs")
+    steps.add_argument("--k", type=int, default=5, help="number of step models K (default 5)")
+    steps.add_argument("--mode", choices=("amr", "peal"), default="amr",
+                       help="amr: model k on accuracy group k; peal: one model on the prior itself")
+    steps.add_argument("--degradation", choices=("slerp", "noise", "prior"), default="slerp",
+                       help="how training priors are made (slerp is the method; the others are ablations)")
+    steps.add_argument("--one-way", default="self,cross",
+                       help="one-way attention kinds: self,cross (AMR), self (PEAL), cross, or none")
+    steps.add_argument("--no-step-conditioning", action="store_true", help="leave out the step embedding")
+    steps.add_argument("--iterations", type=int, default=1000, help="iterations per step model")
+    steps.add_argument("--optim-config", type=Path, help="JSON of OptimConfig fields (else from the base run)")
+    steps.add_argument("--optim", action="append", metavar="KEY=VALUE", help="change an optim setting")
+    steps.add_argument("--cache", type=Path, default=Path("runs/cache"),
+                       help="where encoded scans and base priors are kept (default runs/cache)")
+    steps.add_argument("--max-hours", type=float, help="stop (with a checkpoint) after this much wall time")
+
+    def run_steps(args):
+        from .train.steps import run_train_steps
+
+        return run_train_steps(args)
+
+    steps.set_defaults(func=run_steps)

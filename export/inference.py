@@ -7,7 +7,6 @@ the ONNX runtime in service/ follows the same steps without torch.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -15,55 +14,29 @@ import torch
 from service.geometry import (
     Correspondences,
     LGRConfig,
-    PreparedCloud,
+    Patches,
     PreprocessConfig,
     apply,
     extract_patch_correspondences,
     local_to_global_registration,
-    make_transform,
     node_correspondences,
     prepare_cloud,
+)
+from service.geometry.frames import (  # noqa: F401  (re-exported for training code)
+    REFERENCE_VOXEL,
+    ScaledFrame,
+    transform_to_data_units,
+    transform_to_model_units,
 )
 
 from .nn.model import CloudTensors, RegistrationModel, matching_to_numpy
 
-# The model works in metres at 3DMatch's scale: data whose natural voxel is
-# `voxel_size` (in its own units) is scaled by REFERENCE_VOXEL / voxel_size.
-REFERENCE_VOXEL = 0.025
-
-
-@dataclass(frozen=True)
-class ScaledFrame:
-    """Maps a cloud's coordinates to model units: x_model = (x - centre) * scale."""
-
-    centre: np.ndarray
-    scale: float
-
-    def to_model(self, points: np.ndarray) -> np.ndarray:
-        return (np.asarray(points, dtype=np.float64) - self.centre) * self.scale
-
-
-def transform_to_data_units(
-    transform_model: np.ndarray, src_frame: ScaledFrame, tgt_frame: ScaledFrame
-) -> np.ndarray:
-    """A transform (4, 4) between the model frames of source and target, back in the data frames."""
-    rotation = transform_model[:3, :3]
-    translation = transform_model[:3, 3] / tgt_frame.scale + tgt_frame.centre - rotation @ src_frame.centre
-    return make_transform(rotation, translation)
-
-
-def transform_to_model_units(
-    transform_data: np.ndarray, src_frame: ScaledFrame, tgt_frame: ScaledFrame
-) -> np.ndarray:
-    """The inverse of transform_to_data_units: a data-frame transform (4, 4) between the model frames."""
-    rotation = transform_data[:3, :3]
-    translation = tgt_frame.scale * (rotation @ src_frame.centre + transform_data[:3, 3] - tgt_frame.centre)
-    return make_transform(rotation, translation)
-
 
 def ground_truth_match_ratios(
-    src: PreparedCloud,
-    tgt: PreparedCloud,
+    src_points_f: np.ndarray,
+    tgt_points_f: np.ndarray,
+    src_patches: Patches,
+    tgt_patches: Patches,
     src_node_corr: np.ndarray,
     tgt_node_corr: np.ndarray,
     correspondences: Correspondences,
@@ -73,14 +46,15 @@ def ground_truth_match_ratios(
 ) -> dict[str, float]:
     """GeoTransformer's matching diagnostics, far less noisy than RR on a few pairs.
 
+    src_points_f (N, 3), tgt_points_f (M, 3) and their patches: the fine points (model units).
     patch_inlier_ratio: share of the P predicted superpoint pairs (src_node_corr, tgt_node_corr:
     (P,) int) whose patches overlap under the ground truth gt_model (4, 4, model units);
     inlier_ratio: share of the fine correspondences within acceptance_radius (model units) of
     their partner under gt_model.
     """
-    gt_nodes = node_correspondences(src.points_f, tgt.points_f, src.patches, tgt.patches, gt_model,
+    gt_nodes = node_correspondences(src_points_f, tgt_points_f, src_patches, tgt_patches, gt_model,
                                     positive_radius)
-    num_tgt_nodes = len(tgt.patches.node_masks)
+    num_tgt_nodes = len(tgt_patches.node_masks)
     gt_keys = set((gt_nodes.indices[:, 0] * num_tgt_nodes + gt_nodes.indices[:, 1]).tolist())
     pred_keys = (np.asarray(src_node_corr) * num_tgt_nodes + np.asarray(tgt_node_corr)).tolist()
     pir = float(np.mean([k in gt_keys for k in pred_keys])) if pred_keys else 0.0
@@ -137,7 +111,7 @@ def register_with_model(
     }
     if gt_transform is not None:
         info.update(ground_truth_match_ratios(
-            src, tgt, output.matching.src_node_corr.numpy(), output.matching.tgt_node_corr.numpy(),
+            src.points_f, tgt.points_f, src.patches, tgt.patches, output.matching.src_node_corr.numpy(), output.matching.tgt_node_corr.numpy(),
             correspondences, transform_to_model_units(gt_transform, src_frame, tgt_frame),
             positive_radius, lgr.acceptance_radius,
         ))

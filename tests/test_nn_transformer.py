@@ -332,8 +332,8 @@ def test_cross_block_updates_source_first():
 def test_block_registry_and_one_way_option():
     with pytest.raises(ValueError):
         GeometricTransformer(TransformerConfig(blocks=("self", "bogus")))
-    with pytest.raises(NotImplementedError):
-        GeometricTransformer(SMALL_CONFIG, one_way=("cross",))
+    with pytest.raises(ValueError, match="one-way"):
+        GeometricTransformer(SMALL_CONFIG, one_way=("sideways",))
 
     @register_block_kind("test_identity")
     class IdentityBlock(TransformerBlock):

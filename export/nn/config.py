@@ -42,6 +42,11 @@ class TransformerConfig:
     triplet angles; reduction over them: "max" or "mean".
     sinusoid_dim: frequencies of the embedding's sinusoidal codes before their
     projection to hidden_dim (0: hidden_dim, as GeoTransformer).
+    one_way: AMR's one-way attention inside every cross block, a subset of
+    ("self", "cross"): "self" lets non-anchors of a cloud attend to its own
+    anchors, "cross" to the other cloud's anchors. Empty for the base model.
+    num_steps: step conditioning: a learned embedding of the step index
+    0..num_steps added to both clouds before every block (0: none).
     """
 
     input_dim: int = 256
@@ -55,6 +60,8 @@ class TransformerConfig:
     reduction: str = "max"
     dropout: float = 0.0
     sinusoid_dim: int = 0
+    one_way: tuple[str, ...] = ()
+    num_steps: int = 0
 
 
 @dataclass(frozen=True)

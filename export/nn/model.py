@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from service.geometry import PreparedCloud
+from service.geometry import Patches, PreparedCloud
 
 from .backbone import KPConvFPN
 from .config import ModelConfig
@@ -26,15 +26,15 @@ from .transformer import GeometricTransformer
 class CloudTensors:
     """One preprocessed cloud as tensors. With S_0 input points, N fine points, M superpoints, K patch size:
 
-    feats: (S_0, 1) constant input features.
-    pyramid: the KPConv pyramid.
+    feats: (S_0, 1) constant input features; pyramid: the KPConv pyramid (both None when
+        only the matching head reads the cloud).
     points_f: (N, 3) fine points; points_c: (M, 3) superpoints.
     node_knn_indices: (M, K) long into points_f, shadow N; node_knn_masks: (M, K) bool;
     node_masks: (M,) bool, superpoints with a non-empty patch.
     """
 
-    feats: torch.Tensor
-    pyramid: PyramidTensors
+    feats: torch.Tensor | None
+    pyramid: PyramidTensors | None
     points_f: torch.Tensor
     points_c: torch.Tensor
     node_knn_indices: torch.Tensor
@@ -52,6 +52,20 @@ class CloudTensors:
             node_knn_indices=torch.from_numpy(cloud.patches.node_knn_indices),
             node_knn_masks=torch.from_numpy(cloud.patches.node_knn_masks),
             node_masks=torch.from_numpy(cloud.patches.node_masks),
+        )
+
+    @classmethod
+    def for_head(cls, points_f: np.ndarray, points_c: np.ndarray, patches: Patches) -> CloudTensors:
+        """What the matching head reads, without the pyramid (feats and pyramid are None):
+        points_f (N, 3), points_c (M, 3) model units, patches of the fine points."""
+        return cls(
+            feats=None,
+            pyramid=None,
+            points_f=torch.from_numpy(np.asarray(points_f, dtype=np.float32)),
+            points_c=torch.from_numpy(np.asarray(points_c, dtype=np.float32)),
+            node_knn_indices=torch.from_numpy(patches.node_knn_indices),
+            node_knn_masks=torch.from_numpy(patches.node_knn_masks),
+            node_masks=torch.from_numpy(patches.node_masks),
         )
 
 
@@ -93,28 +107,38 @@ def gather_patches(
     return padded_points[knn], padded_feats[knn], cloud.node_knn_masks[node_indices]
 
 
-class RegistrationModel(nn.Module):
-    """GeoTransformer-style base model f_0 (the prior that the AMR steps refine)."""
+class MatchingHead(nn.Module):
+    """Everything after the backbone: geometric transformer, coarse and fine matching.
+
+    The base model f_0 is a backbone plus this head; an AMR step model f_k is this head alone
+    (with one-way attention and step conditioning in its transformer config), reading the
+    frozen base backbone's features, which can therefore be computed once per scan.
+    """
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.backbone = KPConvFPN(config.backbone)
         self.transformer = GeometricTransformer(config.transformer)
         self.coarse_matching = SuperPointMatching(
             config.matching.num_correspondences, config.matching.dual_normalization
         )
         self.optimal_transport = LearnableLogOptimalTransport(config.matching.sinkhorn_iterations)
 
-    def encode(self, cloud: CloudTensors) -> tuple[torch.Tensor, torch.Tensor]:
-        """Backbone of one cloud: (feats_c (M, C_c), feats_f (N, C_f)); independent of any partner."""
-        return self.backbone(cloud.feats, cloud.pyramid)
-
     def match_features(
-        self, src: CloudTensors, tgt: CloudTensors, src_feats_c: torch.Tensor, tgt_feats_c: torch.Tensor
+        self,
+        src: CloudTensors,
+        tgt: CloudTensors,
+        src_feats_c: torch.Tensor,
+        tgt_feats_c: torch.Tensor,
+        src_anchor_mask: torch.Tensor | None = None,
+        tgt_anchor_mask: torch.Tensor | None = None,
+        step_index: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Geometric transformer, then L2 normalisation: (M_s, D), (M_t, D)."""
-        src_feats, tgt_feats = self.transformer(src.points_c, tgt.points_c, src_feats_c, tgt_feats_c)
+        src_feats, tgt_feats = self.transformer(
+            src.points_c, tgt.points_c, src_feats_c, tgt_feats_c,
+            src_anchor_mask=src_anchor_mask, tgt_anchor_mask=tgt_anchor_mask, step_index=step_index,
+        )
         return F.normalize(src_feats, p=2, dim=1), F.normalize(tgt_feats, p=2, dim=1)
 
     def fine_matching(
@@ -134,14 +158,27 @@ class RegistrationModel(nn.Module):
         return MatchingOutput(src_node_corr, tgt_node_corr, node_corr_scores, src_points, tgt_points,
                               src_masks, tgt_masks, log_assignment)
 
-    def forward(
-        self, src: CloudTensors, tgt: CloudTensors, train_node_corr: torch.Tensor | None = None
+    def head(
+        self,
+        src: CloudTensors,
+        tgt: CloudTensors,
+        src_backbone: tuple[torch.Tensor, torch.Tensor],
+        tgt_backbone: tuple[torch.Tensor, torch.Tensor],
+        train_node_corr: torch.Tensor | None = None,
+        src_anchor_mask: torch.Tensor | None = None,
+        tgt_anchor_mask: torch.Tensor | None = None,
+        step_index: torch.Tensor | None = None,
     ) -> ModelOutput:
-        """Registers src onto tgt. train_node_corr (P, 2) long: superpoint pairs to refine in training;
-        at inference (None) they come from coarse matching."""
-        src_feats_c, src_feats_f = self.encode(src)
-        tgt_feats_c, tgt_feats_f = self.encode(tgt)
-        src_feats_c, tgt_feats_c = self.match_features(src, tgt, src_feats_c, tgt_feats_c)
+        """Matches two encoded clouds; *_backbone = (feats_c (M, C_c), feats_f (N, C_f)).
+
+        train_node_corr (P, 2) long: superpoint pairs to refine in training; at inference
+        (None) they come from coarse matching. Anchor masks (M_s,), (M_t,) bool and the step
+        index () long are read by one-way attention and step conditioning.
+        """
+        (src_feats_c, src_feats_f), (tgt_feats_c, tgt_feats_f) = src_backbone, tgt_backbone
+        src_feats_c, tgt_feats_c = self.match_features(
+            src, tgt, src_feats_c, tgt_feats_c, src_anchor_mask, tgt_anchor_mask, step_index
+        )
         if train_node_corr is None:
             with torch.no_grad():
                 src_corr, tgt_corr, corr_scores = self.coarse_matching(
@@ -152,6 +189,31 @@ class RegistrationModel(nn.Module):
             corr_scores = torch.ones(len(train_node_corr))
         matching = self.fine_matching(src, tgt, src_feats_f, tgt_feats_f, src_corr, tgt_corr, corr_scores)
         return ModelOutput(src_feats_c, tgt_feats_c, matching)
+
+    def forward(self, src: CloudTensors, tgt: CloudTensors, src_backbone, tgt_backbone, **kwargs) -> ModelOutput:
+        return self.head(src, tgt, src_backbone, tgt_backbone, **kwargs)
+
+
+class RegistrationModel(MatchingHead):
+    """GeoTransformer-style base model f_0 (the prior that the AMR steps refine): backbone + head.
+
+    (Its parameters keep the names backbone.*, transformer.*, optimal_transport.*.)
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__(config)
+        self.backbone = KPConvFPN(config.backbone)
+
+    def encode(self, cloud: CloudTensors) -> tuple[torch.Tensor, torch.Tensor]:
+        """Backbone of one cloud: (feats_c (M, C_c), feats_f (N, C_f)); independent of any partner."""
+        return self.backbone(cloud.feats, cloud.pyramid)
+
+    def forward(
+        self, src: CloudTensors, tgt: CloudTensors, train_node_corr: torch.Tensor | None = None
+    ) -> ModelOutput:
+        """Registers src onto tgt. train_node_corr (P, 2) long: superpoint pairs to refine in training;
+        at inference (None) they come from coarse matching."""
+        return self.head(src, tgt, self.encode(src), self.encode(tgt), train_node_corr)
 
 
 def matching_to_numpy(matching: MatchingOutput) -> dict[str, np.ndarray]:

@@ -8,15 +8,20 @@ in_proj (C -> d), then `TransformerConfig.blocks` in order, then out_proj (d -> 
   updates the cloud of its first argument first; ours is src). Same layer for both.
 The output is not L2-normalised (the model does it).
 
-Extension points for AMR's one-way attention (a later issue, not implemented here):
-- every block kind is a `TransformerBlock` subclass registered in `BLOCK_KINDS` by
-  `register_block_kind`; each block sees a `BlockContext` holding the structure embeddings
-  and the optional anchor masks, and gets the model's `one_way` option at construction, so
-  a cross block can add one-way steps that reuse its own layer weights (as AMR does) by
-  calling its layer with key_mask = anchors and update_mask = non-anchors;
-- `ONE_WAY_KINDS` lists the one-way options that are implemented (none yet), e.g.
-  "self" (non-anchors attend to their own cloud's anchors) and "cross" (to the other
-  cloud's anchors). All masks are fixed-size (N,)/(M,) bool tensors, so the graph exports.
+AMR's one-way attention (TransformerConfig.one_way) runs inside every cross block and
+reuses that block's layer weights, as AMR's released code does (no new parameters):
+  (a) "self": non-anchors of each cloud attend to the anchors of the same cloud;
+  (b) vanilla cross attention as above;
+  (c) "cross": non-anchors of each cloud attend to the anchors of the other cloud.
+Anchor rows are never written by (a) or (c). Everything is fixed-size masks ((N,)/(M,)
+bool), so the graph has no data-dependent shapes and exports to ONNX. When a cloud has no
+anchors the one-way steps that read them leave every row unchanged (AMR skips them).
+
+Step conditioning (TransformerConfig.num_steps > 0): a learned embedding of the step index
+k, through one linear map per block, is added to both clouds before each block. The maps
+start at zero, so a step model initialised from the base model starts as the base model.
+
+Further block kinds plug in with `register_block_kind`.
 """
 
 from __future__ import annotations
@@ -24,14 +29,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor, nn
 
 from .attention import RPETransformerLayer, TransformerLayer
 from .config import TransformerConfig
 from .embedding import GeometricStructureEmbedding
 
-# One-way attention options that blocks implement; empty until AMR's one-way issue lands.
-ONE_WAY_KINDS: frozenset[str] = frozenset()
+# One-way attention options that the cross block implements.
+ONE_WAY_KINDS: frozenset[str] = frozenset({"self", "cross"})
 
 
 @dataclass
@@ -102,9 +108,16 @@ class SelfAttentionBlock(TransformerBlock):
         return src_feats, tgt_feats
 
 
+def one_way_update_mask(query_anchor_mask: Tensor, key_anchor_mask: Tensor) -> Tensor:
+    """Rows a one-way step writes: the query cloud's non-anchors, and none at all when the key
+    cloud has no anchor (then there is nothing to attend to). (N,), (M,) bool -> (N,) bool."""
+    return ~query_anchor_mask & key_anchor_mask.any()
+
+
 @register_block_kind("cross")
 class CrossAttentionBlock(TransformerBlock):
-    """Vanilla cross attention: src attends to tgt, then tgt attends to the updated src."""
+    """Cross attention, src first, then tgt attending to the updated src; with one-way steps
+    (a) before and (c) after it when `one_way` asks for them (see the module docstring)."""
 
     def __init__(
         self, hidden_dim: int, num_heads: int, dropout: float, one_way: tuple[str, ...] = ()
@@ -112,20 +125,53 @@ class CrossAttentionBlock(TransformerBlock):
         super().__init__(hidden_dim, num_heads, dropout, one_way)
         self.layer = TransformerLayer(hidden_dim, num_heads, dropout)
 
+    def one_way_step(self, query_feats: Tensor, key_feats: Tensor, query_anchor_mask: Tensor,
+                     key_anchor_mask: Tensor) -> Tensor:
+        """Non-anchor rows of query_feats (N, d) attend to the anchor rows of key_feats (M, d)."""
+        return self.layer(query_feats, key_feats, key_mask=key_anchor_mask,
+                          update_mask=one_way_update_mask(query_anchor_mask, key_anchor_mask))
+
     def forward(
         self, src_feats: Tensor, tgt_feats: Tensor, context: BlockContext
     ) -> tuple[Tensor, Tensor]:
+        src_anchor_mask, tgt_anchor_mask = context.src_anchor_mask, context.tgt_anchor_mask
+        if self.one_way and (src_anchor_mask is None or tgt_anchor_mask is None):
+            raise ValueError("one-way attention needs src_anchor_mask and tgt_anchor_mask")
+        if "self" in self.one_way:
+            src_feats = self.one_way_step(src_feats, src_feats, src_anchor_mask, src_anchor_mask)
+            tgt_feats = self.one_way_step(tgt_feats, tgt_feats, tgt_anchor_mask, tgt_anchor_mask)
         src_feats = self.layer(src_feats, tgt_feats)
         tgt_feats = self.layer(tgt_feats, src_feats)
+        if "cross" in self.one_way:
+            src_feats = self.one_way_step(src_feats, tgt_feats, src_anchor_mask, tgt_anchor_mask)
+            tgt_feats = self.one_way_step(tgt_feats, src_feats, tgt_anchor_mask, src_anchor_mask)
         return src_feats, tgt_feats
+
+
+class StepConditioning(nn.Module):
+    """Learned embedding of the step index k in 0..num_steps, one (zero-initialised) linear map
+    per block: forward(step_index () long) -> (num_blocks, d) offsets added before each block."""
+
+    def __init__(self, num_steps: int, hidden_dim: int, num_blocks: int) -> None:
+        super().__init__()
+        self.embedding = nn.Embedding(num_steps + 1, hidden_dim)
+        self.per_block = nn.Linear(hidden_dim, num_blocks * hidden_dim)
+        nn.init.zeros_(self.per_block.weight)
+        nn.init.zeros_(self.per_block.bias)
+        self.num_blocks, self.hidden_dim = num_blocks, hidden_dim
+
+    def forward(self, step_index: Tensor) -> Tensor:
+        code = torch.relu(self.embedding(step_index.reshape(1)))  # (1, d)
+        return self.per_block(code).reshape(self.num_blocks, self.hidden_dim)
 
 
 class GeometricTransformer(nn.Module):
     """Superpoint feature interaction of GeoTransformer.
 
     Args:
-        config: TransformerConfig (widths, heads, blocks, structure embedding scales).
-        one_way: one-way attention options (must be in ONE_WAY_KINDS; empty by default).
+        config: TransformerConfig (widths, heads, blocks, structure embedding scales,
+            one-way attention options, step conditioning).
+        one_way: overrides config.one_way when given (must be in ONE_WAY_KINDS).
         embedding_chunk_size: rows per chunk of the angular embedding (None: unchunked); see
             `export.nn.embedding` for the memory formula.
     """
@@ -133,16 +179,17 @@ class GeometricTransformer(nn.Module):
     def __init__(
         self,
         config: TransformerConfig,
-        one_way: tuple[str, ...] = (),
+        one_way: tuple[str, ...] | None = None,
         embedding_chunk_size: int | None = None,
     ) -> None:
         super().__init__()
         unknown_blocks = [kind for kind in config.blocks if kind not in BLOCK_KINDS]
         if unknown_blocks:
             raise ValueError(f"unknown block kinds {unknown_blocks}; known: {sorted(BLOCK_KINDS)}")
+        one_way = tuple(config.one_way if one_way is None else one_way)
         unknown_one_way = [kind for kind in one_way if kind not in ONE_WAY_KINDS]
         if unknown_one_way:
-            raise NotImplementedError(
+            raise ValueError(
                 f"one-way attention {unknown_one_way} is not implemented; "
                 f"available: {sorted(ONE_WAY_KINDS)}"
             )
@@ -163,6 +210,10 @@ class GeometricTransformer(nn.Module):
             for kind in config.blocks
         )
         self.out_proj = nn.Linear(config.hidden_dim, config.output_dim)
+        self.step_conditioning = (
+            StepConditioning(config.num_steps, config.hidden_dim, len(config.blocks))
+            if config.num_steps > 0 else None
+        )
 
     def compute_embedding(self, points_c: Tensor) -> Tensor:
         """(N, 3) superpoints of one cloud -> (N, N, d) structure embedding (cacheable per scan)."""
@@ -178,6 +229,7 @@ class GeometricTransformer(nn.Module):
         tgt_embedding: Tensor | None = None,
         src_anchor_mask: Tensor | None = None,
         tgt_anchor_mask: Tensor | None = None,
+        step_index: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """
         Args:
@@ -185,8 +237,9 @@ class GeometricTransformer(nn.Module):
             src_feats_c: (N, C), tgt_feats_c: (M, C) backbone features, C = config.input_dim.
             src_embedding: optional precomputed (N, N, d) structure embedding (else computed
                 from src_points_c); tgt_embedding likewise (M, M, d).
-            src_anchor_mask: optional (N,) bool, tgt_anchor_mask: optional (M,) bool; read
-                only by one-way attention blocks (none are implemented yet).
+            src_anchor_mask: optional (N,) bool, tgt_anchor_mask: optional (M,) bool (True =
+                anchor); required when config.one_way is not empty.
+            step_index: () long step k, required when config.num_steps > 0.
 
         Returns:
             src_feats: (N, D), tgt_feats: (M, D), D = config.output_dim, not normalised.
@@ -198,6 +251,13 @@ class GeometricTransformer(nn.Module):
         context = BlockContext(src_embedding, tgt_embedding, src_anchor_mask, tgt_anchor_mask)
         src_feats = self.in_proj(src_feats_c)
         tgt_feats = self.in_proj(tgt_feats_c)
-        for block in self.blocks:
+        offsets = None
+        if self.step_conditioning is not None:
+            if step_index is None:
+                raise ValueError("this transformer is step-conditioned: pass step_index")
+            offsets = self.step_conditioning(step_index)
+        for i, block in enumerate(self.blocks):
+            if offsets is not None:
+                src_feats, tgt_feats = src_feats + offsets[i], tgt_feats + offsets[i]
             src_feats, tgt_feats = block(src_feats, tgt_feats, context)
         return self.out_proj(src_feats), self.out_proj(tgt_feats)

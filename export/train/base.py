@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,15 +24,7 @@ from ..inference import register_with_model
 from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss, fine_matching_labels
 from ..nn.model import CloudTensors, RegistrationModel
 from .config import ExperimentConfig
-
-CHECKPOINT_NAME = "latest.pt"
-
-
-@dataclass
-class StepLosses:
-    coarse: float
-    fine: float
-    total: float
+from .loop import CHECKPOINT_NAME, StepLosses, Trainer
 
 
 def sample_train_node_corr(
@@ -48,12 +37,10 @@ def sample_train_node_corr(
     return sample.node_corr.indices[np.sort(candidates)]
 
 
-class BaseTrainer:
-    """Owns the model, optimiser and schedule; `run` trains until the configured iteration count."""
+class BaseTrainer(Trainer):
+    """Trains the base network end to end on augmented pairs (see `Trainer` for the loop)."""
 
     def __init__(self, config: ExperimentConfig, train_set: PairSet, val_set: PairSet | None, out_dir: Path):
-        self.out_dir = Path(out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(config.optim.torch_threads)
         if not config.preprocess.neighbor_limits:
             config = config.with_neighbor_limits(self.calibrate(config, train_set))
@@ -61,17 +48,9 @@ class BaseTrainer:
         self.train_set, self.val_set = train_set, val_set
         torch.manual_seed(config.optim.seed)
         self.model = RegistrationModel(config.model)
-        self.optimizer = torch.optim.Adam(
-            self.model.parameters(), lr=config.optim.learning_rate, weight_decay=config.optim.weight_decay
-        )
-        self.scheduler = torch.optim.lr_scheduler.StepLR(
-            self.optimizer, step_size=config.optim.decay_every, gamma=config.optim.lr_decay
-        )
+        self.init_optimisation(out_dir)
         self.coarse_loss = OverlapAwareCircleLoss(config.model.loss)
         self.fine_loss = PointMatchingLoss()
-        self.iteration = 0
-        self.elapsed_s = 0.0
-        self.history: list[dict] = []
         self.lgr = LGRConfig()
 
     @staticmethod
@@ -82,58 +61,9 @@ class BaseTrainer:
         return calibrate_neighbor_limits(clouds, config.preprocess.voxel_size, config.preprocess.num_stages,
                                          config.preprocess.init_radius_factor)
 
-    # ------------------------------------------------------------------ checkpoints
-    def state(self) -> dict:
-        return {
-            "config": self.config.to_dict(),
-            "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.scheduler.state_dict(),
-            "iteration": self.iteration,
-            "elapsed_s": self.elapsed_s,
-            "torch_rng": torch.get_rng_state(),
-            "history": self.history,
-        }
-
-    def save(self, path: Path | None = None) -> Path:
-        path = Path(path or self.out_dir / CHECKPOINT_NAME)
-        tmp = path.with_suffix(".tmp")
-        torch.save(self.state(), tmp)
-        os.replace(tmp, path)  # never leave a half-written checkpoint behind
-        return path
-
-    def override_optim(self, **changes) -> None:
-        """Changes optimisation settings of a (resumed) run from this iteration on.
-
-        A new learning_rate becomes the schedule's base: the decay goes on from here. Every
-        change is recorded in the configuration and the history, so the curve says where.
-        """
-        self.config = self.config.with_optim(**changes)
-        optim = self.config.optim
-        if "learning_rate" in changes:
-            decayed = optim.learning_rate * optim.lr_decay ** (self.iteration // optim.decay_every)
-            for group in self.optimizer.param_groups:
-                group["lr"] = decayed
-            self.scheduler.base_lrs = [optim.learning_rate for _ in self.optimizer.param_groups]
-            self.scheduler._last_lr = [decayed for _ in self.optimizer.param_groups]
-        self.scheduler.step_size = optim.decay_every
-        self.scheduler.gamma = optim.lr_decay
-        self.log({"iteration": self.iteration, "hours": self.elapsed_s / 3600, "event": "optim_override",
-                  **{key: getattr(optim, key) for key in changes}})
-
-    def load(self, path: Path) -> None:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        saved = ExperimentConfig.from_dict(state["config"])
+    def check_resumable(self, saved: ExperimentConfig) -> None:
         if saved.model != self.config.model:
-            raise ValueError(f"{path}: the checkpoint's model configuration differs from this run's")
-        self.config = saved  # keeps the calibrated neighbour limits of the run
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.iteration = state["iteration"]
-        self.elapsed_s = state["elapsed_s"]
-        torch.set_rng_state(state["torch_rng"])
-        self.history = state["history"]
+            raise ValueError("the checkpoint's model configuration differs from this run's")
 
     # ------------------------------------------------------------------ training
     def sample_source(self) -> PairSampleSource:
@@ -196,54 +126,13 @@ class BaseTrainer:
             "val_time_s": time.perf_counter() - start,
         }
 
-    def log(self, record: dict) -> None:
-        self.history.append(record)
-        with open(self.out_dir / "log.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
-        print(json.dumps(record), flush=True)
-
-    def run(self, stop_after_s: float | None = None) -> None:
-        """Trains to the configured iteration count, or until stop_after_s of wall time have passed."""
+    def samples(self):
         optim = self.config.optim
-        source = self.sample_source()
-        loader = torch.utils.data.DataLoader(
-            source, batch_size=None, sampler=range(self.iteration, optim.iterations),
+        return torch.utils.data.DataLoader(
+            self.sample_source(), batch_size=None, sampler=range(self.iteration, optim.iterations),
             num_workers=optim.num_workers, collate_fn=lambda sample: sample,
             prefetch_factor=2 if optim.num_workers else None, persistent_workers=False,
         )
-        run_start = time.perf_counter()
-        last_checkpoint = time.perf_counter()
-        window: list[StepLosses] = []
-        step_start = time.perf_counter()
-        for sample in loader:
-            losses = self.train_step(sample)
-            self.iteration += 1
-            self.scheduler.step()
-            now = time.perf_counter()
-            self.elapsed_s += now - step_start
-            step_start = now
-            if losses is not None:
-                window.append(losses)
-            if self.iteration % optim.log_every == 0 and window:
-                self.log({
-                    "iteration": self.iteration,
-                    "hours": self.elapsed_s / 3600,
-                    "loss_c": float(np.mean([w.coarse for w in window])),
-                    "loss_f": float(np.mean([w.fine for w in window])),
-                    "loss": float(np.mean([w.total for w in window])),
-                    "skipped": optim.log_every - len(window),
-                    "lr": self.scheduler.get_last_lr()[0],
-                })
-                window = []
-            if self.iteration % optim.validate_every == 0:
-                self.log({"iteration": self.iteration, "hours": self.elapsed_s / 3600, **self.validate()})
-                step_start = time.perf_counter()  # validation time is not training time
-            if now - last_checkpoint > optim.checkpoint_every_s:
-                self.save()
-                last_checkpoint = time.perf_counter()
-            if stop_after_s is not None and now - run_start > stop_after_s:
-                break
-        self.save()
 
 
 def run_train_base(args) -> int:
@@ -254,14 +143,7 @@ def run_train_base(args) -> int:
     if args.resume:
         trainer.load(args.resume)
         print(f"resumed from {args.resume} at iteration {trainer.iteration}", flush=True)
-    if args.optim:
-        changes = dict(item.split("=", 1) for item in args.optim)
-        # only the changes the checkpoint does not already carry, so re-running a resume is quiet
-        current = trainer.config.to_dict()["optim"]
-        changes = {k: v for k, v in changes.items() if k not in current or str(current[k]) != v
-                   and type(current[k])(v) != current[k]}
-        if changes:
-            trainer.override_optim(**changes)
+    trainer.apply_optim_arguments(args.optim)
     if args.iterations:
         trainer.config = type(trainer.config).from_dict(
             {**trainer.config.to_dict(), "optim": {**trainer.config.to_dict()["optim"], "iterations": args.iterations}}

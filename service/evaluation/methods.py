@@ -103,9 +103,20 @@ def available_methods() -> dict[str, str]:
     return {name: description for name, (_, description) in sorted(_REGISTRY.items())}
 
 
+def resolve_method_name(name: str) -> tuple[str, dict[str, Any]]:
+    """A registered name, or a family member: "amr-5" is "amr-K" with steps=5."""
+    if name in _REGISTRY:
+        return name, {}
+    prefix, _, count = name.rpartition("-")
+    if prefix and count.isdigit() and f"{prefix}-K" in _REGISTRY:
+        return f"{prefix}-K", {"steps": int(count)}
+    raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(_REGISTRY))} (K = a number of steps)")
+
+
 def build_method(name: str, options: MethodOptions) -> RegistrationMethod:
-    """Builds the method `name`; raises KeyError listing the known names."""
+    """Builds the method `name` ("amr-5" builds "amr-K" with steps 5); KeyError lists the known names."""
     _load_builtin_methods()
-    if name not in _REGISTRY:
-        raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name][0](options)
+    registered, extra = resolve_method_name(name)
+    if extra:
+        options = MethodOptions(options.voxel_size, options.seed, {**options.extra, **extra})
+    return _REGISTRY[registered][0](options)

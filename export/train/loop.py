@@ -1,0 +1,189 @@
+"""The training loop every trainer shares: Adam with step decay, checkpoints every few minutes,
+exact resume, optimisation overrides, a JSON-lines log, periodic validation.
+
+A trainer subclasses `Trainer` and supplies the trainable module, the samples (a pure
+function of the global iteration, so a resumed run sees what it would have seen), one
+optimisation step and a validation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+CHECKPOINT_NAME = "latest.pt"
+
+
+@dataclass
+class StepLosses:
+    coarse: float
+    fine: float
+    total: float
+
+
+class Trainer:
+    """Owns the optimiser, schedule, checkpoints and log of a run over `self.model`.
+
+    Subclasses set `self.config` (with an `optim: OptimConfig`, `to_dict`, `from_dict` and
+    `with_optim`) and `self.model` before calling `init_optimisation`, and implement
+    `samples`, `train_step` and `validate`.
+    """
+
+    out_dir: Path
+    config: object
+    model: torch.nn.Module
+
+    def init_optimisation(self, out_dir: Path) -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        optim = self.config.optim
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(trainable, lr=optim.learning_rate, weight_decay=optim.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=optim.decay_every, gamma=optim.lr_decay
+        )
+        self.iteration = 0
+        self.elapsed_s = 0.0
+        self.history: list[dict] = []
+
+    # ------------------------------------------------------------------ to implement
+    def samples(self) -> Iterable:
+        """Samples for iterations self.iteration, self.iteration + 1, ... up to optim.iterations."""
+        raise NotImplementedError
+
+    def train_step(self, sample) -> StepLosses | None:
+        """One optimisation step; None (and no step) when the sample gives no supervision."""
+        raise NotImplementedError
+
+    def validate(self) -> dict:
+        return {}
+
+    def check_resumable(self, saved_config) -> None:
+        """Raises when a checkpoint's configuration cannot continue this run."""
+
+    def state_extra(self) -> dict:
+        """What a subclass adds to the checkpoint."""
+        return {}
+
+    # ------------------------------------------------------------------ checkpoints
+    def trainable_state(self) -> dict:
+        return self.model.state_dict()
+
+    def state(self) -> dict:
+        return {
+            "config": self.config.to_dict(),
+            "model": self.trainable_state(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "iteration": self.iteration,
+            "elapsed_s": self.elapsed_s,
+            "torch_rng": torch.get_rng_state(),
+            "history": self.history,
+            **self.state_extra(),
+        }
+
+    def save(self, path: Path | None = None) -> Path:
+        path = Path(path or self.out_dir / CHECKPOINT_NAME)
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state(), tmp)
+        os.replace(tmp, path)  # never leave a half-written checkpoint behind
+        return path
+
+    def load(self, path: Path) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        saved = type(self.config).from_dict(state["config"])
+        self.check_resumable(saved)
+        self.config = saved  # keeps what the run calibrated or recorded
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.iteration = state["iteration"]
+        self.elapsed_s = state["elapsed_s"]
+        torch.set_rng_state(state["torch_rng"])
+        self.history = state["history"]
+
+    def override_optim(self, **changes) -> None:
+        """Changes optimisation settings of a (resumed) run from this iteration on.
+
+        A new learning_rate becomes the schedule's base: the decay goes on from here. Every
+        change is recorded in the configuration and the history, so the curve says where.
+        """
+        self.config = self.config.with_optim(**changes)
+        optim = self.config.optim
+        if "learning_rate" in changes:
+            decayed = optim.learning_rate * optim.lr_decay ** (self.iteration // optim.decay_every)
+            for group in self.optimizer.param_groups:
+                group["lr"] = decayed
+            self.scheduler.base_lrs = [optim.learning_rate for _ in self.optimizer.param_groups]
+            self.scheduler._last_lr = [decayed for _ in self.optimizer.param_groups]
+        self.scheduler.step_size = optim.decay_every
+        self.scheduler.gamma = optim.lr_decay
+        self.log({"iteration": self.iteration, "hours": self.elapsed_s / 3600, "event": "optim_override",
+                  **{key: getattr(optim, key) for key in changes}})
+
+    def apply_optim_arguments(self, items: list[str] | None) -> None:
+        """`--optim KEY=VALUE` items: applies those the run does not already carry."""
+        if not items:
+            return
+        current = self.config.to_dict()["optim"]
+        changes = {}
+        for item in items:
+            if "=" not in item:
+                raise ValueError(f"--optim takes KEY=VALUE, got {item!r}")
+            key, value = item.split("=", 1)
+            if key in current and type(current[key])(value) == current[key]:
+                continue
+            changes[key] = value
+        if changes:
+            self.override_optim(**changes)
+
+    # ------------------------------------------------------------------ loop
+    def log(self, record: dict) -> None:
+        self.history.append(record)
+        with open(self.out_dir / "log.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        print(json.dumps(record), flush=True)
+
+    def run(self, stop_after_s: float | None = None) -> None:
+        """Trains to the configured iteration count, or until stop_after_s of wall time have passed."""
+        optim = self.config.optim
+        run_start = last_checkpoint = step_start = time.perf_counter()
+        window: list[StepLosses] = []
+        for sample in self.samples():
+            losses = self.train_step(sample)
+            self.iteration += 1
+            self.scheduler.step()
+            now = time.perf_counter()
+            self.elapsed_s += now - step_start
+            step_start = now
+            if losses is not None:
+                window.append(losses)
+            if self.iteration % optim.log_every == 0 and window:
+                self.log({
+                    "iteration": self.iteration,
+                    "hours": self.elapsed_s / 3600,
+                    "loss_c": float(np.mean([w.coarse for w in window])),
+                    "loss_f": float(np.mean([w.fine for w in window])),
+                    "loss": float(np.mean([w.total for w in window])),
+                    "skipped": optim.log_every - len(window),
+                    "lr": self.scheduler.get_last_lr()[0],
+                })
+                window = []
+            if self.iteration % optim.validate_every == 0:
+                self.log({"iteration": self.iteration, "hours": self.elapsed_s / 3600, **self.validate()})
+                step_start = time.perf_counter()  # validation time is not training time
+            if now - last_checkpoint > optim.checkpoint_every_s:
+                self.save()
+                last_checkpoint = time.perf_counter()
+            if stop_after_s is not None and now - run_start > stop_after_s:
+                break
+            if self.iteration >= optim.iterations:
+                break
+        self.save()

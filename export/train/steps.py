@@ -1,0 +1,534 @@
+"""`amr train steps`: the AMR step models f_1..f_K (and PEAL-style and ablation variants).
+
+Every step model is a matching head (geometric transformer with one-way attention and step
+conditioning, coarse and fine matching) over the frozen backbone of a trained base model.
+Since the backbone is frozen, each training scan goes through it once: `FeatureStore` keeps
+the encoded scans (in memory and on disk), `PriorStore` the base model's own estimate on
+every pair, and a training step costs only the head.
+
+Step model k trains on priors of its accuracy group (`degradation`): the base estimate moved
+toward the ground truth by alpha in group k. Anchors come from that prior, as at inference.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import pickle
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from service.geometry import (
+    LGRConfig,
+    NodeCorrespondences,
+    PreprocessConfig,
+    invert,
+    matched_point_mask,
+    node_correspondences,
+    patch_anchor_mask,
+    registration_rmse,
+    relative_rotation_error,
+    relative_translation_error,
+)
+from service.geometry.frames import transform_to_data_units, transform_to_model_units
+from service.io.pairsets import Pair, PairSet, load_pair_set
+from service.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, register_step, run_chain
+
+from ..inference import ground_truth_match_ratios
+from ..networks import TorchStepNetworks, head_inputs, step_index_for
+from ..nn.config import ModelConfig
+from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss, fine_matching_labels
+from ..nn.model import MatchingHead, RegistrationModel
+from .base import sample_train_node_corr
+from .config import ExperimentConfig, OptimConfig
+from .degradation import DEGRADATION_KINDS, degrade, group_levels, sample_level
+from .loop import CHECKPOINT_NAME, StepLosses, Trainer
+
+STEP_MODES = ("amr", "peal")
+
+
+@dataclass(frozen=True)
+class StepTrainingConfig:
+    """What distinguishes AMR, PEAL and the ablations.
+
+    num_steps: K step models (AMR; the paper uses 5); num_levels: T accuracy levels (1000).
+    mode: "amr" trains model k on accuracy group k; "peal" trains one model on the prior
+        itself (PEAL maps the prior to the truth), applied K times at inference.
+    degradation: "slerp" (the method), "noise" or "prior" (ablations, see degradation.py).
+    one_way: one-way attention kinds, a subset of ("self", "cross"); PEAL uses ("self",).
+    step_conditioning: add the learned step embedding (AMR) to the transformer.
+    anchor_radius: fine points matched within it under the prior make anchors (AMR 0.0375 m).
+    min_anchor_points: below this many matched fine points on a side, training takes the
+        anchors from the ground truth instead (AMR's fallback), so a failed prior still
+        teaches the head what overlap looks like.
+    """
+
+    num_steps: int = 5
+    num_levels: int = 1000
+    mode: str = "amr"
+    degradation: str = "slerp"
+    one_way: tuple[str, ...] = ("self", "cross")
+    step_conditioning: bool = True
+    anchor_radius: float = 0.0375
+    min_anchor_points: int = 100
+
+    def __post_init__(self) -> None:
+        if self.mode not in STEP_MODES:
+            raise ValueError(f"mode must be one of {STEP_MODES}, got {self.mode!r}")
+        if self.degradation not in DEGRADATION_KINDS:
+            raise ValueError(f"degradation must be one of {DEGRADATION_KINDS}, got {self.degradation!r}")
+
+    @property
+    def num_models(self) -> int:
+        return self.num_steps if self.mode == "amr" else 1
+
+
+@dataclass(frozen=True)
+class StepExperimentConfig:
+    """One step model's run: which model of which chain, over which base, trained how.
+
+    base_checkpoint / base_sha256: the frozen base model (its backbone features are cached
+    under the hash); model: the head's configuration (the base's with one-way attention and
+    step conditioning); preprocess: the base's.
+    """
+
+    name: str
+    step_model: int
+    steps: StepTrainingConfig
+    model: ModelConfig
+    preprocess: PreprocessConfig
+    base_checkpoint: str
+    base_sha256: str
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "step_model": self.step_model, "steps": asdict(self.steps),
+                "model": self.model.to_dict(), "preprocess": asdict(self.preprocess),
+                "base_checkpoint": self.base_checkpoint, "base_sha256": self.base_sha256,
+                "optim": asdict(self.optim)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> StepExperimentConfig:
+        steps = dict(data["steps"])
+        steps["one_way"] = tuple(steps.get("one_way", ()))
+        preprocess = dict(data["preprocess"])
+        preprocess["neighbor_limits"] = tuple(preprocess.get("neighbor_limits", ()))
+        return cls(name=data["name"], step_model=data["step_model"], steps=StepTrainingConfig(**steps),
+                   model=ModelConfig.from_dict(data["model"]), preprocess=PreprocessConfig(**preprocess),
+                   base_checkpoint=data["base_checkpoint"], base_sha256=data["base_sha256"],
+                   optim=OptimConfig(**data.get("optim", {})))
+
+    def with_optim(self, **changes) -> StepExperimentConfig:
+        current = asdict(self.optim)
+        unknown = sorted(set(changes) - set(current))
+        if unknown:
+            raise ValueError(f"unknown optim setting(s) {unknown}; known: {sorted(current)}")
+        return replace(self, optim=replace(self.optim, **{k: type(current[k])(v) for k, v in changes.items()}))
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_base(path: Path) -> tuple[RegistrationModel, ExperimentConfig]:
+    """The base model of a checkpoint (eval mode, gradients off) and its experiment configuration."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    config = ExperimentConfig.from_dict(state["config"])
+    model = RegistrationModel(config.model)
+    model.load_state_dict(state["model"])
+    model.eval()
+    for parameter in model.parameters():
+        parameter.requires_grad_(False)
+    return model, config
+
+
+def step_head_config(base: ModelConfig, steps: StepTrainingConfig) -> ModelConfig:
+    """The base model configuration with the step's one-way attention and conditioning."""
+    transformer = replace(base.transformer, one_way=tuple(steps.one_way),
+                          num_steps=steps.num_steps if steps.step_conditioning else 0)
+    return replace(base, transformer=transformer)
+
+
+def init_step_head(base: RegistrationModel, config: ModelConfig) -> MatchingHead:
+    """A step head starting from the base model's head weights (new parameters start neutral)."""
+    head = MatchingHead(config)
+    base_head = {k: v for k, v in base.state_dict().items() if not k.startswith("backbone.")}
+    missing, unexpected = head.load_state_dict(base_head, strict=False)
+    if unexpected or any(not k.startswith("transformer.step_conditioning.") for k in missing):
+        raise ValueError(f"the base head does not fit the step head: missing {missing}, unexpected {unexpected}")
+    return head
+
+
+# ---------------------------------------------------------------------- caches
+class FeatureStore:
+    """Encoded scans (model frame, patches, frozen backbone features) by fragment path.
+
+    Kept in memory and pickled under cache_dir/<base hash>/ (our own files, so pickle is
+    safe here); a scan is encoded at most once per base model.
+    """
+
+    def __init__(self, base: RegistrationModel, preprocess: PreprocessConfig, base_sha256: str,
+                 cache_dir: Path | None) -> None:
+        self.networks = TorchStepNetworks(base)
+        self.preprocess = preprocess
+        self.dir = Path(cache_dir) / base_sha256[:16] / "features" if cache_dir else None
+        if self.dir:
+            self.dir.mkdir(parents=True, exist_ok=True)
+        self.memory: dict[str, EncodedCloud] = {}
+
+    def _file(self, path: Path) -> Path | None:
+        if self.dir is None:
+            return None
+        return self.dir / (hashlib.sha1(str(Path(path).resolve()).encode()).hexdigest()[:20] + ".pkl")
+
+    def get(self, path: Path, load) -> EncodedCloud:
+        key = str(path)
+        if key in self.memory:
+            return self.memory[key]
+        file = self._file(path)
+        if file is not None and file.exists():
+            with open(file, "rb") as f:
+                cloud = pickle.load(f)
+        else:
+            cloud = encode_cloud(self.networks, load(), self.preprocess)
+            if file is not None:
+                tmp = file.with_suffix(".tmp")
+                with open(tmp, "wb") as f:
+                    pickle.dump(cloud, f, protocol=pickle.HIGHEST_PROTOCOL)
+                tmp.replace(file)
+        cloud.cache.clear()
+        self.memory[key] = cloud
+        return cloud
+
+    def pair(self, pair: Pair) -> tuple[EncodedCloud, EncodedCloud]:
+        return self.get(pair.source, pair.load_source), self.get(pair.target, pair.load_target)
+
+
+class PriorStore:
+    """The base model's estimate on every pair, in data units, in a JSON file per pair set."""
+
+    def __init__(self, features: FeatureStore, chain: ChainConfig, cache_dir: Path | None, name: str) -> None:
+        self.features, self.chain = features, chain
+        self.file = features.dir.parent / f"priors_{name}.json" if cache_dir else None
+        self.priors: dict[str, list] = {}
+        if self.file is not None and self.file.exists():
+            self.priors = json.loads(self.file.read_text())
+
+    def get(self, pair: Pair) -> np.ndarray:
+        if pair.id not in self.priors:
+            src, tgt = self.features.pair(pair)
+            result = run_chain(self.features.networks, self.chain, src, tgt, schedule=(), prior="base")
+            self.priors[pair.id] = result.transform.tolist()
+        return np.asarray(self.priors[pair.id], dtype=np.float64)
+
+    def save(self) -> None:
+        if self.file is not None:
+            tmp = self.file.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.priors))
+            tmp.replace(self.file)
+
+
+# ---------------------------------------------------------------------- samples
+@dataclass
+class StepSample:
+    """One step-training sample, everything in model units.
+
+    src, tgt: encoded scans; transform: (4, 4) ground truth; prior: (4, 4) degraded prior;
+    tau: its accuracy level; anchor masks (M_s,), (M_t,) bool; anchors_from_truth: the prior
+    matched too few points, so the anchors came from the ground truth.
+    """
+
+    pair_id: str
+    src: EncodedCloud
+    tgt: EncodedCloud
+    transform: np.ndarray
+    prior: np.ndarray
+    tau: int
+    src_anchor_mask: np.ndarray
+    tgt_anchor_mask: np.ndarray
+    anchors_from_truth: bool
+    node_corr: NodeCorrespondences
+
+
+def epoch_position(seed: int, iteration: int, count: int) -> int:
+    """Index into `count` items at a global iteration: a fresh permutation every epoch."""
+    epoch, position = divmod(iteration, count)
+    return int(np.random.default_rng([seed, epoch]).permutation(count)[position])
+
+
+def anchors_for(src: EncodedCloud, tgt: EncodedCloud, transform: np.ndarray, radius: float):
+    """Anchor masks (M_s,), (M_t,) bool under transform (4, 4, model units) and the numbers of
+    matched fine points on each side."""
+    src_matched = matched_point_mask(src.points_f, tgt.tree, transform, radius)
+    tgt_matched = matched_point_mask(tgt.points_f, src.tree, invert(transform), radius)
+    return (patch_anchor_mask(src.patches, src_matched), patch_anchor_mask(tgt.patches, tgt_matched),
+            int(src_matched.sum()), int(tgt_matched.sum()))
+
+
+class StepSampleSource:
+    """Maps a global iteration to a sample for step model k (a pure function of seed, iteration, k)."""
+
+    def __init__(self, pair_set: PairSet, features: FeatureStore, priors: PriorStore,
+                 config: StepExperimentConfig, seed: int) -> None:
+        self.pairs = pair_set.pairs
+        self.features, self.priors, self.config, self.seed = features, priors, config, seed
+        self.node_corr: dict[str, NodeCorrespondences] = {}
+
+    def level(self, rng: np.random.Generator) -> int:
+        steps = self.config.steps
+        if steps.mode == "peal":
+            return 0
+        return sample_level(self.config.step_model, steps.num_levels, steps.num_steps, rng)
+
+    def make(self, pair: Pair, tau: int, rng: np.random.Generator) -> StepSample:
+        steps = self.config.steps
+        src, tgt = self.features.pair(pair)
+        truth = transform_to_model_units(pair.T_target_source, src.frame, tgt.frame)
+        base_prior = transform_to_model_units(self.priors.get(pair), src.frame, tgt.frame)
+        prior = degrade(base_prior, truth, tau, steps.num_levels, steps.degradation, rng)
+        src_mask, tgt_mask, src_count, tgt_count = anchors_for(src, tgt, prior, steps.anchor_radius)
+        from_truth = min(src_count, tgt_count) < steps.min_anchor_points
+        if from_truth:
+            src_mask, tgt_mask, _, _ = anchors_for(src, tgt, truth, steps.anchor_radius)
+        if pair.id not in self.node_corr:
+            self.node_corr[pair.id] = node_correspondences(
+                src.points_f, tgt.points_f, src.patches, tgt.patches, truth, self.config.model.loss.positive_radius
+            )
+        return StepSample(pair.id, src, tgt, truth, prior, tau, src_mask, tgt_mask, from_truth,
+                          self.node_corr[pair.id])
+
+    def __getitem__(self, iteration: int) -> StepSample:
+        pair = self.pairs[epoch_position(self.seed, iteration, len(self.pairs))]
+        rng = np.random.default_rng([self.seed, iteration, self.config.step_model])
+        return self.make(pair, self.level(rng), rng)
+
+
+# ---------------------------------------------------------------------- trainer
+class StepTrainer(Trainer):
+    """Trains one step head over cached backbone features (see `Trainer` for the loop)."""
+
+    def __init__(self, config: StepExperimentConfig, base: RegistrationModel, features: FeatureStore,
+                 train_priors: PriorStore, train_set: PairSet, val_set: PairSet | None,
+                 val_priors: PriorStore | None, out_dir: Path) -> None:
+        torch.set_num_threads(config.optim.torch_threads)
+        torch.manual_seed(config.optim.seed + 1000 * config.step_model)
+        self.config = config
+        self.base = base
+        self.model = init_step_head(base, config.model)
+        self.init_optimisation(out_dir)
+        self.features, self.train_priors = features, train_priors
+        self.train_set, self.val_set, self.val_priors = train_set, val_set, val_priors
+        self.coarse_loss = OverlapAwareCircleLoss(config.model.loss)
+        self.fine_loss = PointMatchingLoss()
+        self.lgr = LGRConfig()
+        self.anchors_from_truth = 0
+
+    def check_resumable(self, saved: StepExperimentConfig) -> None:
+        if saved.model != self.config.model or saved.steps != self.config.steps:
+            raise ValueError("the checkpoint's step configuration differs from this run's")
+        if saved.step_model != self.config.step_model:
+            raise ValueError(f"the checkpoint trains step model {saved.step_model}, not {self.config.step_model}")
+        if saved.base_sha256 != self.config.base_sha256:
+            raise ValueError("the checkpoint was trained over another base model")
+
+    def sample_source(self) -> StepSampleSource:
+        return StepSampleSource(self.train_set, self.features, self.train_priors, self.config,
+                                self.config.optim.seed)
+
+    def samples(self):
+        source = self.sample_source()
+        return (source[i] for i in range(self.iteration, self.config.optim.iterations))
+
+    def train_step(self, sample: StepSample) -> StepLosses | None:
+        matching = self.config.model.matching
+        rng = np.random.default_rng([self.config.optim.seed, self.iteration, 7])
+        train_corr = sample_train_node_corr(sample, matching.max_train_correspondences,
+                                            matching.positive_overlap, rng)
+        if len(train_corr) == 0:
+            return None
+        self.anchors_from_truth += int(sample.anchors_from_truth)
+        self.model.train()
+        (src_t, src_feats), (tgt_t, tgt_feats) = head_inputs(sample.src), head_inputs(sample.tgt)
+        output = self.model.head(
+            src_t, tgt_t, src_feats, tgt_feats, torch.from_numpy(train_corr),
+            src_anchor_mask=torch.from_numpy(sample.src_anchor_mask),
+            tgt_anchor_mask=torch.from_numpy(sample.tgt_anchor_mask),
+            step_index=step_index_for(self.model, self.config.step_model),
+        )
+        loss_c = self.coarse_loss(output.src_feats_c, output.tgt_feats_c,
+                                  torch.from_numpy(sample.node_corr.indices),
+                                  torch.from_numpy(sample.node_corr.overlaps).float())
+        m = output.matching
+        labels = fine_matching_labels(m.src_patch_points, m.tgt_patch_points, m.src_patch_masks,
+                                      m.tgt_patch_masks, torch.from_numpy(sample.transform).float(),
+                                      self.config.model.loss.positive_radius)
+        loss_f = self.fine_loss(m.log_assignment, labels)
+        loss_config = self.config.model.loss
+        loss = loss_config.weight_coarse * loss_c + loss_config.weight_fine * loss_f
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
+        self.optimizer.step()
+        for cloud in (sample.src, sample.tgt):
+            cloud.cache.clear()  # the head's tensors of a cached scan are rebuilt per use
+        return StepLosses(float(loss_c.detach()), float(loss_f.detach()), float(loss.detach()))
+
+    def validation_level(self) -> int:
+        """The accuracy level validation priors are made at: the middle of the model's group."""
+        steps = self.config.steps
+        if steps.mode == "peal":
+            return 0
+        lowest, highest = group_levels(self.config.step_model, steps.num_levels, steps.num_steps)
+        return (lowest + highest) // 2
+
+    def validate(self) -> dict:
+        """The head on validation pairs with priors of its own accuracy level: RR of its output
+        against RR of the prior it was given, plus the ground-truth matching ratios."""
+        if self.val_set is None:
+            return {}
+        self.model.eval()
+        steps = self.config.steps
+        # step model k answers to index k; the entries before it are never called
+        networks = TorchStepNetworks(self.base, [self.model] * self.config.step_model)
+        chain = ChainConfig(self.config.preprocess, self.lgr, anchor_radius=steps.anchor_radius)
+        tau = self.validation_level()
+        positive_radius = self.config.model.loss.positive_radius
+        rows = []
+        start = time.perf_counter()
+        for i, pair in enumerate(self.val_set.pairs[: self.config.optim.validation_pairs]):
+            src, tgt = self.features.pair(pair)
+            truth_data = np.asarray(pair.T_target_source, dtype=np.float64)
+            truth = transform_to_model_units(truth_data, src.frame, tgt.frame)
+            base_prior = transform_to_model_units(self.val_priors.get(pair), src.frame, tgt.frame)
+            prior = degrade(base_prior, truth, tau, steps.num_levels, steps.degradation,
+                            np.random.default_rng([17, i]))
+            output = register_step(networks, chain, self.config.step_model, src, tgt, prior)
+            estimate = output.result.transform if output.result is not None else prior
+            est_data = transform_to_data_units(estimate, src.frame, tgt.frame)
+            prior_data = transform_to_data_units(prior, src.frame, tgt.frame)
+            ratios = ground_truth_match_ratios(
+                src.points_f, tgt.points_f, src.patches, tgt.patches, output.matches.src_node_corr,
+                output.matches.tgt_node_corr, output.correspondences, truth, positive_radius,
+                self.lgr.acceptance_radius,
+            )
+            src_points = pair.load_source()
+            rows.append((registration_rmse(src_points, est_data, truth_data),
+                         registration_rmse(src_points, prior_data, truth_data),
+                         relative_rotation_error(est_data, truth_data),
+                         relative_translation_error(est_data, truth_data),
+                         ratios["gt_patch_inlier_ratio"], ratios["gt_inlier_ratio"]))
+            for cloud in (src, tgt):
+                cloud.cache.clear()
+        self.val_priors.save()
+        rmse, prior_rmse, rre, rte, pir, ir = (np.array(c) for c in zip(*rows, strict=True))
+        ok = rmse < 0.2
+        return {
+            "val_rr": float(ok.mean()),
+            "val_rr_prior": float((prior_rmse < 0.2).mean()),
+            "val_rre_med": float(np.median(rre[ok])) if ok.any() else math.nan,
+            "val_rte_med": float(np.median(rte[ok])) if ok.any() else math.nan,
+            "val_pir": float(np.mean(pir)),
+            "val_ir": float(np.mean(ir)),
+            "val_tau": tau,
+            "val_pairs": len(rows),
+            "val_time_s": time.perf_counter() - start,
+            "anchors_from_truth": self.anchors_from_truth,
+        }
+
+
+# ---------------------------------------------------------------------- command
+def step_model_dir(out: Path, steps: StepTrainingConfig, k: int) -> Path:
+    return Path(out) / (f"step_{k}" if steps.mode == "amr" else "peal")
+
+
+def pair_set_key(path: Path) -> str:
+    """A short name for a pair-set folder in cache file names."""
+    path = Path(path).resolve()
+    return f"{path.name}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
+
+
+def run_train_steps(args) -> int:
+    """Trains the step models one after another; finished ones are skipped, the current resumed."""
+    base_path = Path(args.base)
+    base, base_config = load_base(base_path)
+    base_sha = file_sha256(base_path)
+    one_way = () if args.one_way == "none" else tuple(k for k in args.one_way.split(",") if k)
+    steps = StepTrainingConfig(
+        num_steps=args.k, mode=args.mode, degradation=args.degradation, one_way=one_way,
+        step_conditioning=not args.no_step_conditioning,
+    )
+    optim = OptimConfig(**json.loads(Path(args.optim_config).read_text())) if args.optim_config else replace(
+        base_config.optim, iterations=args.iterations, validate_every=max(args.iterations // 4, 1),
+        learning_rate=1e-4, decay_every=10**9, num_workers=0,
+    )
+    if args.iterations:
+        optim = replace(optim, iterations=args.iterations)
+    overrides = list(args.optim or []) + [f"iterations={optim.iterations}"]
+    torch.set_num_threads(optim.torch_threads)
+    cache = Path(args.cache) if args.cache else None
+    features = FeatureStore(base, base_config.preprocess, base_sha, cache)
+    chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=steps.anchor_radius)
+    train_set = load_pair_set(args.data)
+    val_set = load_pair_set(args.val) if args.val else None
+    train_priors = PriorStore(features, chain, cache, pair_set_key(args.data))
+    val_priors = PriorStore(features, chain, cache, pair_set_key(args.val)) if val_set else None
+
+    start = time.perf_counter()
+    print(f"priors of the base model on {len(train_set.pairs)} training pairs (cached after the first run)", flush=True)
+    for i, pair in enumerate(train_set.pairs):
+        train_priors.get(pair)
+        if (i + 1) % 50 == 0:
+            train_priors.save()
+            print(f"  {i + 1}/{len(train_set.pairs)} pairs, {time.perf_counter() - start:.0f} s", flush=True)
+    train_priors.save()
+
+    deadline = start + args.max_hours * 3600 if args.max_hours else None
+    for k in range(1, steps.num_models + 1):
+        config = StepExperimentConfig(
+            name=f"{steps.mode}-{k}", step_model=k, steps=steps, model=step_head_config(base_config.model, steps),
+            preprocess=base_config.preprocess, base_checkpoint=str(base_path), base_sha256=base_sha, optim=optim,
+        )
+        out = step_model_dir(args.out, steps, k)
+        trainer = StepTrainer(config, base, features, train_priors, train_set, val_set, val_priors, out)
+        if (out / CHECKPOINT_NAME).exists():
+            trainer.load(out / CHECKPOINT_NAME)
+        trainer.apply_optim_arguments(overrides)
+        if trainer.iteration >= trainer.config.optim.iterations:
+            print(f"step model {k}: done ({trainer.iteration} iterations)", flush=True)
+            continue
+        remaining = None if deadline is None else deadline - time.perf_counter()
+        if remaining is not None and remaining <= 0:
+            break
+        print(f"step model {k}: training from iteration {trainer.iteration}", flush=True)
+        trainer.run(stop_after_s=remaining)
+        print(f"saved {out / CHECKPOINT_NAME} at iteration {trainer.iteration}", flush=True)
+        if trainer.iteration < trainer.config.optim.iterations:
+            break  # out of time: the next run resumes here
+    return 0
+
+
+def load_step_heads(directory: Path, mode: str = "amr") -> tuple[list[MatchingHead], list[StepExperimentConfig]]:
+    """The trained step heads of a `amr train steps --out` folder, in step order."""
+    directory = Path(directory)
+    names = sorted((p for p in directory.glob("step_*") if p.is_dir()), key=lambda p: int(p.name.split("_")[1])) \
+        if mode == "amr" else [directory / "peal"]
+    heads, configs = [], []
+    for name in names:
+        state = torch.load(name / CHECKPOINT_NAME, map_location="cpu", weights_only=False)
+        config = StepExperimentConfig.from_dict(state["config"])
+        head = MatchingHead(config.model)
+        head.load_state_dict(state["model"])
+        heads.append(head.eval())
+        configs.append(config)
+    if not heads:
+        raise FileNotFoundError(f"no step models in {directory}; train them with `amr train steps`")
+    return heads, configs

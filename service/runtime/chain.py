@@ -1,0 +1,308 @@
+"""The K-step AMR chain: X_0 from a prior, then X_k = f_k(X_{k-1}) with anchors, in numpy.
+
+The networks are behind the `StepNetworks` protocol, so the same chain runs the torch
+models of export/ (validation, evaluation, parity) and the ONNX graphs of a bundle
+(serving): preprocessing, anchors, LGR, early stopping and the per-step report are
+written once, here.
+
+Units: the chain works in model units (each cloud centred on its centroid and scaled by
+REFERENCE_VOXEL / voxel_size, see `service.geometry.frames`); what it returns is in the
+caller's units.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from service.geometry import (
+    Correspondences,
+    LGRConfig,
+    LGRResult,
+    Patches,
+    PreparedCloud,
+    PreprocessConfig,
+    compute_anchors,
+    extract_patch_correspondences,
+    local_to_global_registration,
+    matched_point_mask,
+    prepare_cloud,
+    rotation_error_deg,
+)
+from service.geometry.frames import (
+    REFERENCE_VOXEL,
+    ScaledFrame,
+    transform_to_data_units,
+    transform_to_model_units,
+)
+
+
+@dataclass
+class EncodedCloud:
+    """One cloud in model units, prepared and through the backbone (cacheable per scan).
+
+    frame: its model frame; points_f (N, 3) fine points and points_c (M, 3) superpoints in
+    model units; patches: the fine points of each superpoint; feats_c (M, C_c) superpoint
+    and feats_f (N, C_f) fine-point backbone features; tree: KD-tree over points_f, reused by
+    the anchors of every step; cache: room for a network implementation to keep per-cloud
+    tensors across steps. The pyramid is not kept: after the backbone nothing needs it.
+    """
+
+    frame: ScaledFrame
+    points_f: np.ndarray
+    points_c: np.ndarray
+    patches: Patches
+    feats_c: np.ndarray
+    feats_f: np.ndarray
+    tree: cKDTree
+    cache: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PatchMatches:
+    """What a step network returns for one pair: P superpoint pairs and their fine matching.
+
+    src_node_corr, tgt_node_corr: (P,) int superpoint indices; node_corr_scores: (P,).
+    score_matrices: (P, K, K) fine matching probabilities (dustbins dropped).
+    src_patch_points, tgt_patch_points: (P, K, 3) model units; *_patch_masks: (P, K) bool.
+    """
+
+    src_node_corr: np.ndarray
+    tgt_node_corr: np.ndarray
+    node_corr_scores: np.ndarray
+    score_matrices: np.ndarray
+    src_patch_points: np.ndarray
+    tgt_patch_points: np.ndarray
+    src_patch_masks: np.ndarray
+    tgt_patch_masks: np.ndarray
+
+
+class StepNetworks(Protocol):
+    """The learned parts. Step model 0 is the base head (reads no anchors); 1..num_step_models
+    are the step heads f_k."""
+
+    @property
+    def num_step_models(self) -> int: ...
+
+    def encode(self, prepared: PreparedCloud) -> tuple[np.ndarray, np.ndarray]:
+        """Backbone of one cloud: (feats_c (M, C_c), feats_f (N, C_f)) float32."""
+        ...
+
+    def match(
+        self,
+        step_model: int,
+        src: EncodedCloud,
+        tgt: EncodedCloud,
+        src_anchor_mask: np.ndarray | None,
+        tgt_anchor_mask: np.ndarray | None,
+    ) -> PatchMatches:
+        """Head `step_model` on two encoded clouds; anchor masks (M_s,), (M_t,) bool (None for 0)."""
+        ...
+
+
+@dataclass(frozen=True)
+class ChainConfig:
+    """How the chain runs (model units where lengths are concerned).
+
+    anchor_radius: a fine point is matched under X_{k-1} when the other cloud has a fine
+        point within this distance (AMR and PEAL: 0.0375 m).
+    stop_rotation_deg, stop_translation: stop early when a step moves the estimate less
+        than both (translation in model units).
+    """
+
+    preprocess: PreprocessConfig
+    lgr: LGRConfig = field(default_factory=LGRConfig)
+    anchor_radius: float = 0.0375
+    stop_rotation_deg: float = 0.05
+    stop_translation: float = 0.002
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One step of the chain. step: 0 for the prior, k for f_k; transform (4, 4) in data units;
+    model: the step model that ran (None for a prior not made by a network)."""
+
+    step: int
+    model: int | None
+    transform: np.ndarray
+    inlier_ratio: float | None
+    num_inliers: int | None
+    num_correspondences: int
+    src_anchors: int | None
+    tgt_anchors: int | None
+    time_s: float
+    moved_rotation_deg: float | None = None
+    moved_translation: float | None = None
+    failure: str | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "step": self.step, "model": self.model, "transform": self.transform.tolist(),
+            "inlier_ratio": self.inlier_ratio, "num_inliers": self.num_inliers,
+            "num_correspondences": self.num_correspondences, "src_anchors": self.src_anchors,
+            "tgt_anchors": self.tgt_anchors, "time_s": self.time_s,
+            "moved_rotation_deg": self.moved_rotation_deg, "moved_translation": self.moved_translation,
+            "failure": self.failure,
+        }
+
+
+@dataclass(frozen=True)
+class ChainResult:
+    """transform: final (4, 4), source into target, data units; steps: X_0..X_k as run;
+    estimated_overlap: share of source fine points with a target fine point within the anchor
+    radius under the final transform; stopped_early: the tolerance ended the chain."""
+
+    transform: np.ndarray
+    steps: tuple[StepResult, ...]
+    estimated_overlap: float
+    stopped_early: bool
+    timings: dict[str, float]
+
+    @property
+    def inlier_ratio(self) -> float | None:
+        return self.steps[-1].inlier_ratio
+
+
+def encode_cloud(networks: StepNetworks, points: np.ndarray, preprocess: PreprocessConfig,
+                 voxel_size: float = REFERENCE_VOXEL) -> EncodedCloud:
+    """Scales a cloud (N, 3, data units at voxel_size) into model units, prepares and encodes it."""
+    points = np.asarray(points, dtype=np.float64)
+    frame = ScaledFrame(points.mean(axis=0), REFERENCE_VOXEL / voxel_size)
+    prepared = prepare_cloud(frame.to_model(points), preprocess)
+    feats_c, feats_f = networks.encode(prepared)
+    return EncodedCloud(frame, prepared.points_f, prepared.points_c, prepared.patches, feats_c, feats_f,
+                        cKDTree(prepared.points_f))
+
+
+def transform_change(new: np.ndarray, old: np.ndarray) -> tuple[float, float]:
+    """(rotation change in degrees, translation change) between two (4, 4) transforms."""
+    return (float(rotation_error_deg(new[:3, :3], old[:3, :3])),
+            float(np.linalg.norm(new[:3, 3] - old[:3, 3])))
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """One network step before the bookkeeping: the LGR result (None when no hypothesis),
+    the fine correspondences and patch matches it came from, and the anchor masks used."""
+
+    result: LGRResult | None
+    correspondences: Correspondences
+    matches: PatchMatches
+    src_anchor_mask: np.ndarray | None
+    tgt_anchor_mask: np.ndarray | None
+
+
+def register_step(networks: StepNetworks, config: ChainConfig, step_model: int, src: EncodedCloud,
+                  tgt: EncodedCloud, prior_model: np.ndarray | None) -> StepOutput:
+    """One network step: anchors from prior_model (4, 4, model units; None for the base model,
+    which reads no anchors), the step model's matching, then LGR."""
+    src_anchor_mask = tgt_anchor_mask = None
+    if prior_model is not None:
+        src_anchor_mask, tgt_anchor_mask = compute_anchors(
+            src.points_f, tgt.points_f, src.patches, tgt.patches,
+            prior_model, config.anchor_radius, tgt_tree=tgt.tree, src_tree=src.tree,
+        )
+    matches = networks.match(step_model, src, tgt, src_anchor_mask, tgt_anchor_mask)
+    correspondences = extract_patch_correspondences(
+        matches.score_matrices, matches.src_patch_points, matches.tgt_patch_points,
+        matches.src_patch_masks, matches.tgt_patch_masks, config.lgr,
+    )
+    result = local_to_global_registration(correspondences, config.lgr)
+    return StepOutput(result, correspondences, matches, src_anchor_mask, tgt_anchor_mask)
+
+
+def run_chain(
+    networks: StepNetworks,
+    config: ChainConfig,
+    src: EncodedCloud,
+    tgt: EncodedCloud,
+    schedule: Sequence[int],
+    prior: str | np.ndarray = "base",
+) -> ChainResult:
+    """Runs X_0 = prior, then the step models of `schedule` in order, on two encoded clouds.
+
+    schedule: step-model indices, e.g. (1, 2, 3, 4, 5) for AMR with K = 5 or (1, 1, 1) for a
+        PEAL-style model applied three times; () runs the prior alone.
+    prior: "base" (step model 0), "identity", or a (4, 4) transform in data units (a caller's
+        guess or a classical estimate).
+    A step whose LGR finds no hypothesis keeps the previous estimate and says so.
+    """
+    start = time.perf_counter()
+    steps: list[StepResult] = []
+    if isinstance(prior, str) and prior == "base":
+        output = register_step(networks, config, 0, src, tgt, None)
+        result, num_corr = output.result, len(output.correspondences)
+        current = result.transform if result is not None else np.eye(4)
+        steps.append(StepResult(
+            0, 0, transform_to_data_units(current, src.frame, tgt.frame),
+            result.inlier_ratio if result else None, result.num_inliers if result else None, num_corr,
+            None, None, time.perf_counter() - start,
+            failure=None if result else "no patch pair had enough fine correspondences",
+        ))
+    else:
+        if isinstance(prior, str):
+            if prior != "identity":
+                raise ValueError(f"unknown prior {prior!r}: use 'base', 'identity' or a 4x4 transform")
+            prior_data = np.eye(4)
+        else:
+            prior_data = np.asarray(prior, dtype=np.float64)
+            if prior_data.shape != (4, 4):
+                raise ValueError(f"a prior transform must be 4x4, got {prior_data.shape}")
+        current = transform_to_model_units(prior_data, src.frame, tgt.frame)
+        steps.append(StepResult(0, None, prior_data, None, None, 0, None, None, time.perf_counter() - start))
+
+    stopped_early = False
+    for k, step_model in enumerate(schedule, start=1):
+        if not 1 <= step_model <= networks.num_step_models:
+            raise ValueError(f"step model {step_model} is not in 1..{networks.num_step_models}")
+        step_start = time.perf_counter()
+        output = register_step(networks, config, step_model, src, tgt, current)
+        result, num_corr = output.result, len(output.correspondences)
+        src_anchor_mask, tgt_anchor_mask = output.src_anchor_mask, output.tgt_anchor_mask
+        previous = current
+        if result is not None:
+            current = result.transform
+        moved_rotation, moved_translation = transform_change(current, previous)
+        steps.append(StepResult(
+            k, step_model, transform_to_data_units(current, src.frame, tgt.frame),
+            result.inlier_ratio if result else None, result.num_inliers if result else None, num_corr,
+            int(src_anchor_mask.sum()), int(tgt_anchor_mask.sum()), time.perf_counter() - step_start,
+            moved_rotation, moved_translation / src.frame.scale,
+            failure=None if result else "no patch pair had enough fine correspondences",
+        ))
+        if moved_rotation < config.stop_rotation_deg and moved_translation < config.stop_translation:
+            stopped_early = k < len(schedule)
+            break
+
+    matched = matched_point_mask(src.points_f, tgt.tree, current, config.anchor_radius)
+    return ChainResult(
+        transform=transform_to_data_units(current, src.frame, tgt.frame),
+        steps=tuple(steps),
+        estimated_overlap=float(matched.mean()) if len(matched) else 0.0,
+        stopped_early=stopped_early,
+        timings={"chain_s": time.perf_counter() - start},
+    )
+
+
+def register_pair(
+    networks: StepNetworks,
+    config: ChainConfig,
+    src_points: np.ndarray,
+    tgt_points: np.ndarray,
+    schedule: Sequence[int],
+    prior: str | np.ndarray = "base",
+    voxel_size: float = REFERENCE_VOXEL,
+) -> ChainResult:
+    """Encodes both clouds (N, 3), (M, 3) in data units and runs the chain (see run_chain)."""
+    start = time.perf_counter()
+    src = encode_cloud(networks, src_points, config.preprocess, voxel_size)
+    tgt = encode_cloud(networks, tgt_points, config.preprocess, voxel_size)
+    encode_s = time.perf_counter() - start
+    result = run_chain(networks, config, src, tgt, schedule, prior)
+    return ChainResult(result.transform, result.steps, result.estimated_overlap, result.stopped_early,
+                       {"encode_s": encode_s, **result.timings})

@@ -1,0 +1,39 @@
+"""A tiny model configuration and a one-pair set, for tests that train or run real networks."""
+
+from conftest import structured_cloud
+
+from export.data.samples import AugmentConfig
+from export.nn.config import BackboneConfig, MatchingConfig, ModelConfig, TransformerConfig
+from export.train.config import ExperimentConfig, OptimConfig
+from service.geometry import PreprocessConfig, apply, invert, random_transform
+from service.io.pairsets import load_pair_set, save_cloud_npy, write_pair_set
+
+
+def tiny_config(**optim) -> ExperimentConfig:
+    return ExperimentConfig(
+        name="tiny",
+        model=ModelConfig(
+            backbone=BackboneConfig(num_stages=3, voxel_size=0.05, init_dim=16, stage_widths=(32, 64, 128),
+                                    output_dim_f=32, group_norm_groups=4),
+            transformer=TransformerConfig(input_dim=128, hidden_dim=32, output_dim=32, num_heads=2,
+                                          blocks=("self", "cross"), reduction="mean", sinusoid_dim=16),
+            matching=MatchingConfig(num_correspondences=64, sinkhorn_iterations=20, max_train_correspondences=32),
+        ),
+        preprocess=PreprocessConfig(voxel_size=0.05, num_stages=3, neighbor_limits=(), fine_stage=0,
+                                    patch_size=16, max_points=5000),
+        augment=AugmentConfig(rotation_deg=30.0, noise_sigma=0.002, crop_probability=0.0),
+        optim=OptimConfig(learning_rate=1e-3, num_workers=0, log_every=1000, validate_every=10**9,
+                          checkpoint_every_s=10**9, **optim),
+    )
+
+
+def make_tiny_pair_set(tmp_path, rng):
+    """Two overlapping crops of one structured scene, the source moved by a known transform."""
+    scene = structured_cloud(rng, 8000) * 0.5  # a 1.5 m room: about 150 superpoints keep the test fast
+    src_world, tgt = scene[scene[:, 0] < 1.1], scene[scene[:, 0] > 0.4]
+    gt = random_transform(rng, 45, 0.5)
+    src = apply(invert(gt), src_world)  # so that gt maps source into target
+    pairs = [{"id": "tiny", "source": save_cloud_npy(tmp_path, "src.npy", src),
+              "target": save_cloud_npy(tmp_path, "tgt.npy", tgt), "T_target_source": gt}]
+    write_pair_set(tmp_path, pairs, "tiny")
+    return load_pair_set(tmp_path)
