@@ -64,3 +64,26 @@ def add_train_command(subparsers) -> None:
         return run_train_steps(args)
 
     steps.set_defaults(func=run_steps)
+
+
+def add_export_command(subparsers) -> None:
+    from pathlib import Path
+
+    parser = subparsers.add_parser("export", help="export trained checkpoints to an ONNX model bundle")
+    parser.add_argument("--base", type=Path, required=True, help="base checkpoint (amr train base)")
+    parser.add_argument("--steps", type=Path, help="folder of step models (amr train steps --out); none: K = 0")
+    parser.add_argument("--mode", choices=("amr", "peal"), default="amr", help="which step models to export")
+    parser.add_argument("--peal-steps", type=int, default=5, help="default steps of a peal bundle")
+    parser.add_argument("--out", type=Path, required=True, help="bundle folder, e.g. models/indoor")
+    parser.add_argument("--name", default="indoor", help="bundle name (default indoor)")
+    parser.add_argument("--version", help="bundle version (default: the export date)")
+    parser.add_argument("--val", type=Path, help="pairs for the torch/onnxruntime parity checks")
+    parser.add_argument("--parity-pairs", type=int, default=10, help="how many of them (default 10)")
+    parser.add_argument("--results", type=Path, help="markdown of measured results for the model card")
+
+    def run(args):
+        from .bundle import export_bundle
+
+        return export_bundle(args)
+
+    parser.set_defaults(func=run)

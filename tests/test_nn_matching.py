@@ -65,14 +65,16 @@ def test_superpoint_matching_finds_constructed_pairs():
         assert found == {tuple(p) for p in pairs.tolist()}
 
 
-def test_superpoint_matching_masks_and_clamps_k():
+def test_superpoint_matching_masks_and_pads_k():
     generator = torch.Generator().manual_seed(2)
     src = normalized(torch.randn(3, 8, generator=generator))
     tgt = src.clone()
     src_masks = torch.tensor([True, False, True])
     matching = SuperPointMatching(num_correspondences=256)
     src_idx, tgt_idx, scores = matching(src, tgt, src_masks, torch.ones(3, dtype=torch.bool))
-    assert scores.shape == (9,)  # k = min(256, N * M)
+    assert scores.shape == (256,)  # fixed k: the 247 entries past N * M are padding
+    assert torch.all(scores[:6] > 0) and torch.all(scores[6:] == 0)  # 2 valid x 3 nodes score
+    assert torch.all(src_idx < 3) and torch.all(tgt_idx < 3)  # padding points at a real pair
     assert torch.all(scores[src_idx == 1] == 0)  # masked node scores 0
     assert {(int(i), int(j)) for i, j in zip(src_idx[:2], tgt_idx[:2], strict=True)} == {
         (0, 0),

@@ -37,9 +37,11 @@ class SuperPointMatching(nn.Module):
     """Top-k superpoint correspondences from feature similarity (inference only).
 
     Similarity S_ij = exp(-||f_i - f_j||^2); with dual normalisation
-    S <- (S / sum_j S_ij) * (S / sum_i S_ij). Masked nodes score 0. The k = min(
-    num_correspondences, N * M) best entries of the flattened matrix are returned, best first;
-    when fewer valid pairs exist the tail has score 0 (callers drop corr_scores == 0).
+    S <- (S / sum_j S_ij) * (S / sum_i S_ij). Masked nodes score 0. The k =
+    num_correspondences best entries of the flattened matrix are returned, best first. k is
+    fixed, so the graph exports with no shape arithmetic: when N * M < k the tail is padding,
+    score 0 at node pair (0, 0); callers drop pairs with corr_scores == 0 (the fine matching
+    masks their patches).
 
     Args:
         num_correspondences: k, the number of superpoint pairs kept.
@@ -66,7 +68,7 @@ class SuperPointMatching(nn.Module):
 
         Returns:
             src_corr_indices: (P,) long, tgt_corr_indices: (P,) long, corr_scores: (P,),
-            P = min(num_correspondences, N * M), sorted by decreasing score.
+            P = num_correspondences, sorted by decreasing score.
         """
         num_tgt = tgt_feats.shape[0]
         scores = torch.exp(-pairwise_sq_distance(src_feats, tgt_feats, normalized=True))
@@ -78,8 +80,11 @@ class SuperPointMatching(nn.Module):
             row_sums = scores.sum(1, keepdim=True).clamp(min=1e-12)
             col_sums = scores.sum(0, keepdim=True).clamp(min=1e-12)
             scores = (scores / row_sums) * (scores / col_sums)
-        num_corr = min(self.num_correspondences, scores.shape[0] * num_tgt)
-        corr_scores, flat_indices = torch.topk(scores.flatten(), num_corr)
+        flat = scores.flatten()
+        num_pairs = flat.shape[0]
+        flat = torch.cat([flat, torch.zeros(self.num_correspondences, dtype=flat.dtype)])
+        corr_scores, flat_indices = torch.topk(flat, self.num_correspondences)
+        flat_indices = torch.where(flat_indices < num_pairs, flat_indices, torch.zeros_like(flat_indices))
         src_corr_indices = torch.div(flat_indices, num_tgt, rounding_mode="floor")
         tgt_corr_indices = flat_indices - src_corr_indices * num_tgt
         return src_corr_indices, tgt_corr_indices, corr_scores

@@ -153,6 +153,8 @@ class MatchingHead(nn.Module):
     ) -> MatchingOutput:
         src_points, src_feats, src_masks = gather_patches(src, src_feats_f, src_node_corr)
         tgt_points, tgt_feats, tgt_masks = gather_patches(tgt, tgt_feats_f, tgt_node_corr)
+        live = (node_corr_scores > 0).unsqueeze(1)  # padding of the fixed-size top-k matches nothing
+        src_masks, tgt_masks = src_masks & live, tgt_masks & live
         scores = patch_match_scores(src_feats, tgt_feats)
         log_assignment = self.optimal_transport(scores, src_masks, tgt_masks)
         return MatchingOutput(src_node_corr, tgt_node_corr, node_corr_scores, src_points, tgt_points,

@@ -1,0 +1,240 @@
+"""`amr export`: trained torch checkpoints -> a verified model bundle in the model repository.
+
+Writes backbone.onnx, step_0.onnx (the base head), step_1..step_K.onnx, manifest.json (with
+sha256 of every file) and MODEL_CARD.md, then checks each graph against torch on real pairs
+and the whole chain (torch vs onnxruntime) on them, and records those figures in the
+manifest's provenance.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from service.geometry import (
+    LGRConfig,
+    prepare_cloud,
+    relative_rotation_error,
+    relative_translation_error,
+)
+from service.io.pairsets import load_pair_set
+from service.runtime.bundle import (
+    MANIFEST_NAME,
+    GraphSpec,
+    Limits,
+    Manifest,
+    load_manifest,
+    sha256_of,
+    write_manifest,
+)
+from service.runtime.chain import ChainConfig, encode_cloud, register_pair
+from service.runtime.onnx_networks import OnnxStepNetworks
+
+from .networks import TorchStepNetworks, head_inputs
+from .nn.model import CloudTensors
+from .onnx_export import export_backbone, export_head, head_input_names
+from .train.steps import file_sha256, load_base, load_step_heads
+
+CARD_NAME = "MODEL_CARD.md"
+
+
+def procedural_room(seed: int = 0, n: int = 20000) -> np.ndarray:
+    """A 4 x 3 x 2.5 m room with boxes (N, 3 metres): a tracing example when no pair is given."""
+    rng = np.random.default_rng(seed)
+    faces = []
+    for axis, value, (a, b), (sa, sb) in ((2, 0.0, (0, 1), (4, 3)), (0, 0.0, (1, 2), (3, 2.5)),
+                                          (1, 0.0, (0, 2), (4, 2.5)), (0, 4.0, (1, 2), (3, 2.5))):
+        face = np.zeros((n // 5, 3))
+        face[:, a], face[:, b], face[:, axis] = rng.uniform(0, sa, n // 5), rng.uniform(0, sb, n // 5), value
+        faces.append(face)
+    box = rng.uniform(0, 1, (n - 4 * (n // 5), 3)) * [0.8, 0.6, 1.0] + [1.5, 1.2, 0.0]
+    return np.concatenate([*faces, box])
+
+
+def _provenance(base_path: Path, step_configs, steps_dir: Path | None) -> dict:
+    state = torch.load(base_path, map_location="cpu", weights_only=False)
+    history = state.get("history", [])
+    vals = [r for r in history if "val_rr" in r]
+    provenance = {
+        "exported": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "base": {"checkpoint": str(base_path), "sha256": file_sha256(base_path), "iterations": state["iteration"],
+                 "hours": round(state["elapsed_s"] / 3600, 3), "config": state["config"]["name"],
+                 "last_validation": vals[-1] if vals else None},
+        "steps": [],
+    }
+    for config in step_configs:
+        step_state = torch.load(Path(steps_dir) / (f"step_{config.step_model}" if config.steps.mode == "amr"
+                                                   else "peal") / "latest.pt", map_location="cpu", weights_only=False)
+        step_vals = [r for r in step_state.get("history", []) if "val_rr" in r]
+        provenance["steps"].append({
+            "step_model": config.step_model, "mode": config.steps.mode, "degradation": config.steps.degradation,
+            "one_way": list(config.steps.one_way), "iterations": step_state["iteration"],
+            "hours": round(step_state["elapsed_s"] / 3600, 3), "last_validation": step_vals[-1] if step_vals else None,
+        })
+    return provenance
+
+
+@torch.no_grad()
+def graph_parity(torch_networks: TorchStepNetworks, onnx_networks: OnnxStepNetworks, clouds) -> dict[str, float]:
+    """Largest |onnx - torch| per graph output group on encoded real clouds (same inputs to both)."""
+    worst = {"backbone": 0.0, "heads_scores": 0.0, "heads_node_corr_mismatch": 0.0}
+    for src_points, tgt_points, preprocess in clouds:
+        prepared = prepare_cloud(src_points - src_points.mean(axis=0), preprocess)
+        t_c, t_f = torch_networks.encode(prepared)
+        o_c, o_f = onnx_networks.encode(prepared)
+        worst["backbone"] = max(worst["backbone"], float(np.abs(t_c - o_c).max()), float(np.abs(t_f - o_f).max()))
+        src = encode_cloud(torch_networks, src_points, preprocess)
+        tgt = encode_cloud(torch_networks, tgt_points, preprocess)
+        for step_model in range(torch_networks.num_step_models + 1):
+            anchors = (None, None)
+            if step_model:
+                anchors = (np.arange(len(src.points_c)) % 2 == 0, np.arange(len(tgt.points_c)) % 2 == 1)
+            t = torch_networks.match(step_model, src, tgt, *anchors)
+            o = onnx_networks.match(step_model, src, tgt, *anchors)
+            same = (t.src_node_corr == o.src_node_corr) & (t.tgt_node_corr == o.tgt_node_corr)
+            live = t.node_corr_scores > 0
+            worst["heads_node_corr_mismatch"] = max(worst["heads_node_corr_mismatch"], float(1 - same[live].mean()))
+            rows = same & live
+            worst["heads_scores"] = max(worst["heads_scores"],
+                                        float(np.abs(t.score_matrices[rows] - o.score_matrices[rows]).max()))
+    return worst
+
+
+def export_bundle(args) -> int:
+    base_path = Path(args.base)
+    base, base_config = load_base(base_path)
+    heads, step_configs = ([], [])
+    if args.steps:
+        heads, step_configs = load_step_heads(args.steps, args.mode)
+        base_sha = file_sha256(base_path)
+        if any(c.base_sha256 != base_sha for c in step_configs):
+            raise SystemExit(f"the step models in {args.steps} were trained over another base than {base_path}")
+    preprocess = base_config.preprocess
+    anchor_radius = step_configs[0].steps.anchor_radius if step_configs else 0.0375
+    chain = ChainConfig(preprocess, LGRConfig(), anchor_radius=anchor_radius)
+    torch_networks = TorchStepNetworks(base, heads)
+
+    val_pairs = load_pair_set(args.val).pairs[: args.parity_pairs] if args.val else []
+    example_points = val_pairs[0].load_source() if val_pairs else procedural_room()
+    example_tgt = val_pairs[0].load_target() if val_pairs else procedural_room(1)
+
+    out = Path(args.out)
+    staging = Path(tempfile.mkdtemp(prefix=".export-", dir=out.parent if out.parent.exists() else None))
+    try:
+        start = time.perf_counter()
+        prepared = prepare_cloud(example_points - example_points.mean(axis=0), preprocess)
+        backbone_inputs = export_backbone(base, CloudTensors.from_prepared(prepared), staging / "backbone.onnx")
+        src = encode_cloud(torch_networks, example_points, preprocess)
+        tgt = encode_cloud(torch_networks, example_tgt, preprocess)
+        (src_t, src_feats), (tgt_t, tgt_feats) = head_inputs(src), head_inputs(tgt)
+        step_specs = []
+        for step_model, head in enumerate([base, *heads]):
+            name = f"step_{step_model}.onnx"
+            export_head(head, step_model, src_t, tgt_t, src_feats, tgt_feats, staging / name)
+            step_specs.append(GraphSpec(name, tuple(head_input_names(step_model > 0)), step_model))
+        export_s = time.perf_counter() - start
+
+        provenance = _provenance(base_path, step_configs, Path(args.steps) if args.steps else None)
+        provenance["export_seconds"] = round(export_s, 1)
+        files = {spec.file: sha256_of(staging / spec.file) for spec in [GraphSpec("backbone.onnx", ()), *step_specs]}
+        manifest = Manifest(
+            name=args.name, version=args.version or provenance["exported"][:10], preprocess=preprocess, chain=chain,
+            backbone=GraphSpec("backbone.onnx", tuple(backbone_inputs)), steps=tuple(step_specs), files=files,
+            mode=args.mode, default_steps=len(heads) if args.mode == "amr" else (args.peal_steps if heads else 0),
+            limits=Limits(), provenance=provenance,
+        )
+        write_manifest(staging, manifest)
+        onnx_networks = OnnxStepNetworks(staging, load_manifest(staging, verify=False))
+
+        # parity: graphs on real inputs, then the whole chain, torch vs onnxruntime
+        clouds = [(p.load_source(), p.load_target(), preprocess) for p in val_pairs[:3]]
+        parity = graph_parity(torch_networks, onnx_networks, clouds) if clouds else {}
+        chain_rows = []
+        schedule = manifest.schedule(manifest.default_steps)
+        for pair in val_pairs:
+            s, t = pair.load_source(), pair.load_target()
+            a = register_pair(torch_networks, chain, s, t, schedule)
+            b = register_pair(onnx_networks, chain, s, t, schedule)
+            chain_rows.append((relative_rotation_error(a.transform, b.transform),
+                               relative_translation_error(a.transform, b.transform)))
+        if chain_rows:
+            rre, rte = np.array(chain_rows).T
+            parity |= {"chain_pairs": len(chain_rows), "chain_rre_max_deg": float(rre.max()),
+                       "chain_rte_max": float(rte.max()), "chain_rre_median_deg": float(np.median(rre)),
+                       "chain_identical_share": float(np.mean((rre < 1e-3) & (rte < 1e-5)))}
+        manifest.provenance["parity"] = parity
+        print(json.dumps({"parity": parity}, indent=2))
+
+        card = render_model_card(manifest, Path(args.results) if args.results else None)
+        (staging / CARD_NAME).write_text(card)
+        manifest.files[CARD_NAME] = sha256_of(staging / CARD_NAME)
+        write_manifest(staging, manifest)
+        load_manifest(staging)  # verify what we are about to publish
+        if out.exists():
+            shutil.rmtree(out)
+        staging.rename(out)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging)
+    sizes = {p.name: p.stat().st_size for p in out.iterdir()}
+    print(f"wrote {out}: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sorted(sizes.items())))
+    return 0
+
+
+def render_model_card(manifest: Manifest, results: Path | None) -> str:
+    """MODEL_CARD.md from the manifest's provenance and an optional measured-results section."""
+    p = manifest.provenance
+    base = p["base"]
+    lines = [
+        f"# Model card: {manifest.name} ({manifest.version})",
+        "",
+        "Point cloud registration by AMR (adaptive multi-step refinement) over a GeoTransformer-style",
+        "base network, exported to ONNX for the torch-free runtime in `service/runtime`.",
+        "",
+        "## What it is",
+        "",
+        f"- Graphs: `{manifest.backbone.file}` (once per cloud), `step_0.onnx` (the base estimate X_0)"
+        + (f", `step_1..{manifest.num_step_models}.onnx` (step models, mode {manifest.mode})"
+           if manifest.num_step_models else "; no step models yet (K = 0: the chain is the base model alone)"),
+        f"- Input scale: model units are metres at a {manifest.reference_voxel} m reference voxel; data is"
+        " scaled by reference_voxel / the caller's voxel size.",
+        f"- Preprocessing: input voxel {manifest.preprocess.voxel_size} m, {manifest.preprocess.num_stages} stages,"
+        f" neighbour limits {list(manifest.preprocess.neighbor_limits)}, patch size {manifest.preprocess.patch_size}.",
+        f"- Anchors: fine points matched within {manifest.chain.anchor_radius} m under the previous estimate.",
+        "",
+        "## Training",
+        "",
+        f"- Base network: config `{base['config']}`, {base['iterations']} iterations, {base['hours']} h on one"
+        " CPU thread, synthetic indoor scan pairs made by `amr synth` (docs/DATA.md); no real scan was used"
+        " for training.",
+    ]
+    if base.get("last_validation"):
+        v = base["last_validation"]
+        lines.append(f"- Base validation at iteration {v['iteration']}: RR {v['val_rr']:.1%} on {v['val_pairs']}"
+                     " synth-match val pairs.")
+    for s in p["steps"]:
+        lines.append(f"- Step model {s['step_model']} ({s['mode']}, {s['degradation']}, one-way {s['one_way']}):"
+                     f" {s['iterations']} iterations, {s['hours']} h.")
+    lines += ["", "## Export parity (torch vs onnxruntime)", ""]
+    for key, value in p.get("parity", {}).items():
+        lines.append(f"- {key}: {value:.3g}" if isinstance(value, float) else f"- {key}: {value}")
+    lines += ["", "## Measured results", ""]
+    lines += [results.read_text().strip()] if results else ["See docs/RESULTS.md for the measured tables."]
+    lines += ["", "## Limits", "",
+              "- Trained only on synthetic indoor scans; transfer to real sensors is measured in docs/RESULTS.md,"
+              " not assumed.",
+              f"- Clouds above {manifest.limits.max_points} points or {manifest.limits.max_superpoints} superpoints"
+              " are refused (the transformer's pairwise embedding grows with the square of the superpoints).",
+              "- The returned quality figures (inlier ratio, estimated overlap) are the way to detect a failed"
+              " registration; there is no calibrated confidence.", ""]
+    return "\n".join(lines)
+
+
+__all__ = ["export_bundle", "render_model_card", "MANIFEST_NAME"]

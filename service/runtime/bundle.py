@@ -1,0 +1,165 @@
+"""The model bundle: manifest.json, the ONNX graphs and the model card, verified before use.
+
+Layout (one folder per bundle under models/):
+
+    manifest.json   format version, K, preprocessing, chain settings, graphs, sha256 of files
+    backbone.onnx   once per cloud
+    step_0.onnx     the base head (X_0)
+    step_k.onnx     the step heads f_1..f_K
+    MODEL_CARD.md   training data and budget, measured results, limits
+
+A bundle whose format version is not this runtime's, or whose files are missing or do not
+match their sha256, is refused with a `BundleError` that says which file and what to do.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from service.geometry import LGRConfig, PreprocessConfig
+
+from .chain import ChainConfig
+
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "indoor"
+
+
+class BundleError(RuntimeError):
+    """A model bundle cannot be used: missing, corrupt, or of another format version."""
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """One ONNX graph: its file, the step model it implements (None for the backbone), and its
+    input names in order."""
+
+    file: str
+    inputs: tuple[str, ...]
+    step_model: int | None = None
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the bundle admits: raw points per cloud (before voxelisation) and superpoints per
+    cloud (the transformer's pairwise embedding grows with their square)."""
+
+    max_points: int = 2_000_000
+    max_superpoints: int = 1200
+    min_points: int = 100
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """What a bundle declares. `mode` "amr": step model k runs at step k; "peal": one step model
+    runs at every step. `default_steps`: K when the caller does not say."""
+
+    name: str
+    version: str
+    preprocess: PreprocessConfig
+    chain: ChainConfig
+    backbone: GraphSpec
+    steps: tuple[GraphSpec, ...]
+    files: dict[str, str]
+    mode: str = "amr"
+    default_steps: int = 0
+    reference_voxel: float = 0.025
+    limits: Limits = field(default_factory=Limits)
+    provenance: dict[str, Any] = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def num_step_models(self) -> int:
+        return len(self.steps) - 1  # steps[0] is the base head
+
+    def schedule(self, steps: int) -> tuple[int, ...]:
+        """The step models run for `steps` refinement steps."""
+        if steps < 0:
+            raise ValueError(f"steps must be >= 0, got {steps}")
+        if self.mode == "peal":
+            return (1,) * steps if self.num_step_models else ()
+        if steps > self.num_step_models:
+            raise ValueError(f"this bundle has {self.num_step_models} step models; {steps} steps were asked for")
+        return tuple(range(1, steps + 1))
+
+    def to_dict(self) -> dict:
+        chain = asdict(self.chain)
+        chain.pop("preprocess")
+        return {
+            "format_version": self.format_version, "name": self.name, "version": self.version, "mode": self.mode,
+            "default_steps": self.default_steps, "reference_voxel": self.reference_voxel,
+            "preprocess": asdict(self.preprocess), "chain": chain, "limits": asdict(self.limits),
+            "graphs": {"backbone": asdict(self.backbone), "steps": [asdict(s) for s in self.steps]},
+            "files": dict(self.files), "provenance": self.provenance,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Manifest:
+        version = data.get("format_version")
+        if version != FORMAT_VERSION:
+            raise BundleError(f"bundle format version {version!r}; this runtime reads version {FORMAT_VERSION}: "
+                              "re-export the bundle with `amr export` from this checkout")
+        try:
+            preprocess = dict(data["preprocess"])
+            preprocess["neighbor_limits"] = tuple(preprocess["neighbor_limits"])
+            preprocess = PreprocessConfig(**preprocess)
+            chain = dict(data["chain"])
+            lgr = LGRConfig(**chain.pop("lgr"))
+            graphs = data["graphs"]
+            return cls(
+                name=data["name"], version=data["version"], mode=data.get("mode", "amr"),
+                default_steps=int(data.get("default_steps", 0)),
+                reference_voxel=float(data.get("reference_voxel", 0.025)),
+                preprocess=preprocess, chain=ChainConfig(preprocess=preprocess, lgr=lgr, **chain),
+                limits=Limits(**data.get("limits", {})),
+                backbone=GraphSpec(graphs["backbone"]["file"], tuple(graphs["backbone"]["inputs"])),
+                steps=tuple(GraphSpec(g["file"], tuple(g["inputs"]), g["step_model"]) for g in graphs["steps"]),
+                files=dict(data["files"]), provenance=dict(data.get("provenance", {})),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BundleError(f"the manifest is malformed ({type(exc).__name__}: {exc})") from exc
+
+
+def write_manifest(directory: Path, manifest: Manifest) -> Path:
+    path = Path(directory) / MANIFEST_NAME
+    path.write_text(json.dumps(manifest.to_dict(), indent=2) + "\n")
+    return path
+
+
+def load_manifest(directory: Path, verify: bool = True) -> Manifest:
+    """Reads and (by default) verifies a bundle: every listed file present with its sha256."""
+    directory = Path(directory)
+    path = directory / MANIFEST_NAME
+    if not path.is_file():
+        raise BundleError(f"no {MANIFEST_NAME} in {directory}: not a model bundle (export one with `amr export`)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{path} is not valid JSON: {exc}") from exc
+    manifest = Manifest.from_dict(data)
+    needed = {manifest.backbone.file, *(s.file for s in manifest.steps)}
+    unlisted = needed - set(manifest.files)
+    if unlisted:
+        raise BundleError(f"the manifest lists no sha256 for {sorted(unlisted)}")
+    if verify:
+        for name, expected in manifest.files.items():
+            file = directory / name
+            if not file.is_file():
+                raise BundleError(f"bundle file {name} is missing from {directory}")
+            actual = sha256_of(file)
+            if actual != expected:
+                raise BundleError(f"bundle file {name} is corrupt: sha256 {actual[:12]}... "
+                                  f"where the manifest says {expected[:12]}...; re-fetch or re-export the bundle")
+    return manifest

@@ -1,0 +1,94 @@
+"""`StepNetworks` over a bundle's ONNX graphs, with onnxruntime: no torch anywhere.
+
+One InferenceSession per graph, each with `threads` intra-op threads (the chain runs them one
+after another, so inter-op parallelism buys nothing).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from service.geometry import PreparedCloud
+
+from .bundle import BundleError, Manifest
+from .chain import EncodedCloud, PatchMatches
+
+
+def make_session(path: Path, threads: int) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = max(int(threads), 1)
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    try:
+        return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types for a bad graph
+        raise BundleError(f"onnxruntime cannot load {path.name}: {exc}") from exc
+
+
+def backbone_feed(prepared: PreparedCloud, input_names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The backbone graph's inputs for one cloud, by name (see export/onnx_export.py)."""
+    pyramid = prepared.pyramid
+    arrays = {"feats": np.ones((len(pyramid.points[0]), 1), dtype=np.float32)}
+    for kind, stages in (("points", pyramid.points), ("neighbors", pyramid.neighbors),
+                         ("subsampling", pyramid.subsampling), ("upsampling", pyramid.upsampling)):
+        dtype = np.float32 if kind == "points" else np.int64
+        for i, array in enumerate(stages):
+            arrays[f"{kind}_{i}"] = np.ascontiguousarray(array, dtype=dtype)
+    return {name: arrays[name] for name in input_names}
+
+
+def cloud_feed(side: str, cloud: EncodedCloud) -> dict[str, np.ndarray]:
+    """The head graph's inputs for one cloud, prefixed `src_` or `tgt_`."""
+    patches = cloud.patches
+    return {
+        f"{side}_points_c": np.ascontiguousarray(cloud.points_c, dtype=np.float32),
+        f"{side}_feats_c": np.ascontiguousarray(cloud.feats_c, dtype=np.float32),
+        f"{side}_points_f": np.ascontiguousarray(cloud.points_f, dtype=np.float32),
+        f"{side}_feats_f": np.ascontiguousarray(cloud.feats_f, dtype=np.float32),
+        f"{side}_node_knn_indices": np.ascontiguousarray(patches.node_knn_indices, dtype=np.int64),
+        f"{side}_node_knn_masks": np.ascontiguousarray(patches.node_knn_masks, dtype=bool),
+        f"{side}_node_masks": np.ascontiguousarray(patches.node_masks, dtype=bool),
+    }
+
+
+class OnnxStepNetworks:
+    """The bundle's backbone and heads (step model 0 = the base head) as onnxruntime sessions."""
+
+    def __init__(self, directory: Path, manifest: Manifest, threads: int = 1) -> None:
+        directory = Path(directory)
+        self.manifest = manifest
+        self.backbone = make_session(directory / manifest.backbone.file, threads)
+        self.backbone_inputs = manifest.backbone.inputs
+        self.heads = {spec.step_model: make_session(directory / spec.file, threads) for spec in manifest.steps}
+        if sorted(self.heads) != list(range(len(manifest.steps))):
+            raise BundleError(f"the bundle's step graphs are {sorted(self.heads)}, not 0..{len(manifest.steps) - 1}")
+
+    @property
+    def num_step_models(self) -> int:
+        return len(self.heads) - 1
+
+    def encode(self, prepared: PreparedCloud) -> tuple[np.ndarray, np.ndarray]:
+        feats_c, feats_f = self.backbone.run(["feats_c", "feats_f"], backbone_feed(prepared, self.backbone_inputs))
+        return feats_c, feats_f
+
+    def match(
+        self,
+        step_model: int,
+        src: EncodedCloud,
+        tgt: EncodedCloud,
+        src_anchor_mask: np.ndarray | None,
+        tgt_anchor_mask: np.ndarray | None,
+    ) -> PatchMatches:
+        feed = {**cloud_feed("src", src), **cloud_feed("tgt", tgt)}
+        if step_model > 0:
+            feed["src_anchor_mask"] = np.asarray(src_anchor_mask, dtype=bool)
+            feed["tgt_anchor_mask"] = np.asarray(tgt_anchor_mask, dtype=bool)
+        outputs = self.heads[step_model].run(None, feed)
+        (src_corr, tgt_corr, corr_scores, score_matrices, src_points, tgt_points, src_masks,
+         tgt_masks) = outputs
+        return PatchMatches(src_corr, tgt_corr, corr_scores, score_matrices, src_points.astype(np.float64),
+                            tgt_points.astype(np.float64), src_masks, tgt_masks)

@@ -1,0 +1,181 @@
+"""The runtime the CLI, the batch command and the HTTP API share: a verified bundle, its ONNX
+sessions and the K-step chain, from raw points to a result a caller can act on.
+
+validate -> scale to model units -> voxelise -> pyramid -> backbone (once per cloud; an
+`EncodedCloud` can be kept and reused) -> prior -> steps with anchors -> LGR -> optional
+classical refinement -> result.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.geometry import matrix_to_quaternion
+from service.io.errors import InvalidPointCloudError
+from service.io.validate import validate_points
+
+from .bundle import DEFAULT_BUNDLE, Manifest, load_manifest
+from .chain import ChainResult, EncodedCloud, encode_cloud, run_chain, transform_change
+from .onnx_networks import OnnxStepNetworks
+
+REFINE_METHODS = ("icp", "gicp")
+
+
+@dataclass(frozen=True)
+class RegistrationOptions:
+    """What a caller may choose per registration.
+
+    steps: refinement steps K (None: the bundle's default; 0: the base estimate alone).
+    voxel_size: the data's equivalent of the model's 2.5 cm reference voxel, in the data's
+        units; or unit_scale: metres per data unit (0.001 for millimetres). At most one;
+        neither means metres.
+    init: (4, 4) initial transform (source into target) used as X_0 instead of the base model.
+    refine: None, "icp" (open3d point-to-plane) or "gicp" (small_gicp VGICP) after the chain.
+    """
+
+    steps: int | None = None
+    voxel_size: float | None = None
+    unit_scale: float | None = None
+    init: np.ndarray | None = None
+    refine: str | None = None
+
+    def data_voxel(self, reference_voxel: float) -> float:
+        if self.voxel_size is not None and self.unit_scale is not None:
+            raise ValueError("give voxel_size or unit_scale, not both")
+        if self.voxel_size is not None:
+            if not np.isfinite(self.voxel_size) or self.voxel_size <= 0:
+                raise ValueError(f"voxel_size must be a positive number, got {self.voxel_size}")
+            return float(self.voxel_size)
+        if self.unit_scale is not None:
+            if not np.isfinite(self.unit_scale) or self.unit_scale <= 0:
+                raise ValueError(f"unit_scale must be a positive number, got {self.unit_scale}")
+            return reference_voxel / float(self.unit_scale)
+        return reference_voxel
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """transform: (4, 4) source into target in the caller's units; chain: every step;
+    quality: figures to threshold on (final inlier ratio, estimated overlap); timings in s."""
+
+    transform: np.ndarray
+    chain: ChainResult
+    quality: dict[str, float | None]
+    timings: dict[str, float]
+    model: dict[str, str]
+    refinement: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        rotation = self.transform[:3, :3]
+        return {
+            "transform": self.transform.tolist(),
+            "rotation": rotation.tolist(),
+            "quaternion_xyzw": matrix_to_quaternion(rotation).tolist(),
+            "translation": self.transform[:3, 3].tolist(),
+            "steps": [step.to_dict() for step in self.chain.steps],
+            "stopped_early": self.chain.stopped_early,
+            "quality": self.quality,
+            "timings": self.timings,
+            "model": self.model,
+            "refinement": self.refinement,
+        }
+
+
+class Runtime:
+    """A loaded bundle. `threads`: onnxruntime intra-op threads per session."""
+
+    def __init__(self, directory: Path, manifest: Manifest, networks: OnnxStepNetworks) -> None:
+        self.directory, self.manifest, self.networks = Path(directory), manifest, networks
+
+    @classmethod
+    def load(cls, directory: Path | str | None = None, threads: int = 1, verify: bool = True) -> Runtime:
+        directory = Path(directory) if directory is not None else DEFAULT_BUNDLE
+        manifest = load_manifest(directory, verify=verify)
+        return cls(directory, manifest, OnnxStepNetworks(directory, manifest, threads))
+
+    @property
+    def model_info(self) -> dict[str, str]:
+        return {"name": self.manifest.name, "version": self.manifest.version}
+
+    def check_cloud(self, points: np.ndarray, name: str) -> np.ndarray:
+        limits = self.manifest.limits
+        return validate_points(points, name, min_points=limits.min_points, max_points=limits.max_points)
+
+    def encode(self, points: np.ndarray, voxel_size: float, name: str = "cloud",
+               validated: bool = False) -> EncodedCloud:
+        """Validates (unless already done) and encodes one cloud (N, 3, data units); the result
+        can be reused in any pair."""
+        if not validated:
+            points = self.check_cloud(points, name)
+        cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size)
+        limit = self.manifest.limits.max_superpoints
+        if len(cloud.points_c) > limit:
+            raise InvalidPointCloudError(
+                f"{name}: {len(cloud.points_c)} superpoints at this scale, above the bundle's limit of {limit}; "
+                "the cloud is too large in model units: check voxel_size / unit_scale, or crop it"
+            )
+        if len(cloud.points_c) < 2:
+            raise InvalidPointCloudError(f"{name}: fewer than 2 superpoints at this scale; check voxel_size")
+        return cloud
+
+    def register_encoded(self, src: EncodedCloud, tgt: EncodedCloud, options: RegistrationOptions,
+                         src_points: np.ndarray | None = None, tgt_points: np.ndarray | None = None,
+                         timings: dict[str, float] | None = None) -> RegistrationResult:
+        """Runs the chain on two encoded clouds (refinement needs the raw points too)."""
+        manifest = self.manifest
+        steps = manifest.default_steps if options.steps is None else int(options.steps)
+        schedule = manifest.schedule(steps)
+        prior: str | np.ndarray = "base"
+        if options.init is not None:
+            prior = np.asarray(options.init, dtype=np.float64)
+            if prior.shape != (4, 4) or not np.all(np.isfinite(prior)):
+                raise ValueError("init must be a finite 4x4 transform")
+        start = time.perf_counter()
+        chain = run_chain(self.networks, manifest.chain, src, tgt, schedule, prior)
+        timings = {**(timings or {}), "chain_s": time.perf_counter() - start}
+        transform, refinement = chain.transform, {}
+        if options.refine is not None:
+            if options.refine not in REFINE_METHODS:
+                raise ValueError(f"refine must be one of {REFINE_METHODS}, got {options.refine!r}")
+            if src_points is None or tgt_points is None:
+                raise ValueError("refinement needs the raw points")
+            start = time.perf_counter()
+            transform, refinement = refine_transform(src_points, tgt_points, transform, options.refine,
+                                                     options.data_voxel(manifest.reference_voxel))
+            timings["refine_s"] = time.perf_counter() - start
+        quality = {"inlier_ratio": chain.inlier_ratio, "estimated_overlap": chain.estimated_overlap,
+                   "num_inliers": chain.steps[-1].num_inliers}
+        return RegistrationResult(transform, chain, quality, timings, self.model_info, refinement)
+
+    def register(self, src_points: np.ndarray, tgt_points: np.ndarray,
+                 options: RegistrationOptions = RegistrationOptions()) -> RegistrationResult:
+        """Registers source (N, 3) onto target (M, 3), both in the caller's units."""
+        voxel = options.data_voxel(self.manifest.reference_voxel)
+        start = time.perf_counter()
+        src_points = self.check_cloud(src_points, "source")
+        tgt_points = self.check_cloud(tgt_points, "target")
+        src = self.encode(src_points, voxel, "source", validated=True)
+        tgt = self.encode(tgt_points, voxel, "target", validated=True)
+        timings = {"encode_s": time.perf_counter() - start}
+        result = self.register_encoded(src, tgt, options, src_points, tgt_points, timings)
+        result.timings["total_s"] = time.perf_counter() - start
+        return result
+
+
+def refine_transform(src_points: np.ndarray, tgt_points: np.ndarray, init: np.ndarray, method: str,
+                     voxel_size: float) -> tuple[np.ndarray, dict]:
+    """Classical local refinement from init (4, 4) at the data's voxel: ICP or VGICP."""
+    from service.baselines import ClassicalConfig
+    from service.baselines.classical import gicp_refine, icp_refine
+
+    config = ClassicalConfig(voxel_size=voxel_size)
+    refine = icp_refine if method == "icp" else gicp_refine
+    transform, info = refine(src_points, tgt_points, init, config)
+    moved_rotation, moved_translation = transform_change(transform, init)
+    return transform, {"method": method, **info, "moved_rotation_deg": moved_rotation,
+                       "moved_translation": moved_translation}
