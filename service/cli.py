@@ -125,39 +125,65 @@ def _add_register(subparsers) -> None:
     p = subparsers.add_parser("register", help="register a source cloud onto a target cloud")
     p.add_argument("source", type=Path, help="source cloud (PLY, PCD, XYZ/TXT or NPY)")
     p.add_argument("target", type=Path, help="target cloud (PLY, PCD, XYZ/TXT or NPY)")
-    p.add_argument("--method", default="fpfh-ransac-icp",
-                   help="registration method (default fpfh-ransac-icp until the learned bundle ships)")
-    p.add_argument("--voxel-size", type=float, default=0.025, help="voxel size in the clouds' units")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
+    p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
+    p.add_argument("--init", type=Path, help="4x4 text file: initial transform (source into target) as X_0")
+    units = p.add_mutually_exclusive_group()
+    units.add_argument("--voxel-size", type=float,
+                       help="the clouds' equivalent of 2.5 cm, in their units (default: metres, 0.025)")
+    units.add_argument("--unit-scale", type=float, help="metres per unit of the clouds (0.001 for millimetres)")
+    p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
+    p.add_argument("--method", help="use a registry method (`amr methods`) instead of the bundle, "
+                                    "e.g. fpfh-ransac-icp")
+    p.add_argument("--seed", type=int, default=0, help="seed for methods with randomness")
     p.add_argument("--gt", type=Path, help="optional 4x4 text file with the true transform, to print errors")
     p.add_argument("--out", type=Path, help="write the result JSON here (else stdout)")
     p.set_defaults(func=_run_register)
 
 
+def _read_transform(path: Path) -> np.ndarray:
+    values = np.loadtxt(path, dtype=np.float64).reshape(-1)
+    if values.size != 16:
+        raise SystemExit(f"{path}: expected 16 numbers (a 4x4 transform), found {values.size}")
+    return values.reshape(4, 4)
+
+
 def _run_register(args) -> int:
+    import os
     import time
 
-    from .evaluation.methods import MethodOptions, build_method
     from .geometry import relative_rotation_error, relative_translation_error
     from .io import read_point_cloud
 
     src, tgt = read_point_cloud(args.source), read_point_cloud(args.target)
-    method = build_method(args.method, MethodOptions(voxel_size=args.voxel_size, seed=args.seed))
     start = time.perf_counter()
-    result = method(src, tgt)
-    elapsed = time.perf_counter() - start
-    transform = np.asarray(result.transform)
+    if args.method:
+        from .evaluation.methods import MethodOptions, build_method
+
+        method = build_method(args.method, MethodOptions(voxel_size=args.voxel_size or 0.025, seed=args.seed))
+        result = method(src, tgt)
+        transform, details = np.asarray(result.transform), {"method": args.method, "info": result.info}
+    else:
+        from .runtime.runtime import RegistrationOptions, Runtime
+
+        bundle = args.bundle or (Path(os.environ["AMR_BUNDLE"]) if os.environ.get("AMR_BUNDLE") else None)
+        runtime = Runtime.load(bundle, threads=args.threads)
+        options = RegistrationOptions(steps=args.steps, voxel_size=args.voxel_size, unit_scale=args.unit_scale,
+                                      init=_read_transform(args.init) if args.init else None, refine=args.refine)
+        registration = runtime.register(src, tgt, options)
+        transform, details = registration.transform, registration.to_dict()
+        details.pop("transform")
     output = {
         "transform": transform.tolist(),
         "convention": "row-major 4x4, maps source points into the target frame: p_tgt = R @ p_src + t",
-        "method": args.method,
         "source": str(args.source), "target": str(args.target),
         "num_points": {"source": len(src), "target": len(tgt)},
-        "time_s": elapsed,
-        "info": result.info,
+        "time_s": time.perf_counter() - start,
+        **details,
     }
     if args.gt:
-        gt = np.loadtxt(args.gt).reshape(4, 4)
+        gt = _read_transform(args.gt)
         output["error_vs_gt"] = {"rre_deg": relative_rotation_error(transform, gt),
                                  "rte": relative_translation_error(transform, gt)}
     text = json.dumps(output, indent=1)

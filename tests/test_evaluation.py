@@ -96,7 +96,7 @@ def test_amr_eval_reports_bad_input_cleanly(tmp_path, capsys):
 def test_amr_register_writes_the_transform(tmp_path):
     out = tmp_path / "result.json"
     code = main(["register", str(EXAMPLE / "source.npy"), str(EXAMPLE / "target.npy"), "--voxel-size", "0.002",
-                 "--gt", str(EXAMPLE / "T_target_source.txt"), "--out", str(out)])
+                 "--method", "fpfh-ransac-icp", "--gt", str(EXAMPLE / "T_target_source.txt"), "--out", str(out)])
     assert code == 0
     result = json.loads(out.read_text())
     assert np.array(result["transform"]).shape == (4, 4)

@@ -1,5 +1,9 @@
 """A tiny model configuration and a one-pair set, for tests that train or run real networks."""
 
+import types
+from pathlib import Path
+
+import numpy as np
 from conftest import structured_cloud
 
 from export.data.samples import AugmentConfig
@@ -37,3 +41,26 @@ def make_tiny_pair_set(tmp_path, rng):
               "target": save_cloud_npy(tmp_path, "tgt.npy", tgt), "T_target_source": gt}]
     write_pair_set(tmp_path, pairs, "tiny")
     return load_pair_set(tmp_path)
+
+
+def build_tiny_bundle(root: Path, num_steps: int = 2):
+    """A tiny base model and num_steps (barely trained) step models, exported as a bundle to root/indoor.
+
+    Returns a namespace with dir (the bundle), pair_set, base_path and steps (the step folder).
+    Real graphs of the real code, small enough to build in about a minute.
+    """
+    from export.bundle import export_bundle
+    from export.train.base import BaseTrainer
+    from service.cli import main
+
+    root = Path(root)
+    pair_set = make_tiny_pair_set(root / "pairs", np.random.default_rng(1234))
+    base_path = BaseTrainer(tiny_config(), pair_set, None, root / "base").save()
+    pairs = str(pair_set.root)
+    assert main(["train", "steps", "--base", str(base_path), "--data", pairs, "--cache", str(root / "cache"),
+                 "--iterations", "1", "--k", str(num_steps), "--out", str(root / "steps")]) == 0
+    args = types.SimpleNamespace(base=base_path, steps=root / "steps", mode="amr", peal_steps=5,
+                                 out=root / "indoor", name="tiny", version="test", val=pair_set.root,
+                                 parity_pairs=1, results=None)
+    assert export_bundle(args) == 0
+    return types.SimpleNamespace(dir=root / "indoor", pair_set=pair_set, base_path=base_path, steps=root / "steps")

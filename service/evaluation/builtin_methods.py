@@ -46,3 +46,25 @@ for _global, _global_label in (("ransac", "fpfh-ransac"), ("fgr", "fgr")):
         elif _refine == "gicp":
             _text += ", then small_gicp VGICP"
         register_method(_name, _text)(_classical_factory(_global, _refine))
+
+
+@register_method("amr-onnx-K", "the shipped bundle through onnxruntime, K steps (amr-onnx-5; --option bundle=DIR)")
+def _amr_onnx(options: MethodOptions):
+    from ..runtime.runtime import RegistrationOptions, Runtime
+
+    known = {"steps", "bundle", "threads", "refine"}
+    unknown = set(options.extra) - known
+    if unknown:
+        raise ValueError(f"unknown options for amr-onnx-K: {sorted(unknown)}; known: {sorted(known)}")
+    runtime = Runtime.load(options.extra.get("bundle"), threads=int(options.extra.get("threads", 1)))
+    registration = RegistrationOptions(steps=options.extra.get("steps"), voxel_size=options.voxel_size,
+                                       refine=options.extra.get("refine"))
+
+    def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
+        result = runtime.register(src_points, tgt_points, registration)
+        info = {"steps_run": len(result.chain.steps) - 1, "stopped_early": result.chain.stopped_early,
+                **result.quality, "step_transforms": [s.transform.tolist() for s in result.chain.steps],
+                **{f"time_{k}": v for k, v in result.timings.items()}}
+        return MethodResult(result.transform, info)
+
+    return run

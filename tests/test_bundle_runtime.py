@@ -1,0 +1,127 @@
+"""ONNX export, the model bundle and the torch-free runtime, on a tiny trained-shape model."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from tiny import build_tiny_bundle
+
+from export.networks import TorchStepNetworks
+from export.train.steps import load_base, load_step_heads
+from service.runtime.bundle import BundleError, load_manifest
+from service.runtime.chain import register_pair
+from service.runtime.runtime import RegistrationOptions, Runtime
+
+pytest.importorskip("onnx")
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tmp_path_factory):
+    return build_tiny_bundle(tmp_path_factory.mktemp("bundle"))
+
+
+def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):
+    manifest = load_manifest(tiny_bundle.dir)
+    assert manifest.num_step_models == 2 and manifest.default_steps == 2
+    assert sorted(manifest.files) == ["MODEL_CARD.md", "backbone.onnx", "step_0.onnx", "step_1.onnx", "step_2.onnx"]
+    parity = manifest.provenance["parity"]
+    assert parity["backbone"] < 1e-3 and parity["chain_identical_share"] == 1.0
+
+    runtime = Runtime.load(tiny_bundle.dir)
+    base, _ = load_base(tiny_bundle.base_path)
+    heads, _ = load_step_heads(tiny_bundle.steps)
+    torch_networks = TorchStepNetworks(base, heads)
+    pair = tiny_bundle.pair_set.pairs[0]
+    src, tgt = pair.load_source(), pair.load_target()
+    expected = register_pair(torch_networks, manifest.chain, src, tgt, schedule=(1, 2))
+    result = runtime.register(src, tgt)
+    assert len(result.chain.steps) == len(expected.steps)
+    for ours, theirs in zip(result.chain.steps, expected.steps, strict=True):
+        assert np.allclose(ours.transform, theirs.transform, atol=1e-5)
+        assert ours.src_anchors == theirs.src_anchors
+    payload = result.to_dict()
+    assert np.allclose(np.array(payload["transform"]), result.transform)
+    assert payload["model"] == {"name": "tiny", "version": "test"}
+    assert set(payload["quality"]) == {"inlier_ratio", "estimated_overlap", "num_inliers"}
+
+
+def test_runtime_units_steps_and_init(tiny_bundle):
+    runtime = Runtime.load(tiny_bundle.dir)
+    pair = tiny_bundle.pair_set.pairs[0]
+    src, tgt, truth = pair.load_source(), pair.load_target(), pair.T_target_source
+    metres = runtime.register(src, tgt, RegistrationOptions(steps=0))
+    assert len(metres.chain.steps) == 1
+    # millimetres, said either way, give the same transform with its translation in millimetres
+    for options in (RegistrationOptions(steps=0, unit_scale=1 / 1024), RegistrationOptions(steps=0, voxel_size=25.6)):
+        mm = runtime.register(1024 * src, 1024 * tgt, options)
+        assert np.allclose(mm.transform[:3, :3], metres.transform[:3, :3], atol=1e-6)
+        assert np.allclose(mm.transform[:3, 3], 1024 * metres.transform[:3, 3], atol=1e-3)
+    started = runtime.register(src, tgt, RegistrationOptions(steps=1, init=truth))
+    assert np.allclose(started.chain.steps[0].transform, truth)
+    with pytest.raises(ValueError, match="2 step models"):
+        runtime.register(src, tgt, RegistrationOptions(steps=3))
+    with pytest.raises(ValueError, match="not both"):
+        runtime.register(src, tgt, RegistrationOptions(voxel_size=0.025, unit_scale=1.0))
+
+
+def test_a_corrupt_or_incomplete_bundle_is_refused_clearly(tiny_bundle, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_bundle.dir, broken)
+    with open(broken / "step_1.onnx", "r+b") as f:
+        f.seek(100)
+        f.write(b"\x00\x01\x02")
+    with pytest.raises(BundleError, match="step_1.onnx is corrupt"):
+        Runtime.load(broken)
+    (broken / "step_1.onnx").unlink()
+    with pytest.raises(BundleError, match="step_1.onnx is missing"):
+        Runtime.load(broken)
+    manifest = json.loads((broken / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="format version 99"):
+        Runtime.load(broken)
+    (broken / "manifest.json").write_text("{not json")
+    with pytest.raises(BundleError, match="not valid JSON"):
+        Runtime.load(broken)
+    with pytest.raises(BundleError, match="not a model bundle"):
+        Runtime.load(tmp_path / "nowhere")
+
+
+def test_the_runtime_never_imports_torch(tiny_bundle):
+    pair = tiny_bundle.pair_set.pairs[0]
+    code = f"""
+import sys, numpy as np
+from service.runtime.runtime import Runtime
+from service.cli import build_parser
+runtime = Runtime.load({str(tiny_bundle.dir)!r})
+result = runtime.register(np.load({str(pair.source)!r}), np.load({str(pair.target)!r}))
+assert result.transform.shape == (4, 4)
+build_parser()
+assert "torch" not in sys.modules, "torch was imported"
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
+
+
+def test_amr_register_runs_the_bundle_and_amr_onnx_k_through_eval(tiny_bundle, tmp_path, capsys):
+    from service.cli import main
+
+    pair = tiny_bundle.pair_set.pairs[0]
+    truth = tmp_path / "truth.txt"
+    np.savetxt(truth, pair.T_target_source)
+    out = tmp_path / "result.json"
+    assert main(["register", str(pair.source), str(pair.target), "--bundle", str(tiny_bundle.dir), "--steps", "1",
+                 "--init", str(truth), "--gt", str(truth), "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert np.array(result["transform"]).shape == (4, 4) and len(result["steps"]) == 2
+    assert np.allclose(result["steps"][0]["transform"], pair.T_target_source)
+    assert result["model"]["name"] == "tiny" and "error_vs_gt" in result
+    assert main(["eval", "--method", "amr-onnx-2", "--pairs", str(tiny_bundle.pair_set.root), "--quiet",
+                 "--option", f"bundle={tiny_bundle.dir}"]) == 0
+    assert "RR=" in capsys.readouterr().out
