@@ -18,12 +18,13 @@ import time
 import numpy as np
 import torch
 
-from export.inference import register_with_model
+from export.networks import TorchStepNetworks
 from export.nn.backbone import count_parameters
 from export.train.base import BaseTrainer
 from export.train.config import ExperimentConfig
 from service.geometry import LGRConfig, grid_subsample
 from service.io.pairsets import load_pair_set
+from service.runtime.chain import ChainConfig, encode_cloud, run_chain
 
 
 def main() -> None:
@@ -40,6 +41,7 @@ def main() -> None:
     if args.checkpoint:
         trainer.load(args.checkpoint)
     model = trainer.model
+    model.eval()
     print(f"parameters: total {count_parameters(model):,}, backbone {count_parameters(model.backbone):,}, "
           f"transformer {count_parameters(model.transformer):,}")
     print(f"neighbour limits: {trainer.config.preprocess.neighbor_limits}")
@@ -57,19 +59,24 @@ def main() -> None:
           f"forward+backward+step {statistics.median(step_times[1:]):.2f} s per pair (median of {args.repeats})")
 
     pairs = load_pair_set(args.pairs).pairs[: args.repeats]
+    networks = TorchStepNetworks(model)
+    chain = ChainConfig(trainer.config.preprocess, LGRConfig())
     rows = []
     for pair in pairs:
         src, tgt = pair.load_source(), pair.load_target()
         n_src = len(grid_subsample(src, 0.025))
         start = time.perf_counter()
-        _, info = register_with_model(model, trainer.config.preprocess, LGRConfig(), src, tgt)
-        rows.append((n_src, time.perf_counter() - start, info["time_preprocess_s"], info["time_network_s"],
-                     info["time_lgr_s"], info["num_superpoints"][0]))
+        src_encoded = encode_cloud(networks, src, trainer.config.preprocess)
+        tgt_encoded = encode_cloud(networks, tgt, trainer.config.preprocess)
+        encode_s = time.perf_counter() - start
+        result = run_chain(networks, chain, src_encoded, tgt_encoded, schedule=())
+        rows.append((n_src, time.perf_counter() - start, encode_s, result.timings["chain_s"],
+                     len(src_encoded.points_c)))
     rows = np.array(rows)
     median = np.median(rows, axis=0)
     print(f"inference on {len(rows)} test pairs ({median[0]:.0f} points per cloud at 2.5 cm, "
-          f"{median[5]:.0f} superpoints): total {median[1]:.2f} s = preprocess {median[2]:.2f} + "
-          f"network {median[3]:.2f} + LGR {median[4]:.2f} (medians)")
+          f"{median[4]:.0f} superpoints): total {median[1]:.2f} s = preprocess + backbone of both clouds "
+          f"{median[2]:.2f} + head and LGR {median[3]:.2f} (medians)")
 
 
 if __name__ == "__main__":

@@ -15,31 +15,7 @@ DEFAULT_STEPS_DIR = CHECKPOINTS / "steps"
 
 def build_base_method(options: MethodOptions):
     """the base network (torch checkpoint) + numpy LGR; --option checkpoint=PATH"""
-    import torch
-
-    from service.geometry import LGRConfig
-
-    from .inference import register_with_model
-    from .nn.model import RegistrationModel
-    from .train.config import ExperimentConfig
-
-    path = Path(options.extra.get("checkpoint", DEFAULT_BASE_CHECKPOINT))
-    if not path.exists():
-        raise FileNotFoundError(f"no base checkpoint at {path}; train one with `amr train base`")
-    torch.set_num_threads(int(options.extra.get("threads", 1)))
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    config = ExperimentConfig.from_dict(state["config"])
-    model = RegistrationModel(config.model)
-    model.load_state_dict(state["model"])
-    model.eval()
-    lgr = LGRConfig()
-
-    def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
-        transform, info = register_with_model(model, config.preprocess, lgr, src_points, tgt_points,
-                                              options.voxel_size)
-        return MethodResult(transform, info)
-
-    return run
+    return _chain_method(options, "base")
 
 
 def _chain_method(options: MethodOptions, mode: str):
@@ -58,15 +34,18 @@ def _chain_method(options: MethodOptions, mode: str):
         raise FileNotFoundError(f"no base checkpoint at {base_path}; train one with `amr train base`")
     torch.set_num_threads(int(options.extra.get("threads", 1)))
     base, base_config = load_base(base_path)
-    heads, configs = load_step_heads(steps_dir, mode)
-    base_sha = file_sha256(base_path)
-    if any(c.base_sha256 != base_sha for c in configs):
-        raise ValueError(f"the step models in {steps_dir} were trained over another base model than {base_path}")
-    if mode == "amr" and steps > len(heads):
-        raise ValueError(f"amr-{steps} needs {steps} step models; {steps_dir} has {len(heads)}")
-    schedule = tuple(range(1, steps + 1)) if mode == "amr" else (1,) * steps
+    heads, configs, schedule = [], [], ()
+    if mode != "base":
+        heads, configs = load_step_heads(steps_dir, mode)
+        base_sha = file_sha256(base_path)
+        if any(c.base_sha256 != base_sha for c in configs):
+            raise ValueError(f"the step models in {steps_dir} were trained over another base model than {base_path}")
+        if mode == "amr" and steps > len(heads):
+            raise ValueError(f"amr-{steps} needs {steps} step models; {steps_dir} has {len(heads)}")
+        schedule = tuple(range(1, steps + 1)) if mode == "amr" else (1,) * steps
     networks = TorchStepNetworks(base, heads)
-    chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=configs[0].steps.anchor_radius,
+    anchor_radius = configs[0].steps.anchor_radius if configs else 0.0375
+    chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=anchor_radius,
                         stop_rotation_deg=float(options.extra.get("stop_rotation_deg", 0.05)),
                         stop_translation=float(options.extra.get("stop_translation", 0.002)))
     prior = options.extra.get("prior", "base")

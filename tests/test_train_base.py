@@ -7,10 +7,11 @@ import pytest
 from tiny import make_tiny_pair_set, tiny_config
 
 from export.data.samples import PairSampleSource
-from export.inference import register_with_model
+from export.networks import TorchStepNetworks
 from export.train.base import BaseTrainer
 from export.train.config import ExperimentConfig
-from service.geometry import LGRConfig, apply
+from service.geometry import apply
+from service.runtime.chain import ChainConfig, register_pair
 
 
 @pytest.fixture
@@ -64,10 +65,16 @@ def test_samples_are_a_pure_function_of_the_iteration(tiny_pair_set):
 def test_inference_needs_no_ground_truth_and_returns_a_rigid_transform(tiny_pair_set, tmp_path):
     trainer = BaseTrainer(tiny_config(), tiny_pair_set, None, tmp_path / "run")
     pair = tiny_pair_set.pairs[0]
-    transform, info = register_with_model(trainer.model, trainer.config.preprocess, LGRConfig(),
-                                          pair.load_source(), pair.load_target())
-    assert transform.shape == (4, 4) and np.isclose(np.linalg.det(transform[:3, :3]), 1.0)
-    assert info["num_node_correspondences"] > 0
+    networks = TorchStepNetworks(trainer.model)
+    result = register_pair(networks, ChainConfig(trainer.config.preprocess), pair.load_source(), pair.load_target(),
+                           schedule=())
+    assert result.transform.shape == (4, 4) and np.isclose(np.linalg.det(result.transform[:3, :3]), 1.0)
+    assert result.steps[0].num_correspondences > 0
+    record = trainer.validate() if trainer.val_set else None
+    assert record is None
+    trainer.val_set = tiny_pair_set
+    record = trainer.validate()
+    assert record["val_pairs"] == 1 and 0.0 <= record["val_pir"] <= 1.0 and "val_rr_prior" not in record
 
 
 def test_config_round_trips_through_json():
@@ -86,14 +93,15 @@ def test_amr_base_method_runs_a_checkpoint_through_the_registry(tiny_pair_set, t
     method = build_method("amr-base", MethodOptions(voxel_size=0.025, extra={"checkpoint": str(checkpoint)}))
     pair = tiny_pair_set.pairs[0]
     result = method(pair.load_source(), pair.load_target())
-    assert result.transform.shape == (4, 4) and "time_network_s" in result.info
+    assert result.transform.shape == (4, 4) and "time_encode_s" in result.info
     with pytest.raises(FileNotFoundError, match="amr train base"):
         build_method("amr-base", MethodOptions(extra={"checkpoint": str(tmp_path / "missing.pt")}))
 
 
 def test_ground_truth_match_ratios_separate_the_truth_from_a_wrong_transform(tiny_pair_set):
-    from export.inference import ScaledFrame, ground_truth_match_ratios, transform_to_model_units
+    from export.train.validation import ground_truth_match_ratios
     from service.geometry import Correspondences, node_correspondences, prepare_cloud
+    from service.geometry.frames import ScaledFrame, transform_to_model_units
 
     config = tiny_config().with_neighbor_limits((30, 30, 30))
     pair = tiny_pair_set.pairs[0]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
@@ -12,19 +11,18 @@ import torch
 from service.geometry import (
     LGRConfig,
     calibrate_neighbor_limits,
-    registration_rmse,
-    relative_rotation_error,
-    relative_translation_error,
     voxelise,
 )
 from service.io.pairsets import PairSet, load_pair_set
+from service.runtime.chain import ChainConfig, encode_cloud
 
 from ..data.samples import PairSampleSource, TrainingSample
-from ..inference import register_with_model
+from ..networks import TorchStepNetworks
 from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss, fine_matching_labels
 from ..nn.model import CloudTensors, RegistrationModel
 from .config import ExperimentConfig
 from .loop import CHECKPOINT_NAME, StepLosses, Trainer
+from .validation import summarise_validation, validate_step
 
 
 def sample_train_node_corr(
@@ -97,34 +95,18 @@ class BaseTrainer(Trainer):
         return StepLosses(float(loss_c.detach()), float(loss_f.detach()), float(loss.detach()))
 
     def validate(self) -> dict:
-        """Registers the first validation pairs with the current model: RR (RMSE < 0.2 m) and medians."""
+        """Registers the first validation pairs with the current model through the serving chain."""
         if self.val_set is None:
             return {}
-        rows = []
+        networks = TorchStepNetworks(self.model)  # sets eval mode; train_step sets train mode back
+        chain = ChainConfig(self.config.preprocess, self.lgr)
         start = time.perf_counter()
+        rows = []
         for pair in self.val_set.pairs[: self.config.optim.validation_pairs]:
-            src, tgt = pair.load_source(), pair.load_target()
-            gt = pair.T_target_source
-            est, info = register_with_model(self.model, self.config.preprocess, self.lgr, src, tgt,
-                                            gt_transform=gt,
-                                            positive_radius=self.config.model.loss.positive_radius)
-            rows.append((registration_rmse(src, est, gt), relative_rotation_error(est, gt),
-                         relative_translation_error(est, gt), info.get("inlier_ratio", 0.0),
-                         info["gt_patch_inlier_ratio"], info["gt_inlier_ratio"]))
-        rmse, rre, rte, ir, gt_pir, gt_ir = (np.array(c) for c in zip(*rows, strict=True))
-        ok = rmse < 0.2
-        return {
-            "val_rr": float(ok.mean()),
-            "val_rre_med": float(np.median(rre[ok])) if ok.any() else math.nan,
-            "val_rte_med": float(np.median(rte[ok])) if ok.any() else math.nan,
-            "val_inlier_ratio": float(np.mean(ir)),
-            # against the ground truth: superpoint matches whose patches overlap (PIR), fine
-            # correspondences within the acceptance radius (IR); GeoTransformer's diagnostics
-            "val_pir": float(np.mean(gt_pir)),
-            "val_ir": float(np.mean(gt_ir)),
-            "val_pairs": len(rows),
-            "val_time_s": time.perf_counter() - start,
-        }
+            src = encode_cloud(networks, pair.load_source(), self.config.preprocess)
+            tgt = encode_cloud(networks, pair.load_target(), self.config.preprocess)
+            rows.append(validate_step(networks, chain, 0, pair, src, tgt, self.config.model.loss.positive_radius))
+        return summarise_validation(rows, time.perf_counter() - start)
 
     def samples(self):
         optim = self.config.optim

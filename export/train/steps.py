@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -31,15 +30,11 @@ from service.geometry import (
     matched_point_mask,
     node_correspondences,
     patch_anchor_mask,
-    registration_rmse,
-    relative_rotation_error,
-    relative_translation_error,
 )
-from service.geometry.frames import transform_to_data_units, transform_to_model_units
+from service.geometry.frames import transform_to_model_units
 from service.io.pairsets import Pair, PairSet, load_pair_set
-from service.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, register_step, run_chain
+from service.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, run_chain
 
-from ..inference import ground_truth_match_ratios
 from ..networks import TorchStepNetworks, head_inputs, step_index_for
 from ..nn.config import ModelConfig
 from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss, fine_matching_labels
@@ -48,6 +43,7 @@ from .base import sample_train_node_corr
 from .config import ExperimentConfig, OptimConfig
 from .degradation import DEGRADATION_KINDS, degrade, group_levels, sample_level
 from .loop import CHECKPOINT_NAME, StepLosses, Trainer
+from .validation import summarise_validation, validate_step
 
 STEP_MODES = ("amr", "peal")
 
@@ -401,48 +397,21 @@ class StepTrainer(Trainer):
         networks = TorchStepNetworks(self.base, [self.model] * self.config.step_model)
         chain = ChainConfig(self.config.preprocess, self.lgr, anchor_radius=steps.anchor_radius)
         tau = self.validation_level()
-        positive_radius = self.config.model.loss.positive_radius
-        rows = []
         start = time.perf_counter()
+        rows = []
         for i, pair in enumerate(self.val_set.pairs[: self.config.optim.validation_pairs]):
             src, tgt = self.features.pair(pair)
-            truth_data = np.asarray(pair.T_target_source, dtype=np.float64)
-            truth = transform_to_model_units(truth_data, src.frame, tgt.frame)
+            truth = transform_to_model_units(pair.T_target_source, src.frame, tgt.frame)
             base_prior = transform_to_model_units(self.val_priors.get(pair), src.frame, tgt.frame)
             prior = degrade(base_prior, truth, tau, steps.num_levels, steps.degradation,
                             np.random.default_rng([17, i]))
-            output = register_step(networks, chain, self.config.step_model, src, tgt, prior)
-            estimate = output.result.transform if output.result is not None else prior
-            est_data = transform_to_data_units(estimate, src.frame, tgt.frame)
-            prior_data = transform_to_data_units(prior, src.frame, tgt.frame)
-            ratios = ground_truth_match_ratios(
-                src.points_f, tgt.points_f, src.patches, tgt.patches, output.matches.src_node_corr,
-                output.matches.tgt_node_corr, output.correspondences, truth, positive_radius,
-                self.lgr.acceptance_radius,
-            )
-            src_points = pair.load_source()
-            rows.append((registration_rmse(src_points, est_data, truth_data),
-                         registration_rmse(src_points, prior_data, truth_data),
-                         relative_rotation_error(est_data, truth_data),
-                         relative_translation_error(est_data, truth_data),
-                         ratios["gt_patch_inlier_ratio"], ratios["gt_inlier_ratio"]))
+            rows.append(validate_step(networks, chain, self.config.step_model, pair, src, tgt,
+                                      self.config.model.loss.positive_radius, prior))
             for cloud in (src, tgt):
                 cloud.cache.clear()
         self.val_priors.save()
-        rmse, prior_rmse, rre, rte, pir, ir = (np.array(c) for c in zip(*rows, strict=True))
-        ok = rmse < 0.2
-        return {
-            "val_rr": float(ok.mean()),
-            "val_rr_prior": float((prior_rmse < 0.2).mean()),
-            "val_rre_med": float(np.median(rre[ok])) if ok.any() else math.nan,
-            "val_rte_med": float(np.median(rte[ok])) if ok.any() else math.nan,
-            "val_pir": float(np.mean(pir)),
-            "val_ir": float(np.mean(ir)),
-            "val_tau": tau,
-            "val_pairs": len(rows),
-            "val_time_s": time.perf_counter() - start,
-            "anchors_from_truth": self.anchors_from_truth,
-        }
+        return {**summarise_validation(rows, time.perf_counter() - start), "val_tau": tau,
+                "anchors_from_truth": self.anchors_from_truth}
 
 
 # ---------------------------------------------------------------------- command
