@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -418,3 +419,27 @@ def test_exported_angle_formula_matches_float64_reference(tmp_path):
     a64, b64 = a.double().numpy(), b.double().numpy()
     reference = np.arctan2(np.linalg.norm(np.cross(a64, b64), axis=-1), np.sum(a64 * b64, -1))
     assert np.abs(np.degrees(angle.astype(np.float64) - reference)).max() < 1e-4
+
+
+def test_factored_structure_embedding_equals_the_materialised_one_with_gradients():
+    torch.manual_seed(0)
+    config = TransformerConfig(input_dim=16, hidden_dim=32, output_dim=32, num_heads=4, reduction="mean",
+                               sinusoid_dim=8, blocks=("self", "cross", "self"))
+    model = GeometricTransformer(config)
+    src_points, tgt_points, src_feats, tgt_feats = transformer_inputs(11, 2)  # 2 < angle_k + 1 too
+    factored = model.compute_embedding(src_points)
+    assert factored.codes.shape == (11, 11, 2 * 8 + 1)
+    assert torch.allclose(factored.materialise(), model.embedding(src_points), atol=1e-5)
+    out_factored = model(src_points, tgt_points, src_feats, tgt_feats)
+    out_plain = model(src_points, tgt_points, src_feats, tgt_feats, model.embedding(src_points),
+                      model.embedding(tgt_points))
+    for a, b in zip(out_factored, out_plain, strict=True):
+        assert torch.allclose(a, b, atol=1e-5)
+    grads = []
+    for outputs in (out_factored, out_plain):
+        model.zero_grad()
+        (outputs[0].square().sum() + outputs[1].sum()).backward(retain_graph=True)
+        grads.append(torch.cat([p.grad.flatten() for p in model.embedding.parameters()]))
+    assert torch.allclose(grads[0], grads[1], atol=1e-4)
+    with pytest.raises(ValueError, match="mean"):
+        GeometricTransformer(dataclasses.replace(config, reduction="max")).embedding.codes(src_points)

@@ -137,3 +137,12 @@ def test_optim_override_on_resume_changes_the_learning_rate_and_is_logged(tiny_p
     assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(2e-3 * 0.125)
     with pytest.raises(ValueError, match="unknown optim"):
         trainer.override_optim(learnin_rate=1.0)
+
+
+def test_parameter_order_is_backbone_first_as_checkpoints_expect():
+    from export.nn.model import RegistrationModel
+
+    names = [name for name, _ in RegistrationModel(tiny_config().model).named_parameters()]
+    assert names[0].startswith("backbone.") and names[-1].startswith("optimal_transport.")
+    first_head = next(i for i, n in enumerate(names) if not n.startswith("backbone."))
+    assert all(not n.startswith("backbone.") for n in names[first_head:])

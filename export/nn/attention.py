@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .embedding import LinearPositionEmbedding
+
 MASK_VALUE = -1e9
 
 
@@ -128,12 +130,22 @@ class RPEMultiHeadAttention(_MultiHeadBase):
         super().__init__(d_model, num_heads, dropout)
         self.proj_p = nn.Linear(d_model, d_model)
 
-    def position_scores(self, q: Tensor, position_states: Tensor) -> Tensor:
-        """(H, N, d/H) split queries, (N, M, d) embedding -> (H, N, M) scores q . proj_p(r)."""
+    def position_scores(self, q: Tensor, position_states: Tensor | LinearPositionEmbedding) -> Tensor:
+        """(H, N, d/H) split queries, (N, M, d) embedding or its factored form -> (H, N, M)
+        scores q . proj_p(r).
+
+        Factored, r = E c + e: q_h . (W_h (E c + e) + b_h) = (E^T W_h^T q_h) . c + q_h . (W_h e
+        + b_h), so the scores cost N M c H and the (N, M, d) embedding is never built.
+        """
         weight = self.proj_p.weight.view(self.num_heads, self.d_head, self.d_model)  # W_h
         bias = self.proj_p.bias.view(self.num_heads, self.d_head, 1)  # b_h
         q_in_embedding_space = torch.matmul(q, weight)  # (H, N, d): W_h^T q_h
         bias_scores = torch.matmul(q, bias)  # (H, N, 1)
+        if isinstance(position_states, LinearPositionEmbedding):
+            q_in_code_space = torch.matmul(q_in_embedding_space, position_states.weight)  # (H, N, c)
+            bias_scores = bias_scores + torch.matmul(q_in_embedding_space, position_states.bias.unsqueeze(1))
+            scores = torch.matmul(position_states.codes, q_in_code_space.permute(1, 2, 0))  # (N, M, H)
+            return scores.permute(2, 0, 1) + bias_scores
         # Batched over n: r_n (M, d) @ (d, H) -> (N, M, H).
         scores = torch.matmul(position_states, q_in_embedding_space.permute(1, 2, 0))
         return scores.permute(2, 0, 1) + bias_scores

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
@@ -182,6 +183,25 @@ def structure_indices(
     return distance_indices, angle_indices, neighbour_weights
 
 
+@dataclass
+class LinearPositionEmbedding:
+    """A structure embedding kept in factored form: r_ij = weight @ codes_ij + bias.
+
+    codes: (N, M, c) weight-free codes (sinusoids of distances and of the mean over the k
+    angles); weight: (d, c); bias: (d,). Attention folds `weight` into its queries, so the
+    (N, M, d) embedding is never built, and the codes, which depend on the geometry alone,
+    can be computed once per scan and shared by every model that reads them.
+    """
+
+    codes: Tensor
+    weight: Tensor
+    bias: Tensor
+
+    def materialise(self) -> Tensor:
+        """(N, M, d): the embedding itself (for tests and the unfolded path)."""
+        return self.codes @ self.weight.T + self.bias
+
+
 class GeometricStructureEmbedding(nn.Module):
     """Pairwise geometric structure embedding of the superpoints of one cloud.
 
@@ -283,6 +303,34 @@ class GeometricStructureEmbedding(nn.Module):
         for start in starts:
             output[start : start + chunk] = self._rows(*(x[start : start + chunk] for x in inputs))
         return output
+
+    @property
+    def linear(self) -> bool:
+        """With the mean over the k angles the embedding is linear in weight-free codes."""
+        return self.reduction == "mean"
+
+    def codes(self, points: Tensor) -> Tensor:
+        """(N, 3) superpoints -> (N, N, 2 s + 1) codes, s = sinusoid_dim ("mean" reduction only):
+        [sin(d_ij), weighted mean over k of sin(angle_ijk), has_neighbour_i]."""
+        if not self.linear:
+            raise ValueError("only the mean reduction is linear in its codes")
+        distance_indices, angle_indices, neighbour_weights = self.indices(points)
+        distance_codes = sinusoidal_embedding(distance_indices, self.sinusoid_dim)  # (N, N, s)
+        weights = neighbour_weights.unsqueeze(1).unsqueeze(-1)  # (N, 1, k, 1)
+        angle_codes = (sinusoidal_embedding(angle_indices, self.sinusoid_dim) * weights).sum(2)  # (N, N, s)
+        has_neighbour = neighbour_weights.sum(1).view(-1, 1, 1).expand(-1, distance_indices.shape[1], 1)
+        return torch.cat([distance_codes, angle_codes, has_neighbour], dim=-1)
+
+    def code_weights(self) -> tuple[Tensor, Tensor]:
+        """(weight (d, 2 s + 1), bias (d,)) with embedding = codes @ weight.T + bias; the angular
+        bias applies only where a point has neighbours, hence its column of the codes."""
+        weight = torch.cat([self.proj_d.weight, self.proj_a.weight, self.proj_a.bias.unsqueeze(1)], dim=1)
+        return weight, self.proj_d.bias
+
+    def factored(self, points: Tensor, codes: Tensor | None = None) -> LinearPositionEmbedding:
+        """The embedding of (N, 3) points in factored form; codes (N, N, c) may be passed in."""
+        weight, bias = self.code_weights()
+        return LinearPositionEmbedding(self.codes(points) if codes is None else codes, weight, bias)
 
     def forward(self, points: Tensor) -> Tensor:
         """(N, 3) superpoints of one cloud -> (N, N, d) structure embedding."""

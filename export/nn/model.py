@@ -118,6 +118,9 @@ class MatchingHead(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
+        self.build_head(config)
+
+    def build_head(self, config: ModelConfig) -> None:
         self.transformer = GeometricTransformer(config.transformer)
         self.coarse_matching = SuperPointMatching(
             config.matching.num_correspondences, config.matching.dual_normalization
@@ -203,8 +206,11 @@ class RegistrationModel(MatchingHead):
     """
 
     def __init__(self, config: ModelConfig) -> None:
-        super().__init__(config)
+        # The backbone is registered first: optimiser states (checkpoints) follow parameter order.
+        nn.Module.__init__(self)
+        self.config = config
         self.backbone = KPConvFPN(config.backbone)
+        self.build_head(config)
 
     def encode(self, cloud: CloudTensors) -> tuple[torch.Tensor, torch.Tensor]:
         """Backbone of one cloud: (feats_c (M, C_c), feats_f (N, C_f)); independent of any partner."""

@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from .attention import RPETransformerLayer, TransformerLayer
 from .config import TransformerConfig
-from .embedding import GeometricStructureEmbedding
+from .embedding import GeometricStructureEmbedding, LinearPositionEmbedding
 
 # One-way attention options that the cross block implements.
 ONE_WAY_KINDS: frozenset[str] = frozenset({"self", "cross"})
@@ -44,12 +44,13 @@ ONE_WAY_KINDS: frozenset[str] = frozenset({"self", "cross"})
 class BlockContext:
     """Per-forward inputs every block may read.
 
-    src_embedding: (N, N, d), tgt_embedding: (M, M, d) structure embeddings.
+    src_embedding: (N, N, d), tgt_embedding: (M, M, d) structure embeddings, or their factored
+        forms (`LinearPositionEmbedding`).
     src_anchor_mask: optional (N,) bool, tgt_anchor_mask: optional (M,) bool (True = anchor).
     """
 
-    src_embedding: Tensor
-    tgt_embedding: Tensor
+    src_embedding: Tensor | LinearPositionEmbedding
+    tgt_embedding: Tensor | LinearPositionEmbedding
     src_anchor_mask: Tensor | None = None
     tgt_anchor_mask: Tensor | None = None
 
@@ -215,8 +216,12 @@ class GeometricTransformer(nn.Module):
             if config.num_steps > 0 else None
         )
 
-    def compute_embedding(self, points_c: Tensor) -> Tensor:
-        """(N, 3) superpoints of one cloud -> (N, N, d) structure embedding (cacheable per scan)."""
+    def compute_embedding(self, points_c: Tensor, codes: Tensor | None = None):
+        """(N, 3) superpoints of one cloud -> its structure embedding: factored (never built as
+        (N, N, d)) when the embedding is linear in its codes (mean reduction), else (N, N, d).
+        codes: optional precomputed `embedding.codes(points_c)` (weight-free, cacheable per scan)."""
+        if self.embedding.linear:
+            return self.embedding.factored(points_c, codes)
         return self.embedding(points_c)
 
     def forward(
@@ -235,8 +240,8 @@ class GeometricTransformer(nn.Module):
         Args:
             src_points_c: (N, 3), tgt_points_c: (M, 3) superpoints.
             src_feats_c: (N, C), tgt_feats_c: (M, C) backbone features, C = config.input_dim.
-            src_embedding: optional precomputed (N, N, d) structure embedding (else computed
-                from src_points_c); tgt_embedding likewise (M, M, d).
+            src_embedding: optional precomputed structure embedding, (N, N, d) or factored
+                (`compute_embedding`), else computed from src_points_c; tgt_embedding likewise.
             src_anchor_mask: optional (N,) bool, tgt_anchor_mask: optional (M,) bool (True =
                 anchor); required when config.one_way is not empty.
             step_index: () long step k, required when config.num_steps > 0.

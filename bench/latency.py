@@ -1,0 +1,98 @@
+"""Time per pair of the registration methods, side by side in one run, on 3DMatch-size fragments.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/latency.py --pairs data/benchmarks/synth-match/test \\
+        --bundle models/indoor [--checkpoint export/checkpoints/base/latest.pt] \\
+        [--steps-dir export/checkpoints/steps] [--num-pairs 5] [--threads 1]
+
+3DMatch fragments hold about 20k points at 2.5 cm; synthetic fragments hold about 13k, so each
+cloud here is a fragment merged with a neighbouring fragment of its scene (moved by their
+poses) and sampled at 2.5 cm, which gives about 20k points. Every method runs on every pair before the next
+pair, so a change in machine load hits all of them alike; the table gives medians and the ratio
+to the first method. Methods whose models are missing are skipped with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.evaluation.methods import MethodOptions, build_method
+from service.geometry import apply, compose, grid_subsample, invert, registration_rmse
+from service.io.pairsets import load_pair_set
+
+
+def merged_fragment(root: Path, path: Path, partner: Path, fragments: dict, voxel: float) -> np.ndarray:
+    """The fragment at `path` (N, 3 metres, its own frame) with the nearest other fragment of its
+    scene (by index, not the pair's partner) moved into its frame, sampled at `voxel`."""
+    key, partner_key = str(Path(path).relative_to(root)), str(Path(partner).relative_to(root))
+    meta = fragments[key]
+    points = np.load(path)
+    others = [k for k, m in fragments.items() if m["scene"] == meta["scene"] and k not in (key, partner_key)]
+    if others:
+        other = min(others, key=lambda k: abs(fragments[k]["fragment"] - meta["fragment"]))
+        pose, other_pose = np.array(meta["pose_in_scene"]), np.array(fragments[other]["pose_in_scene"])
+        points = np.concatenate([points, apply(compose(invert(pose), other_pose), np.load(root / other))])
+    return grid_subsample(points.astype(np.float32), voxel).astype(np.float64)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs", type=Path, required=True, help="a synthetic pair set (amr synth)")
+    parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
+    parser.add_argument("--checkpoint", type=Path, help="torch base checkpoint (default: the export default)")
+    parser.add_argument("--steps-dir", type=Path, help="torch step models (default: the export default)")
+    parser.add_argument("--num-pairs", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--methods", default="amr-onnx-5,amr-onnx-1,amr-onnx-0,amr-5,amr-base,fpfh-ransac-icp")
+    args = parser.parse_args()
+
+    pair_set = load_pair_set(args.pairs)
+    fragments = json.loads((pair_set.root / "fragments.json").read_text())
+    if isinstance(fragments, dict) and "fragments" in fragments:
+        fragments = fragments["fragments"]
+    torch_extra = {"threads": args.threads}
+    if args.checkpoint:
+        torch_extra["checkpoint"] = str(args.checkpoint)
+    if args.steps_dir:
+        torch_extra["steps_dir"] = str(args.steps_dir)
+    methods = {}
+    for name in args.methods.split(","):
+        extra = {"bundle": str(args.bundle), "threads": args.threads} if name.startswith("amr-onnx") else (
+            dict(torch_extra) if name.startswith(("amr-", "peal-")) else {})
+        try:
+            methods[name] = build_method(name, MethodOptions(voxel_size=0.025, extra=extra))
+        except Exception as exc:  # a missing bundle or checkpoint skips the method, with the reason
+            print(f"skipped {name}: {exc}")
+    times: dict[str, list[float]] = {name: [] for name in methods}
+    rmse: dict[str, list[float]] = {name: [] for name in methods}
+    sizes = []
+    for pair in pair_set.pairs[: args.num_pairs]:
+        src = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
+        tgt = merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025)
+        sizes += [len(src), len(tgt)]
+        for name, method in methods.items():
+            start = time.perf_counter()
+            result = method(src, tgt)
+            times[name].append(time.perf_counter() - start)
+            rmse[name].append(registration_rmse(src, result.transform, pair.T_target_source))
+    print(f"{len(sizes) // 2} pairs, {int(np.median(sizes))} points per cloud at 2.5 cm (median; "
+          f"{min(sizes)}-{max(sizes)}), {args.threads} thread(s)")
+    if not times:
+        return
+    first = next(iter(times))
+    print(f"{'method':<18} {'median s':>9} {'min s':>7} {'max s':>7} {'x ' + first:>16} {'RR (RMSE<0.2)':>14}")
+    reference = statistics.median(times[first])
+    for name, values in times.items():
+        median = statistics.median(values)
+        success = np.mean(np.array(rmse[name]) < 0.2)
+        print(f"{name:<18} {median:>9.2f} {min(values):>7.2f} {max(values):>7.2f} {median / reference:>16.2f} "
+              f"{success:>14.0%}")
+
+
+if __name__ == "__main__":
+    main()
