@@ -27,11 +27,11 @@ test: setup
 lint: setup
 	$(VENV)/bin/ruff check service export tests bench
 
-# Until the HTTP service exists (issue 7), `serve` registers the bundled example
-# pair with the best classical method and prints the result.
+# The HTTP API on the shipped bundle (settings: AMR_* variables, see docs/API.md).
+HOST ?= 127.0.0.1
+PORT ?= 8000
 serve: setup
-	$(VENV)/bin/amr register examples/bunny/source.npy examples/bunny/target.npy \
-		--voxel-size 0.002 --gt examples/bunny/T_target_source.txt
+	$(VENV)/bin/amr serve --bundle models/indoor --host $(HOST) --port $(PORT)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

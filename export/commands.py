@@ -29,6 +29,9 @@ def add_train_command(subparsers) -> None:
     base.add_argument("--iterations", type=int, help="override the configured total iterations")
     base.add_argument("--optim", action="append", metavar="KEY=VALUE",
                       help="change an optim setting (on resume: from here on), e.g. learning_rate=1e-3")
+    base.add_argument("--model", action="append", metavar="SECTION.KEY=VALUE",
+                      help="change a parameter-free model setting (matching.*, loss.*) from here on, "
+                           "e.g. matching.sinkhorn_iterations=20")
     base.add_argument("--max-hours", type=float, help="stop (with a checkpoint) after this much wall time")
 
     def run(args):
@@ -52,6 +55,7 @@ def add_train_command(subparsers) -> None:
                        help="one-way attention kinds: self,cross (AMR), self (PEAL), cross, or none")
     steps.add_argument("--no-step-conditioning", action="store_true", help="leave out the step embedding")
     steps.add_argument("--iterations", type=int, default=1000, help="iterations per step model")
+    steps.add_argument("--max-pairs", type=int, help="train on the first N pairs only (pilots, tests)")
     steps.add_argument("--optim-config", type=Path, help="JSON of OptimConfig fields (else from the base run)")
     steps.add_argument("--optim", action="append", metavar="KEY=VALUE", help="change an optim setting")
     steps.add_argument("--cache", type=Path, default=Path("runs/cache"),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -150,7 +151,6 @@ def _read_transform(path: Path) -> np.ndarray:
 
 
 def _run_register(args) -> int:
-    import os
     import time
 
     from .geometry import relative_rotation_error, relative_translation_error
@@ -167,8 +167,7 @@ def _run_register(args) -> int:
     else:
         from .runtime.runtime import RegistrationOptions, Runtime
 
-        bundle = args.bundle or (Path(os.environ["AMR_BUNDLE"]) if os.environ.get("AMR_BUNDLE") else None)
-        runtime = Runtime.load(bundle, threads=args.threads)
+        runtime = Runtime.load(_bundle_dir(args), threads=args.threads)
         options = RegistrationOptions(steps=args.steps, voxel_size=args.voxel_size, unit_scale=args.unit_scale,
                                       init=_read_transform(args.init) if args.init else None, refine=args.refine)
         registration = runtime.register(src, tgt, options)
@@ -195,6 +194,69 @@ def _run_register(args) -> int:
     return 0
 
 
+def _add_batch(subparsers) -> None:
+    p = subparsers.add_parser("batch", help="register the scans of a folder pair by pair, each scan encoded once")
+    p.add_argument("scans", type=Path, help="folder of scans (PLY, PCD, XYZ/TXT/CSV or NPY), in name order")
+    p.add_argument("--out", type=Path, required=True,
+                   help="results, one JSON line per pair, appended as each completes; a rerun skips finished pairs")
+    p.add_argument("--pairs", default="consecutive",
+                   help="consecutive (i, i+1; default), all (i < j), or a text file of `source target` scan "
+                        "names, one pair per line")
+    p.add_argument("--workers", type=int, help="worker processes (default: CPU count / --threads; 1 = in process)")
+    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
+    p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
+    units = p.add_mutually_exclusive_group()
+    units.add_argument("--voxel-size", type=float,
+                       help="the scans' equivalent of 2.5 cm, in their units (default: metres, 0.025)")
+    units.add_argument("--unit-scale", type=float, help="metres per unit of the scans (0.001 for millimetres)")
+    p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker (default 1)")
+    p.add_argument("--merged", type=Path, help="also write the scans merged in the first scan's frame, "
+                                               "voxel-downsampled (consecutive pairs only)")
+    p.add_argument("--retry-errors", action="store_true", help="run the pairs the results file records as errors again")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=_run_batch)
+
+
+def _bundle_dir(args) -> Path | None:
+    return args.bundle or (Path(os.environ["AMR_BUNDLE"]) if os.environ.get("AMR_BUNDLE") else None)
+
+
+def _run_batch(args) -> int:
+    from .runtime.batch import run_batch
+    from .runtime.bundle import BundleError
+    from .runtime.runtime import RegistrationOptions
+
+    options = RegistrationOptions(steps=args.steps, voxel_size=args.voxel_size, unit_scale=args.unit_scale,
+                                  refine=args.refine)
+    workers = args.workers or max(1, (os.cpu_count() or 1) // max(args.threads, 1))
+    try:
+        summary = run_batch(args.scans, args.out, args.pairs, _bundle_dir(args), options, workers=workers,
+                            threads=args.threads, merged=args.merged, quiet=args.quiet,
+                            retry_errors=args.retry_errors)
+    except BundleError as exc:
+        print(f"amr batch: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary.to_dict(), indent=1))
+    return 1 if summary.failed else 0
+
+
+def _add_serve(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the HTTP API (settings: AMR_* variables, see docs/API.md)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes, each with the model")
+    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    p.set_defaults(func=_run_serve)
+
+
+def _run_serve(args) -> int:
+    from .api.server import serve
+
+    return serve(args.host, args.port, args.workers, args.bundle, args.log_level)
+
+
 def _add_plugin_commands(subparsers) -> None:
     """Subcommands other packages contribute through the `amr.commands` entry point group.
 
@@ -219,18 +281,19 @@ def _missing(command: str, exc: Exception) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="amr", description="AMR point cloud registration")
     subparsers = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_register, _add_eval, _add_methods, _add_plugin_commands):
+    for add in (_add_register, _add_batch, _add_serve, _add_eval, _add_methods, _add_plugin_commands):
         add(subparsers)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from .io.errors import PointCloudError
+    from .runtime.bundle import BundleError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (PointCloudError, FileNotFoundError, KeyError, ValueError) as exc:
+    except (PointCloudError, BundleError, FileNotFoundError, KeyError, ValueError) as exc:
         print(f"amr {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

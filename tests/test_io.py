@@ -472,3 +472,18 @@ def test_errors_are_value_errors_with_codes():
     ]:
         assert issubclass(error, PointCloudError) and issubclass(error, ValueError)
         assert (error.code, error.http_status) == (code, status)
+
+
+def test_georeferenced_float64_scans_are_not_called_lines_but_float32_noise_is_tolerated(rng):
+    from service.io import validate_points
+
+    local = rng.uniform(0, 1, (500, 3)) * [0.9, 0.7, 0.5]  # a small patch of a survey
+    far = local + [6.2e5, 5.1e6, 300.0]  # UTM-like coordinates in float64
+    assert validate_points(far).shape == (500, 3)
+    # a true line stays a line at that offset, in float32 (rounded to ~0.5 m there) as in float64
+    t = rng.uniform(0, 10, 500)[:, None]
+    line = [6.2e5, 5.1e6, 300.0] + t * [1.0, 2.0, 0.5]
+    with pytest.raises(InvalidPointCloudError, match="one line"):
+        validate_points(line)
+    with pytest.raises(InvalidPointCloudError, match="one line"):
+        validate_points(line.astype(np.float32))

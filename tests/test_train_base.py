@@ -146,3 +146,17 @@ def test_parameter_order_is_backbone_first_as_checkpoints_expect():
     assert names[0].startswith("backbone.") and names[-1].startswith("optimal_transport.")
     first_head = next(i for i, n in enumerate(names) if not n.startswith("backbone."))
     assert all(not n.startswith("backbone.") for n in names[first_head:])
+
+
+def test_model_override_changes_a_parameter_free_setting_and_survives_resume(tiny_pair_set, tmp_path):
+    trainer = BaseTrainer(tiny_config(iterations=1), tiny_pair_set, None, tmp_path / "a")
+    trainer.run()
+    trainer.apply_model_arguments(["matching.sinkhorn_iterations=7", "loss.log_scale=16"])
+    assert trainer.model.optimal_transport.num_iterations == 7 and trainer.coarse_loss.log_scale == 16
+    assert trainer.history[-1]["event"] == "model_override"
+    checkpoint = trainer.save()
+    resumed = BaseTrainer(tiny_config(iterations=1), tiny_pair_set, None, tmp_path / "b")
+    resumed.load(checkpoint)
+    assert resumed.model.optimal_transport.num_iterations == 7 and resumed.coarse_loss.log_scale == 16
+    with pytest.raises(ValueError, match="SECTION.KEY"):
+        resumed.apply_model_arguments(["transformer.hidden_dim=8"])

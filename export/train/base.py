@@ -60,8 +60,10 @@ class BaseTrainer(Trainer):
                                          config.preprocess.init_radius_factor)
 
     def check_resumable(self, saved: ExperimentConfig) -> None:
-        if saved.model != self.config.model:
-            raise ValueError("the checkpoint's model configuration differs from this run's")
+        # matching and loss settings may differ: a run can override them (apply_model_arguments)
+        if (saved.model.backbone, saved.model.transformer) != (self.config.model.backbone,
+                                                                self.config.model.transformer):
+            raise ValueError("the checkpoint's network configuration differs from this run's")
 
     # ------------------------------------------------------------------ training
     def sample_source(self) -> PairSampleSource:
@@ -126,6 +128,7 @@ def run_train_base(args) -> int:
         trainer.load(args.resume)
         print(f"resumed from {args.resume} at iteration {trainer.iteration}", flush=True)
     trainer.apply_optim_arguments(args.optim)
+    trainer.apply_model_arguments(args.model)
     if args.iterations:
         trainer.config = type(trainer.config).from_dict(
             {**trainer.config.to_dict(), "optim": {**trainer.config.to_dict()["optim"], "iterations": args.iterations}}

@@ -100,7 +100,8 @@ class Trainer:
         state = torch.load(path, map_location="cpu", weights_only=False)
         saved = type(self.config).from_dict(state["config"])
         self.check_resumable(saved)
-        self.config = saved  # keeps what the run calibrated or recorded
+        self.config = saved  # keeps what the run calibrated, recorded or overrode
+        self.sync_model_settings()
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -143,6 +144,48 @@ class Trainer:
             changes[key] = value
         if changes:
             self.override_optim(**changes)
+
+    # Model settings a run may change on resume: they shape no parameter.
+    MODEL_OVERRIDABLE = {"matching": ("num_correspondences", "sinkhorn_iterations", "max_train_correspondences",
+                                      "positive_overlap"),
+                         "loss": ("positive_margin", "negative_margin", "positive_optimal", "negative_optimal",
+                                  "log_scale", "positive_overlap", "positive_radius", "weight_coarse",
+                                  "weight_fine")}
+
+    def sync_model_settings(self) -> None:
+        """Puts the configuration's parameter-free model settings into the modules holding them."""
+        from ..nn.losses import OverlapAwareCircleLoss
+
+        model_config = self.config.model
+        self.model.config = model_config
+        self.model.optimal_transport.num_iterations = model_config.matching.sinkhorn_iterations
+        self.model.coarse_matching.num_correspondences = model_config.matching.num_correspondences
+        self.coarse_loss = OverlapAwareCircleLoss(model_config.loss)
+
+    def apply_model_arguments(self, items: list[str] | None) -> None:
+        """`--model SECTION.KEY=VALUE` items (matching.* and loss.* only): applied from this
+        iteration on, to the configuration and the modules that hold them, and logged."""
+        if not items:
+            return
+        from dataclasses import replace
+
+        model_config = self.config.model
+        changes = {}
+        for item in items:
+            key, sep, value = item.partition("=")
+            section, _, field_name = key.partition(".")
+            if not sep or field_name not in self.MODEL_OVERRIDABLE.get(section, ()):
+                raise ValueError(f"--model takes SECTION.KEY=VALUE with one of {self.MODEL_OVERRIDABLE}, got {item!r}")
+            part = getattr(model_config, section)
+            cast = type(getattr(part, field_name))(value)
+            if cast != getattr(part, field_name):
+                model_config = replace(model_config, **{section: replace(part, **{field_name: cast})})
+                changes[key] = cast
+        if not changes:
+            return
+        self.config = replace(self.config, model=model_config)
+        self.sync_model_settings()
+        self.log({"iteration": self.iteration, "hours": self.elapsed_s / 3600, "event": "model_override", **changes})
 
     # ------------------------------------------------------------------ loop
     def log(self, record: dict) -> None:

@@ -447,6 +447,8 @@ def run_train_steps(args) -> int:
     features = FeatureStore(base, base_config.preprocess, base_sha, cache)
     chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=steps.anchor_radius)
     train_set = load_pair_set(args.data)
+    if args.max_pairs:
+        train_set = replace(train_set, pairs=train_set.pairs[: args.max_pairs])
     val_set = load_pair_set(args.val) if args.val else None
     train_priors = PriorStore(features, chain, cache, pair_set_key(args.data))
     val_priors = PriorStore(features, chain, cache, pair_set_key(args.val)) if val_set else None

@@ -13,9 +13,12 @@ IDENTICAL_RTOL = 1e-9
 # A cloud whose second principal spread is below LINE_RTOL of the first lies
 # on a line: no rotation about that line is observable.
 LINE_RTOL = 1e-6
-# Rounding to float32 (how most scanners store points) scatters a perfect
-# line by ~1e-7 of the coordinate magnitude; allow a few ulps of that.
-QUANTISATION_RTOL = 1e-6
+# Rounding to the input's float type scatters a perfect line by about one ulp
+# of the coordinate magnitude (float32, how most scanners store points: 1.2e-7;
+# float64: 2.2e-16); allow a few ulps of the type the points came in. A fixed
+# float32-sized allowance would call georeferenced float64 scans (coordinates
+# near 1e6 m) lines.
+QUANTISATION_ULPS = 4.0
 
 
 def validate_points(
@@ -48,6 +51,7 @@ def validate_points(
     n = array.shape[0]
     if n == 0:
         raise InvalidPointCloudError(f"{name}: contains no points")
+    resolution = float(np.finfo(array.dtype).eps) if array.dtype.kind == "f" else 0.0
     array = np.ascontiguousarray(array, dtype=np.float64)
     bad_rows = int(np.count_nonzero(~np.isfinite(array).all(axis=1)))
     if bad_rows:
@@ -57,7 +61,7 @@ def validate_points(
     if max_points is not None and n > max_points:
         raise InvalidPointCloudError(f"{name}: {n} points exceed the limit of {max_points}")
     if check_degenerate and n >= 3:
-        _check_not_degenerate(array, name)
+        _check_not_degenerate(array, name, resolution)
     return array
 
 
@@ -88,12 +92,13 @@ def principal_spreads(points: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(eigenvalues, 0.0, None))
 
 
-def _check_not_degenerate(points: np.ndarray, name: str) -> None:
+def _check_not_degenerate(points: np.ndarray, name: str, resolution: float) -> None:
+    """points (N, 3); resolution: relative precision of the type they came in (0 for integers)."""
     spreads = principal_spreads(points)
     magnitude = float(np.abs(points).max())
     if spreads[0] <= IDENTICAL_RTOL * max(magnitude, 1e-300):
         raise InvalidPointCloudError(f"{name}: degenerate, all {len(points)} points are identical")
-    if spreads[1] <= LINE_RTOL * spreads[0] + QUANTISATION_RTOL * magnitude:
+    if spreads[1] <= LINE_RTOL * spreads[0] + QUANTISATION_ULPS * resolution * magnitude:
         raise InvalidPointCloudError(
             f"{name}: degenerate, all {len(points)} points lie on one line "
             f"(principal spreads {spreads[0]:.3g}, {spreads[1]:.3g}, {spreads[2]:.3g})"

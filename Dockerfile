@@ -1,0 +1,47 @@
+# syntax=docker/dockerfile:1
+# The registration service: the torch-free runtime (onnxruntime, numpy, scipy, open3d-cpu,
+# FastAPI, uvicorn) and a model bundle, run as a non-root user on port 8000.
+#
+# pip installs only from build/container/wheels, downloaded on the host first (builds may not
+# reach a package index); scripts/container_smoke.sh does all of it:
+#   python3 -m pip download --only-binary=:all: -d build/container/wheels setuptools wheel <dependencies>
+#   podman build --format docker -t amr-registration .
+# An online build may pass --build-arg PIP_NO_INDEX=0 (the wheels folder must still exist).
+
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+
+FROM ${BASE_IMAGE} AS build
+ARG PIP_NO_INDEX=1
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python3 -m venv /opt/venv
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY service ./service
+# Only the core dependencies: no extras, so no torch.
+RUN --mount=type=bind,source=build/container/wheels,target=/wheels \
+    /opt/venv/bin/pip install --no-cache-dir --find-links /wheels /src
+
+FROM ${BASE_IMAGE}
+# open3d loads libGL, libEGL, libX11 and libusb at import, and its kernels need libgomp.
+# Versions come with the base image's Debian release, so they are not pinned here.
+# hadolint ignore=DL3008
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libegl1 libgl1 libx11-6 libusb-1.0-0 libgomp1 \
+    && rm -rf /var/lib/apt/lists/* \
+    && groupadd --gid 10001 amr \
+    && useradd --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin amr
+COPY --from=build /opt/venv /opt/venv
+ARG BUNDLE_DIR=models/indoor
+COPY ${BUNDLE_DIR} /app/models/indoor
+# One OpenMP thread per process: concurrency comes from AMR_MAX_CONCURRENCY and --workers.
+ENV PATH=/opt/venv/bin:$PATH \
+    AMR_BUNDLE=/app/models/indoor \
+    OMP_NUM_THREADS=1 \
+    PYTHONUNBUFFERED=1
+WORKDIR /app
+# Numeric, so an orchestrator can verify runAsNonRoot.
+USER 10001:10001
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
+    CMD ["python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v2/health/ready', timeout=4)"]
+CMD ["amr", "serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -1,0 +1,249 @@
+"""Request and response models of the HTTP API; their descriptions are the OpenAPI schema's."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from fastapi import UploadFile
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    field_validator,
+    model_validator,
+)
+
+from service.io.pairsets import check_transform
+from service.runtime.runtime import RegistrationOptions
+
+CONVENTION = ("row-major 4x4 that maps source points into the target frame: p_target = R @ p_source + t, "
+              "translation in the clouds' units")
+
+Matrix4 = Annotated[list[list[float]], Field(min_length=4, max_length=4,
+                                             description="4x4, row-major (rows of the matrix)")]
+PointRows = Annotated[list[list[float]], Field(
+    description="(N, 3) rows of x, y, z in the data's units; N within the model's min/max points",
+    examples=[[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]]])]
+
+
+class EncodedPoints(BaseModel):
+    """An (N, 3) array as base64 of its little-endian bytes: 4x smaller and ~20x faster to decode
+    than JSON numbers."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    data: str = Field(description="base64 (RFC 4648, with padding) of the array's bytes, row after row")
+    shape: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=2, max_length=2,
+                                                               description="[N, 3]")]
+    dtype: Literal["float32", "float64"] = Field("float32", description="little-endian element type")
+
+
+def _cloud_kind(value: Any) -> str:
+    # Picks the one union member to validate against, so errors speak of that one only.
+    return "rows" if isinstance(value, list) else "base64"
+
+
+Cloud = Annotated[Annotated[PointRows, Tag("rows")] | Annotated[EncodedPoints, Tag("base64")],
+                  Discriminator(_cloud_kind),
+                  Field(description="a cloud: (N, 3) rows, or base64 with a shape")]
+
+
+class RegistrationParams(BaseModel):
+    """What a caller may choose per registration (JSON `options`, or form fields of the upload)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    steps: int | None = Field(None, ge=0, description="refinement steps K; default the model's (see "
+                              "/v2/models/{name}); 0 gives the base estimate alone")
+    voxel_size: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                     description="the data's equivalent of the model's 2.5 cm reference "
+                                                 "voxel, in the data's units (0.002 for a 15 cm object)")
+    unit_scale: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                     description="metres per data unit (0.001 for millimetres); give this "
+                                                 "or voxel_size, not both; neither means metres")
+    init: Matrix4 | None = Field(None, description="initial transform X_0 (source into target, row-major "
+                                                   "4x4, rigid) used instead of the base model's estimate")
+    refine: Literal["icp", "gicp"] | None = Field(None, description="classical refinement after the chain: "
+                                                  "point-to-plane ICP or VGICP")
+
+    @field_validator("init")
+    @classmethod
+    def _rigid_init(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is not None:
+            check_transform(value, "init")  # raises ValueError with what is wrong
+        return value
+
+    @model_validator(mode="after")
+    def _one_unit(self) -> RegistrationParams:
+        if self.voxel_size is not None and self.unit_scale is not None:
+            raise ValueError("give voxel_size or unit_scale, not both")
+        return self
+
+    def to_options(self) -> RegistrationOptions:
+        init = None if self.init is None else np.asarray(self.init, dtype=np.float64)
+        return RegistrationOptions(steps=self.steps, voxel_size=self.voxel_size, unit_scale=self.unit_scale,
+                                   init=init, refine=self.refine)
+
+
+class RegisterRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    source: Cloud = Field(description="the cloud to move")
+    target: Cloud = Field(description="the cloud to align it to")
+    options: RegistrationParams = Field(default_factory=RegistrationParams)
+
+
+class RegisterFilesForm(RegistrationParams):
+    """The multipart/form-data fields of /v1/register/files: two files and the options."""
+
+    source: UploadFile = Field(description="the cloud to move: .ply, .pcd, .xyz/.txt/.csv or .npy")
+    target: UploadFile = Field(description="the cloud to align it to, same formats")
+    init: str | None = Field(None, description="initial transform X_0 as JSON of a row-major 4x4 rigid "
+                                               "matrix (source into target)",
+                             examples=["[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"])
+    source_format: str | None = Field(None, description="ply, pcd, xyz, txt, csv or npy; default: the file "
+                                                        "name's extension")
+    target_format: str | None = Field(None, description="as source_format, for the target")
+
+    @field_validator("init")
+    @classmethod
+    def _rigid_init(cls, value: str | None) -> str | None:
+        # Replaces RegistrationParams' check: a form field carries the matrix as JSON text.
+        if value is not None:
+            check_transform(json.loads(value), "init")
+        return value
+
+    def to_options(self) -> RegistrationOptions:
+        fields = self.model_dump(include=set(RegistrationParams.model_fields) - {"init"})
+        init = None if self.init is None else json.loads(self.init)
+        return RegistrationParams(**fields, init=init).to_options()
+
+
+class StepReport(BaseModel):
+    step: int = Field(description="0: the prior X_0; k: after step model f_k")
+    model: int | None = Field(description="the step model that ran (None for a caller's init)")
+    transform: Matrix4 = Field(description="X_k, " + CONVENTION)
+    inlier_ratio: float | None = Field(description="share of the step's correspondences within the "
+                                                   "acceptance radius under X_k")
+    num_inliers: int | None
+    num_correspondences: int
+    src_anchors: int | None = Field(description="source superpoints used as anchors (None at step 0)")
+    tgt_anchors: int | None
+    time_s: float = Field(description="seconds this step took")
+    moved_rotation_deg: float | None = Field(None, description="rotation change from X_{k-1}, degrees")
+    moved_translation: float | None = Field(None, description="translation change from X_{k-1}, data units")
+    failure: str | None = Field(None, description="why the step kept the previous estimate, if it did")
+
+
+class Quality(BaseModel):
+    inlier_ratio: float | None = Field(description="final step's inlier ratio: threshold on this")
+    estimated_overlap: float | None = Field(description="share of source points with a target point near "
+                                                        "them under the final transform")
+    num_inliers: int | None
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+
+
+class PointCounts(BaseModel):
+    source: int
+    target: int
+
+
+class RegisterResponse(BaseModel):
+    request_id: str
+    convention: str = Field(CONVENTION, description="how to read `transform`")
+    transform: Matrix4 = Field(description="the estimate: " + CONVENTION)
+    rotation: Annotated[list[list[float]], Field(min_length=3, max_length=3)] = Field(
+        description="R, the 3x3 upper-left block of transform, row-major")
+    quaternion_xyzw: Annotated[list[float], Field(min_length=4, max_length=4)] = Field(
+        description="R as a unit quaternion, scalar last (x, y, z, w)")
+    translation: Annotated[list[float], Field(min_length=3, max_length=3)] = Field(
+        description="t, in the clouds' units")
+    steps: list[StepReport] = Field(description="X_0 .. X_k as run (the chain may stop early)")
+    stopped_early: bool
+    quality: Quality
+    timings: dict[str, float] = Field(description="seconds per stage: decode_s, queue_s, encode_s, chain_s, "
+                                                  "refine_s (when refined), total_s (encode to end), server_s "
+                                                  "(the whole request in the server)")
+    model: ModelRef
+    refinement: dict[str, Any] = Field(default_factory=dict, description="what the classical refinement "
+                                                                          "did, when asked for")
+    num_points: PointCounts
+
+
+class ErrorDetail(BaseModel):
+    loc: str
+    msg: str
+
+
+class ErrorBody(BaseModel):
+    code: str = Field(description="stable, machine-readable: invalid_point_cloud, decode_error, "
+                                  "unsupported_format, unsupported_media_type, invalid_request, invalid_json, "
+                                  "invalid_options, payload_too_large, unauthorized, not_found, overloaded, "
+                                  "timeout, model_not_ready, model_unavailable, internal_error, ...")
+    message: str = Field(description="what is wrong and what to do, for a person")
+    request_id: str | None = Field(description="also in the X-Request-ID header")
+    details: list[ErrorDetail] | None = Field(None, description="request validation problems (at most 10)")
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorBody
+
+
+class Liveness(BaseModel):
+    live: bool
+
+
+class Readiness(BaseModel):
+    ready: bool
+
+
+class ModelReadiness(BaseModel):
+    name: str
+    ready: bool
+
+
+class ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class TensorSpec(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int] = Field(description="-1: any length")
+    description: str
+
+
+class InputContract(BaseModel):
+    formats: list[str] = Field(description="file types of /v1/register/files, by extension")
+    encodings: list[str] = Field(description="cloud encodings of /v1/register")
+    units: str
+    reference_voxel: float = Field(description="metres: the data voxel that maps to the model's scale")
+    min_points: int
+    max_points: int = Field(description="per cloud, this server's limit")
+    max_superpoints: int = Field(description="coarse points per cloud after voxelisation, at model scale")
+    max_body_bytes: int
+
+
+class ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorSpec]
+    outputs: list[TensorSpec]
+    mode: str = Field(description="amr: step model k runs at step k; peal: one step model at every step")
+    default_steps: int = Field(description="K when a request does not say")
+    num_step_models: int = Field(description="the largest K a request may ask for (amr mode)")
+    model_voxel_size: float = Field(description="the first voxel grid, in model units (metres)")
+    files: dict[str, str] = Field(description="sha256 of every bundle file (the ONNX graphs among them)")
+    opset: int | None = Field(None, description="ONNX opset, when the bundle records it")
+    input_contract: InputContract

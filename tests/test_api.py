@@ -1,0 +1,503 @@
+"""The HTTP API, served by a real uvicorn on a loopback port, over a real tiny bundle.
+
+`server` is `amr serve` in its own process (auth off); the readiness, auth, overload and
+missing-bundle tests run the app in a uvicorn thread with the settings they need.
+"""
+
+import base64
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import types
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+
+import httpx
+import numpy as np
+import pytest
+import uvicorn
+from conftest import REPO_ROOT
+from prometheus_client.parser import text_string_to_metric_families
+from tiny import build_tiny_bundle
+
+from service.api import ApiSettings, create_app
+from service.geometry import quaternion_to_matrix
+from service.io import encode_npy, encode_pcd, encode_ply, encode_xyz
+from service.runtime.bundle import load_manifest
+from service.runtime.runtime import RegistrationOptions, Runtime
+
+pytest.importorskip("onnx")
+
+BODY_LIMIT = 1_000_000  # bytes: small, so the 413 cases stay cheap
+MAX_POINTS = 20_000  # below the bundle's 2M, to show the server's own cap applies
+IDENTITY = np.eye(4).tolist()
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return build_tiny_bundle(tmp_path_factory.mktemp("api_bundle"))
+
+
+@pytest.fixture(scope="module")
+def pair(tiny):
+    """The tiny bundle's pair: source (N, 3) and target (M, 3) float32 metres, and the truth (4, 4)."""
+    first = tiny.pair_set.pairs[0]
+    return types.SimpleNamespace(source=first.load_source(), target=first.load_target(),
+                                 truth=first.T_target_source)
+
+
+@pytest.fixture(scope="module")
+def runtime(tiny):
+    return Runtime.load(tiny.dir)
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _wait_ready(url: str, timeout_s: float = 60.0, process: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise RuntimeError(f"the server exited with {process.returncode}")
+        try:
+            if httpx.get(f"{url}/v2/health/ready", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise TimeoutError(f"{url} not ready within {timeout_s} s")
+
+
+@pytest.fixture(scope="module")
+def server(tiny, tmp_path_factory):
+    """`amr serve` on a free loopback port, in its own process."""
+    port = _free_port()
+    log_path = tmp_path_factory.mktemp("server") / "server.log"
+    env = {**os.environ, "AMR_MAX_BODY_BYTES": str(BODY_LIMIT), "AMR_MAX_POINTS": str(MAX_POINTS),
+           "OMP_NUM_THREADS": "1"}
+    env.pop("AMR_API_KEY", None)
+    with open(log_path, "w") as log:
+        process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port),
+                                    "--bundle", str(tiny.dir)], cwd=REPO_ROOT, env=env, stdout=log,
+                                   stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        _wait_ready(url, process=process)
+        with httpx.Client(base_url=url, timeout=60) as client:
+            yield types.SimpleNamespace(url=url, process=process, client=client, log=log_path)
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+
+
+@contextmanager
+def serving(settings: ApiSettings, **app_options):
+    """The app under uvicorn in a thread of this process, on a free loopback port."""
+    app = create_app(settings, **app_options)
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}"
+    uvicorn_server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    thread = threading.Thread(target=uvicorn_server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not uvicorn_server.started:
+            assert time.monotonic() < deadline, "uvicorn did not start"
+            time.sleep(0.02)
+        with httpx.Client(base_url=url, timeout=60) as client:
+            yield client
+    finally:
+        uvicorn_server.should_exit = True
+        thread.join(timeout=30)
+        sock.close()
+
+
+def b64(points: np.ndarray, dtype: str = "float32") -> dict:
+    """An (N, C) array as the API's base64 cloud."""
+    array = np.ascontiguousarray(points, dtype="<f4" if dtype == "float32" else "<f8")
+    return {"data": base64.b64encode(array.tobytes()).decode(), "shape": list(array.shape), "dtype": dtype}
+
+
+def assert_error(response: httpx.Response, status: int, code: str, fragment: str = "") -> dict:
+    assert response.status_code == status, response.text
+    error = response.json()["error"]
+    assert error["code"] == code, error
+    assert fragment.lower() in error["message"].lower(), error
+    assert error["request_id"] and error["request_id"] == response.headers["x-request-id"]
+    return error
+
+
+def scrape(client: httpx.Client) -> dict:
+    """/metrics as {(sample name, frozenset of labels): value}."""
+    response = client.get("/metrics")
+    assert response.status_code == 200
+    return {(sample.name, frozenset(sample.labels.items())): sample.value
+            for family in text_string_to_metric_families(response.text) for sample in family.samples}
+
+
+# registering real pairs
+
+
+def test_register_json_rows_and_base64_equal_the_in_process_runtime(server, pair, runtime):
+    expected = runtime.register(pair.source, pair.target)
+    for cloud in (lambda a: a.tolist(), b64):
+        response = server.client.post("/v1/register", json={"source": cloud(pair.source), "target": cloud(pair.target)},
+                                      headers={"X-Request-ID": "client-id-42"})
+        assert response.status_code == 200, response.text
+        body = response.json()
+        transform = np.array(body["transform"])
+        assert np.allclose(transform, expected.transform, atol=1e-9)
+        assert np.allclose(body["rotation"], transform[:3, :3]) and np.allclose(body["translation"], transform[:3, 3])
+        assert np.allclose(quaternion_to_matrix(np.array(body["quaternion_xyzw"])), transform[:3, :3], atol=1e-9)
+        assert "maps source points into the target frame" in body["convention"]
+        assert [s["step"] for s in body["steps"]] == [s.step for s in expected.chain.steps]
+        assert body["quality"]["inlier_ratio"] == pytest.approx(expected.quality["inlier_ratio"])
+        assert body["model"] == {"name": "tiny", "version": "test"}
+        assert {"decode_s", "queue_s", "encode_s", "chain_s", "total_s", "server_s"} <= set(body["timings"])
+        assert body["num_points"] == {"source": len(pair.source), "target": len(pair.target)}
+        assert body["request_id"] == response.headers["x-request-id"] == "client-id-42"
+
+
+def test_register_files_equal_the_in_process_runtime_and_pass_the_options(server, pair, runtime):
+    options = RegistrationOptions(steps=1, init=np.eye(4))
+    expected = runtime.register(pair.source, pair.target, options)
+    response = server.client.post(
+        "/v1/register/files", data={"steps": "1", "init": json.dumps(IDENTITY)},
+        files={"source": ("scan_a.ply", encode_ply(pair.source)), "target": ("scan_b.pcd", encode_pcd(pair.target))})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert np.allclose(body["transform"], expected.transform, atol=1e-9)
+    assert body["steps"][0]["model"] is None and len(body["steps"]) <= 2  # the caller's init, then f_1
+
+    # The same scans in 1/1024 m, said with unit_scale, as text and NPY with an explicit format.
+    metres = runtime.register(pair.source, pair.target, RegistrationOptions(steps=0))
+    response = server.client.post(
+        "/v1/register/files", data={"steps": "0", "unit_scale": str(1 / 1024), "target_format": "npy"},
+        files={"source": ("a.xyz", encode_xyz(1024 * pair.source.astype(np.float64))),
+               "target": ("b.bin", encode_npy(1024 * pair.target.astype(np.float64)))})
+    assert response.status_code == 200, response.text
+    scaled = np.array(response.json()["transform"])
+    assert np.allclose(scaled[:3, :3], metres.transform[:3, :3], atol=1e-6)
+    assert np.allclose(scaled[:3, 3], 1024 * metres.transform[:3, 3], atol=1e-3)
+
+
+def test_register_with_icp_refinement_reports_it(server, pair):
+    response = server.client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target),
+                                                        "options": {"steps": 1, "refine": "icp"}})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["refinement"]["method"] == "icp" and "refine_s" in body["timings"]
+
+
+def test_model_and_server_metadata(server, tiny):
+    manifest = load_manifest(tiny.dir)
+    model = server.client.get("/v2/models/tiny").json()
+    assert model["files"] == manifest.files and "backbone.onnx" in model["files"]
+    assert model["default_steps"] == 2 and model["num_step_models"] == 2
+    assert model["model_voxel_size"] == manifest.preprocess.voxel_size
+    contract = model["input_contract"]
+    assert contract["max_points"] == MAX_POINTS and contract["min_points"] == manifest.limits.min_points
+    assert contract["max_body_bytes"] == BODY_LIMIT and "ply" in contract["formats"]
+    assert server.client.get("/v2/models/tiny/versions/test").json() == model
+    assert server.client.get("/v2/models/tiny/ready").json() == {"name": "tiny", "ready": True}
+    assert server.client.get("/v2").json()["name"] == "amr-registration"
+    assert server.client.get("/v2/health/live").json() == {"live": True}
+
+
+def test_metrics_increase(server, pair):
+    before = scrape(server.client)
+    body = json.dumps({"source": b64(pair.source), "target": b64(pair.target)}).encode()
+    response = server.client.post("/v1/register", content=body, headers={"content-type": "application/json"})
+    assert response.status_code == 200
+    steps = [str(step["step"]) for step in response.json()["steps"]]
+    assert server.client.post("/v1/register", json={"source": [[0, 0, 0]] * 5, "target": [[0, 0, 0]]}
+                              ).status_code == 422
+    after = scrape(server.client)
+
+    def gain(name: str, **labels) -> float:
+        key = (name, frozenset(labels.items()))
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    route = "/v1/register"
+    assert gain("amr_http_requests_total", route=route, method="POST", status="200") == 1
+    assert gain("amr_http_requests_total", route=route, method="POST", status="422") == 1
+    assert gain("amr_http_errors_total", code="invalid_point_cloud") == 1
+    assert gain("amr_http_request_body_bytes_count", route=route) == 2
+    assert gain("amr_http_request_body_bytes_sum", route=route) >= len(body)
+    assert gain("amr_http_request_duration_seconds_count", route=route) == 2
+    for stage in ("decode", "queue", "encode", "chain", "total", "server"):
+        assert gain("amr_registration_stage_seconds_count", stage=stage) == 1, stage
+    for step in steps:
+        assert gain("amr_registration_step_seconds_count", step=step) == 1, step
+    assert gain("amr_registration_points_count", cloud="source") == 1
+    assert after[("amr_http_requests_in_flight", frozenset())] == 1  # the scrape itself
+    assert after[("amr_model_ready", frozenset())] == 1
+
+
+def test_openapi_has_examples_everywhere_and_states_the_convention(server):
+    schema = server.client.get("/openapi.json").json()
+    for path, operations in schema["paths"].items():
+        for method, operation in operations.items():
+            for status, response in operation["responses"].items():
+                contents = response.get("content", {}).values()
+                assert contents and all("example" in c or "examples" in c for c in contents), (method, path, status)
+            for content in operation.get("requestBody", {}).get("content", {}).values():
+                assert "examples" in content or "example" in content, (method, path)
+    assert "multipart/form-data" in schema["paths"]["/v1/register/files"]["post"]["requestBody"]["content"]
+    transform = schema["components"]["schemas"]["RegisterResponse"]["properties"]["transform"]
+    assert "row-major" in transform["description"] and "maps source points into the target" in transform["description"]
+    assert {"ApiKeyHeader", "BearerKey"} <= set(schema["components"]["securitySchemes"])
+
+
+# bad input: every case gets its 4xx with a clear message, and the server stays up
+
+
+def _line(n: int) -> list:
+    return (np.linspace(0, 1, n)[:, None] * [1.0, 2.0, 3.0]).tolist()
+
+
+def _npy_pickled() -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.array([{"x": 1}], dtype=object), allow_pickle=True)
+    return buffer.getvalue()
+
+
+def _npz(points) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, points=points)
+    return buffer.getvalue()
+
+
+def _json(body: bytes, content_type: str | None = "application/json", **headers) -> dict:
+    if content_type:
+        headers["content-type"] = content_type
+    return {"content": body, "headers": headers}
+
+
+def _chunks(body: bytes):
+    for start in range(0, len(body), 64 * 1024):
+        yield body[start:start + 64 * 1024]
+
+
+def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
+    """(case, method, path, httpx arguments, status, code, message fragment); p: the pair."""
+    src, tgt = p.source, p.target
+    ok = {"source": b64(src), "target": b64(tgt)}
+    raw_nan = b'{"source": [[NaN, 0, 0], [1, 0, 0], [0, 1, 0]], "target": [[1, 2, 3]]}'
+    raw_inf = b'{"source": [[Infinity, 0, 0], [1, 0, 0], [0, 1, 0]], "target": [[1, 2, 3]]}'
+    src_nan = src.copy()
+    src_nan[7] = np.nan
+    big = json.dumps({"source": np.zeros((BODY_LIMIT // 10, 3)).tolist(), "target": []}).encode()
+    assert len(big) > BODY_LIMIT
+    files = {"source": ("a.npy", encode_npy(src)), "target": ("b.npy", encode_npy(tgt))}
+
+    def options(**values):
+        return {"json": {**ok, "options": values}}
+
+    def upload(**changes):
+        return {"files": {**files, **changes}}
+
+    R, F = "/v1/register", "/v1/register/files"
+    return [
+        ("not JSON", "POST", R, _json(b"{bad"), 422, "invalid_json", "not valid JSON"),
+        ("a JSON array", "POST", R, {"json": [1, 2]}, 422, "invalid_request", "body"),
+        ("no body", "POST", R, _json(b""), 422, "invalid_request", "field required"),
+        ("no target", "POST", R, {"json": {"source": ok["source"]}}, 422, "invalid_request", "target"),
+        ("no source", "POST", R, {"json": {"target": ok["target"]}}, 422, "invalid_request", "source"),
+        ("unknown field", "POST", R, {"json": {**ok, "sauce": 1}}, 422, "invalid_request", "sauce"),
+        ("empty cloud", "POST", R, {"json": {"source": [], "target": ok["target"]}}, 422, "invalid_point_cloud",
+         "(N, 3)"),
+        ("two columns", "POST", R, {"json": {"source": src[:, :2].tolist(), "target": ok["target"]}}, 422,
+         "invalid_point_cloud", "(N, 3)"),
+        ("ragged rows", "POST", R, {"json": {"source": [[0, 0, 0], [1, 2]] * 60, "target": ok["target"]}}, 422,
+         "invalid_point_cloud", "numeric"),
+        ("text coordinates", "POST", R, {"json": {"source": [["a", "b", "c"]], "target": ok["target"]}}, 422,
+         "invalid_request", "number"),
+        ("NaN", "POST", R, _json(raw_nan), 422, "invalid_point_cloud", "NaN or infinite"),
+        ("Infinity", "POST", R, _json(raw_inf), 422, "invalid_point_cloud", "NaN or infinite"),
+        ("too few points", "POST", R, {"json": {"source": src[:10].tolist(), "target": ok["target"]}}, 422,
+         "invalid_point_cloud", "at least 100"),
+        ("points on a line", "POST", R, {"json": {"source": _line(500), "target": ok["target"]}}, 422,
+         "invalid_point_cloud", "one line"),
+        ("identical points", "POST", R, {"json": {"source": [[1.0, 2.0, 3.0]] * 500, "target": ok["target"]}}, 422,
+         "invalid_point_cloud", "identical"),
+        ("too many points", "POST", R, {"json": {"source": b64(np.tile(src, (3, 1))[: MAX_POINTS + 1]),
+                                                 "target": ok["target"]}}, 422, "invalid_point_cloud",
+         f"limit of {MAX_POINTS}"),
+        ("bad base64", "POST", R, {"json": {"source": {"data": "not*base64!", "shape": [2, 3]}, "target": ok["target"]}},
+         422, "decode_error", "base64"),
+        ("base64 shorter than its shape", "POST", R, {"json": {"source": {**b64(src), "shape": [len(src) + 1, 3]},
+                                                               "target": ok["target"]}}, 422, "decode_error", "needs"),
+        ("base64 four columns", "POST", R, {"json": {"source": b64(np.c_[src, src[:, :1]]), "target": ok["target"]}},
+         422, "invalid_point_cloud", "(N, 3)"),
+        ("base64 unknown dtype", "POST", R, {"json": {"source": {**b64(src), "dtype": "int8"}, "target": ok["target"]}},
+         422, "invalid_request", "dtype"),
+        ("base64 negative shape", "POST", R, {"json": {"source": {**b64(src), "shape": [-1, 3]}, "target": ok["target"]}},
+         422, "invalid_request", "shape"),
+        ("base64 NaN", "POST", R, {"json": {"source": b64(src_nan), "target": ok["target"]}}, 422,
+         "invalid_point_cloud", "1 of"),
+        ("negative steps", "POST", R, options(steps=-1), 422, "invalid_request", "steps"),
+        ("more steps than step models", "POST", R, options(steps=9), 422, "invalid_options", "2 step models"),
+        ("negative voxel size", "POST", R, options(voxel_size=-0.1), 422, "invalid_request", "voxel_size"),
+        ("voxel size and unit scale", "POST", R, options(voxel_size=0.1, unit_scale=1.0), 422, "invalid_request",
+         "not both"),
+        ("init 3x3", "POST", R, options(init=np.eye(3).tolist()), 422, "invalid_request", "init"),
+        ("init scaled, not rigid", "POST", R, options(init=(2 * np.eye(4)).tolist()), 422, "invalid_request",
+         "not [0 0 0 1]"),
+        ("unknown refinement", "POST", R, options(refine="ndt"), 422, "invalid_request", "refine"),
+        ("unknown option", "POST", R, options(voxel=0.1), 422, "invalid_request", "voxel"),
+        ("voxel so small the superpoints overflow", "POST", R, options(voxel_size=1e-4), 422, "invalid_point_cloud",
+         "superpoints"),
+        ("coordinates beyond any grid", "POST", R, {"json": {"source": b64(src * 1e30), "target": ok["target"]}},
+         422, "registration_failed", "cannot be registered"),
+        ("text/plain", "POST", R, _json(json.dumps(ok).encode(), "text/plain"), 415, "unsupported_media_type",
+         "application/json"),
+        ("no content type", "POST", R, _json(json.dumps(ok).encode(), None), 415, "unsupported_media_type", "none"),
+        ("gzip encoding", "POST", R, _json(b"\x1f\x8b...", **{"content-encoding": "gzip"}), 415,
+         "unsupported_media_type", "gzip"),
+        ("body over the limit", "POST", R, _json(big), 413, "payload_too_large", "limit"),
+        ("chunked body over the limit", "POST", R, {"content": _chunks(big), "headers":
+                                                    {"content-type": "application/json"}}, 413,
+         "payload_too_large", "limit"),
+        ("GET on register", "GET", R, {}, 405, "method_not_allowed", "GET"),
+        ("unknown route", "GET", "/v1/align", {}, 404, "not_found", "/v1/align"),
+        ("unknown model", "GET", "/v2/models/outdoor", {}, 404, "not_found", "outdoor"),
+        ("unknown model version", "GET", "/v2/models/tiny/versions/9", {}, 404, "not_found", "'9'"),
+        ("files: no target", "POST", F, {"files": {"source": files["source"]}}, 422, "invalid_request", "target"),
+        ("files: .las", "POST", F, upload(source=("scan.las", b"LASF")), 415, "unsupported_format", ".las"),
+        ("files: no extension", "POST", F, upload(source=("scan", b"1 2 3\n")), 415, "unsupported_format",
+         "(none)"),
+        ("files: unknown format field", "POST", F, {**upload(), "data": {"source_format": "e57"}}, 415,
+         "unsupported_format", "e57"),
+        ("files: corrupt PLY", "POST", F, upload(source=("a.ply", b"ply\nformat ascii 1.0\nend_header\n")), 422,
+         "decode_error", "a.ply"),
+        ("files: empty file", "POST", F, upload(target=("b.pcd", b"")), 422, "decode_error", "empty"),
+        ("files: pickled NPY", "POST", F, upload(source=("a.npy", _npy_pickled())), 415, "unsupported_format",
+         "pickled"),
+        ("files: NPZ archive", "POST", F, upload(source=("a.npy", _npz(src))), 415, "unsupported_format", "npz"),
+        ("files: text garbage as XYZ", "POST", F, upload(source=("a.xyz", b"one two three\n" * 200)), 422,
+         "decode_error", "a.xyz"),
+        ("files: init not JSON", "POST", F, {**upload(), "data": {"init": "[[1, 0"}}, 422, "invalid_request", "init"),
+        ("files: steps not a number", "POST", F, {**upload(), "data": {"steps": "two"}}, 422, "invalid_request",
+         "steps"),
+        ("files: unknown form field", "POST", F, {**upload(), "data": {"voxel": "0.1"}}, 422, "invalid_request",
+         "voxel"),
+        ("files: sent as JSON", "POST", F, {"json": ok}, 415, "unsupported_media_type", "multipart/form-data"),
+    ]
+
+
+def test_bad_inputs_get_a_clear_4xx_and_the_server_stays_up(server, pair):
+    cases = bad_requests(pair)
+    assert len({case[0] for case in cases}) == len(cases) >= 30
+    failures = []
+    for name, method, path, arguments, status, code, fragment in cases:
+        response = server.client.request(method, path, **arguments)
+        try:
+            assert_error(response, status, code, fragment)
+        except (AssertionError, KeyError, ValueError) as exc:
+            failures.append(f"{name}: {response.status_code} {response.text[:300]} ({exc})")
+    assert not failures, "\n".join(failures)
+    assert server.process.poll() is None
+    assert server.client.get("/v2/health/live").status_code == 200
+    ok = server.client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target)})
+    assert ok.status_code == 200
+    server_errors = {labels: value for (name, labels), value in scrape(server.client).items()
+                     if name == "amr_http_requests_total" and dict(labels)["status"] == "500"}
+    assert not server_errors
+
+
+# lifecycle, auth and limits (the app under uvicorn in a thread, with its own settings)
+
+
+def test_readiness_before_and_after_the_bundle_loads(tiny, pair):
+    gate = threading.Event()
+
+    def gated_load(*args, **kwargs):
+        gate.wait(60)
+        return Runtime.load(*args, **kwargs)
+
+    with serving(ApiSettings(bundle=tiny.dir), runtime_loader=gated_load) as client:
+        assert client.get("/v2/health/live").status_code == 200
+        response = client.get("/v2/health/ready")
+        assert_error(response, 503, "model_not_ready", "loading")
+        assert response.headers["retry-after"]
+        assert_error(client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target)}),
+                     503, "model_not_ready")
+        assert_error(client.get("/v2/models/tiny"), 503, "model_not_ready")
+        gate.set()
+        _wait_ready(str(client.base_url).rstrip("/"))
+        assert client.get("/v2/health/ready").json() == {"ready": True}
+        response = client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target)})
+        assert response.status_code == 200, response.text
+
+
+def test_a_missing_bundle_leaves_the_server_up_and_not_ready(tmp_path, pair, caplog):
+    missing = tmp_path / "no_bundle"
+    with serving(ApiSettings(bundle=missing)) as client:
+        deadline = time.monotonic() + 30
+        while client.get("/v2/health/ready").json()["error"]["code"] != "model_unavailable":
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        error = assert_error(client.get("/v2/health/ready"), 503, "model_unavailable", "no manifest.json")
+        assert str(missing) in error["message"]
+        assert_error(client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target)}),
+                     503, "model_unavailable", "cannot be used")
+        assert client.get("/v2/health/live").status_code == 200
+    assert any("no manifest.json" in record.getMessage() for record in caplog.records if record.levelname == "ERROR")
+
+
+def test_api_key_guards_every_route_but_health(tiny, pair):
+    body = {"source": b64(pair.source), "target": b64(pair.target)}
+    with serving(ApiSettings(bundle=tiny.dir, api_key="s3cret")) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        assert client.get("/v2/health/live").status_code == 200
+        assert client.get("/v2/health/ready").status_code == 200
+        for method, path in (("POST", "/v1/register"), ("POST", "/v1/register/files"), ("GET", "/metrics"),
+                             ("GET", "/v2/models/tiny"), ("GET", "/v2"), ("GET", "/openapi.json"),
+                             ("GET", "/no/such/route")):
+            response = client.request(method, path)
+            assert_error(response, 401, "unauthorized", "API key")
+            assert response.headers["www-authenticate"] == "Bearer"
+        assert_error(client.post("/v1/register", json=body, headers={"X-API-Key": "wrong"}), 401, "unauthorized")
+        assert_error(client.post("/v1/register", json=body, headers={"Authorization": "Basic s3cret"}), 401,
+                     "unauthorized")
+        assert client.post("/v1/register", json=body, headers={"X-API-Key": "s3cret"}).status_code == 200
+        assert client.post("/v1/register", json=body, headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        assert client.get("/metrics", headers={"X-API-Key": "s3cret"}).status_code == 200
+        schema = client.get("/openapi.json", headers={"X-API-Key": "s3cret"}).json()
+        assert schema["paths"]["/v1/register"]["post"]["security"]
+        assert "security" not in schema["paths"]["/v2/health/ready"]["get"]
+
+
+def test_past_the_queue_503_with_retry_after_and_past_the_timeout_504(tiny, pair):
+    body = {"source": b64(pair.source), "target": b64(pair.target)}
+    settings = ApiSettings(bundle=tiny.dir, max_concurrency=1, max_queue=0, request_timeout_s=0.05,
+                           retry_after_s=3)
+    with serving(settings) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        with ThreadPoolExecutor(4) as pool:
+            responses = list(pool.map(lambda _: client.post("/v1/register", json=body), range(4)))
+        statuses = sorted(r.status_code for r in responses)
+        assert set(statuses) == {503, 504}, [r.text for r in responses]
+        for response in responses:
+            if response.status_code == 503:
+                assert_error(response, 503, "overloaded", "retry")
+                assert response.headers["retry-after"] == "3"
+            else:
+                assert_error(response, 504, "timeout", "0.05 s")
+        # The timed-out computation keeps its slot until it ends, then frees it.
+        deadline = time.monotonic() + 30
+        while scrape(client)[("amr_registrations_pending", frozenset())] != 0:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert_error(client.post("/v1/register", json=body), 504, "timeout")
+        assert client.get("/v2/health/live").status_code == 200
