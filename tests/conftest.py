@@ -35,3 +35,11 @@ def structured_cloud(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
 def scene(rng) -> np.ndarray:
     """A structured scene (3000, 3) in metres."""
     return structured_cloud(rng)
+
+
+@pytest.fixture(scope="session")
+def shared_tiny_bundle(tmp_path_factory):
+    """One real tiny bundle (tests/tiny.py) for every module that needs one; treat it as read-only."""
+    from tiny import build_tiny_bundle
+
+    return build_tiny_bundle(tmp_path_factory.mktemp("shared_bundle"))

@@ -23,7 +23,6 @@ import pytest
 import uvicorn
 from conftest import REPO_ROOT
 from prometheus_client.parser import text_string_to_metric_families
-from tiny import build_tiny_bundle
 
 from service.api import ApiSettings, create_app
 from service.geometry import quaternion_to_matrix
@@ -39,8 +38,8 @@ IDENTITY = np.eye(4).tolist()
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return build_tiny_bundle(tmp_path_factory.mktemp("api_bundle"))
+def tiny(shared_tiny_bundle):
+    return shared_tiny_bundle
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import shutil
 import numpy as np
 import pytest
 from conftest import structured_cloud
-from tiny import build_tiny_bundle
 
 from service.cli import main
 from service.geometry import apply, invert, random_transform
@@ -29,8 +28,8 @@ OPTIONS = RegistrationOptions(steps=1)  # one step keeps the module fast; the ch
 
 
 @pytest.fixture(scope="module")
-def tiny_bundle(tmp_path_factory):
-    return build_tiny_bundle(tmp_path_factory.mktemp("bundle"))
+def tiny_bundle(shared_tiny_bundle):
+    return shared_tiny_bundle
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import sys
 
 import numpy as np
 import pytest
-from tiny import build_tiny_bundle
 
 from export.networks import TorchStepNetworks
 from export.train.steps import load_base, load_step_heads
@@ -18,8 +17,8 @@ pytest.importorskip("onnx")
 
 
 @pytest.fixture(scope="module")
-def tiny_bundle(tmp_path_factory):
-    return build_tiny_bundle(tmp_path_factory.mktemp("bundle"))
+def tiny_bundle(shared_tiny_bundle):
+    return shared_tiny_bundle
 
 
 def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):
