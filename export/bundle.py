@@ -180,6 +180,7 @@ def export_bundle(args) -> int:
         if out.exists():
             shutil.rmtree(out)
         staging.rename(out)
+        out.chmod(0o755)  # mkdtemp made it private; a bundle is read by the service's user
     finally:
         if staging.exists():
             shutil.rmtree(staging)

@@ -122,19 +122,24 @@ def _run_methods(args) -> int:
     return 0
 
 
+def _add_runtime_options(p, noun: str, threads_help: str) -> None:
+    """The options every command that runs the bundle takes (register, batch)."""
+    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
+    p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
+    units = p.add_mutually_exclusive_group()
+    units.add_argument("--voxel-size", type=float,
+                       help=f"the {noun}' equivalent of 2.5 cm, in their units (default: metres, 0.025)")
+    units.add_argument("--unit-scale", type=float, help=f"metres per unit of the {noun} (0.001 for millimetres)")
+    p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
+    p.add_argument("--threads", type=int, default=1, help=threads_help)
+
+
 def _add_register(subparsers) -> None:
     p = subparsers.add_parser("register", help="register a source cloud onto a target cloud")
     p.add_argument("source", type=Path, help="source cloud (PLY, PCD, XYZ/TXT or NPY)")
     p.add_argument("target", type=Path, help="target cloud (PLY, PCD, XYZ/TXT or NPY)")
-    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
-    p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
+    _add_runtime_options(p, "clouds", "onnxruntime threads (default 1)")
     p.add_argument("--init", type=Path, help="4x4 text file: initial transform (source into target) as X_0")
-    units = p.add_mutually_exclusive_group()
-    units.add_argument("--voxel-size", type=float,
-                       help="the clouds' equivalent of 2.5 cm, in their units (default: metres, 0.025)")
-    units.add_argument("--unit-scale", type=float, help="metres per unit of the clouds (0.001 for millimetres)")
-    p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
     p.add_argument("--method", help="use a registry method (`amr methods`) instead of the bundle, "
                                     "e.g. fpfh-ransac-icp")
     p.add_argument("--seed", type=int, default=0, help="seed for methods with randomness")
@@ -203,14 +208,7 @@ def _add_batch(subparsers) -> None:
                    help="consecutive (i, i+1; default), all (i < j), or a text file of `source target` scan "
                         "names, one pair per line")
     p.add_argument("--workers", type=int, help="worker processes (default: CPU count / --threads; 1 = in process)")
-    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
-    p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
-    units = p.add_mutually_exclusive_group()
-    units.add_argument("--voxel-size", type=float,
-                       help="the scans' equivalent of 2.5 cm, in their units (default: metres, 0.025)")
-    units.add_argument("--unit-scale", type=float, help="metres per unit of the scans (0.001 for millimetres)")
-    p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker (default 1)")
+    _add_runtime_options(p, "scans", "onnxruntime threads per worker (default 1)")
     p.add_argument("--merged", type=Path, help="also write the scans merged in the first scan's frame, "
                                                "voxel-downsampled (consecutive pairs only)")
     p.add_argument("--retry-errors", action="store_true", help="run the pairs the results file records as errors again")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from service.geometry import (
@@ -18,21 +17,11 @@ from service.runtime.chain import ChainConfig, encode_cloud
 
 from ..data.samples import PairSampleSource, TrainingSample
 from ..networks import TorchStepNetworks
-from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss, fine_matching_labels
+from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss
 from ..nn.model import CloudTensors, RegistrationModel
 from .config import ExperimentConfig
 from .loop import CHECKPOINT_NAME, StepLosses, Trainer
 from .validation import summarise_validation, validate_step
-
-
-def sample_train_node_corr(
-    sample: TrainingSample, max_count: int, min_overlap: float, rng: np.random.Generator
-) -> np.ndarray:
-    """(P, 2) superpoint pairs to refine in training: up to max_count GT pairs above min_overlap."""
-    candidates = np.flatnonzero(sample.node_corr.overlaps > min_overlap)
-    if len(candidates) > max_count:
-        candidates = rng.choice(candidates, max_count, replace=False)
-    return sample.node_corr.indices[np.sort(candidates)]
 
 
 class BaseTrainer(Trainer):
@@ -72,29 +61,13 @@ class BaseTrainer(Trainer):
 
     def train_step(self, sample: TrainingSample) -> StepLosses | None:
         """One optimisation step on one pair; None (and no step) when it has no positive superpoint pair."""
-        matching_config = self.config.model.matching
-        rng = np.random.default_rng([self.config.optim.seed, self.iteration, 7])
-        train_corr = sample_train_node_corr(sample, matching_config.max_train_correspondences,
-                                            matching_config.positive_overlap, rng)
+        train_corr = self.refined_pairs(sample.node_corr)
         if len(train_corr) == 0:
             return None
         self.model.train()
         src, tgt = CloudTensors.from_prepared(sample.src), CloudTensors.from_prepared(sample.tgt)
         output = self.model(src, tgt, torch.from_numpy(train_corr))
-        transform = torch.from_numpy(sample.transform).float()
-        loss_c = self.coarse_loss(output.src_feats_c, output.tgt_feats_c,
-                                  torch.from_numpy(sample.node_corr.indices),
-                                  torch.from_numpy(sample.node_corr.overlaps).float())
-        m = output.matching
-        labels = fine_matching_labels(m.src_patch_points, m.tgt_patch_points, m.src_patch_masks,
-                                      m.tgt_patch_masks, transform, self.config.model.loss.positive_radius)
-        loss_f = self.fine_loss(m.log_assignment, labels)
-        loss = self.config.model.loss.weight_coarse * loss_c + self.config.model.loss.weight_fine * loss_f
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
-        self.optimizer.step()
-        return StepLosses(float(loss_c.detach()), float(loss_f.detach()), float(loss.detach()))
+        return self.optimise(output, sample.node_corr, sample.transform)
 
     def validate(self) -> dict:
         """Registers the first validation pairs with the current model through the serving chain."""

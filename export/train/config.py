@@ -39,6 +39,15 @@ class OptimConfig:
     seed: int = 0
 
 
+def changed_optim(optim: OptimConfig, changes: dict) -> OptimConfig:
+    """A copy of optim with some fields changed, values cast to the fields' types."""
+    current = asdict(optim)
+    unknown = sorted(set(changes) - set(current))
+    if unknown:
+        raise ValueError(f"unknown optim setting(s) {unknown}; known: {sorted(current)}")
+    return replace(optim, **{key: type(current[key])(value) for key, value in changes.items()})
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Everything a run needs besides its data. `preprocess.neighbor_limits` may be empty:
@@ -88,13 +97,7 @@ class ExperimentConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
     def with_optim(self, **changes) -> ExperimentConfig:
-        """A copy with some OptimConfig fields changed (values cast to the fields' types)."""
-        current = asdict(self.optim)
-        unknown = sorted(set(changes) - set(current))
-        if unknown:
-            raise ValueError(f"unknown optim setting(s) {unknown}; known: {sorted(current)}")
-        cast = {key: type(current[key])(value) for key, value in changes.items()}
-        return replace(self, optim=replace(self.optim, **cast))
+        return replace(self, optim=changed_optim(self.optim, changes))
 
     def with_neighbor_limits(self, limits: tuple[int, ...]) -> ExperimentConfig:
         return replace(self, preprocess=replace(self.preprocess, neighbor_limits=tuple(limits)))

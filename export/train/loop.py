@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from service.geometry import NodeCorrespondences
+
 CHECKPOINT_NAME = "latest.pt"
 
 
@@ -26,6 +28,16 @@ class StepLosses:
     coarse: float
     fine: float
     total: float
+
+
+def sample_train_node_corr(
+    node_corr: NodeCorrespondences, max_count: int, min_overlap: float, rng: np.random.Generator
+) -> np.ndarray:
+    """(P, 2) superpoint pairs to refine in training: up to max_count GT pairs above min_overlap."""
+    candidates = np.flatnonzero(node_corr.overlaps > min_overlap)
+    if len(candidates) > max_count:
+        candidates = rng.choice(candidates, max_count, replace=False)
+    return node_corr.indices[np.sort(candidates)]
 
 
 class Trainer:
@@ -71,6 +83,32 @@ class Trainer:
     def state_extra(self) -> dict:
         """What a subclass adds to the checkpoint."""
         return {}
+
+    # ------------------------------------------------------------------ shared step parts
+    def refined_pairs(self, node_corr, rng_tag: int = 7) -> np.ndarray:
+        """(P, 2) ground-truth superpoint pairs whose patches this step refines (sampled per iteration)."""
+        matching = self.config.model.matching
+        rng = np.random.default_rng([self.config.optim.seed, self.iteration, rng_tag])
+        return sample_train_node_corr(node_corr, matching.max_train_correspondences, matching.positive_overlap, rng)
+
+    def optimise(self, output, node_corr, transform: np.ndarray) -> StepLosses:
+        """Coarse and fine losses of a forward `output` (ModelOutput) against the ground truth
+        (node_corr: NodeCorrespondences; transform (4, 4) model units), then one Adam step."""
+        from ..nn.losses import fine_matching_labels
+
+        loss_config = self.config.model.loss
+        loss_c = self.coarse_loss(output.src_feats_c, output.tgt_feats_c, torch.from_numpy(node_corr.indices),
+                                  torch.from_numpy(node_corr.overlaps).float())
+        m = output.matching
+        labels = fine_matching_labels(m.src_patch_points, m.tgt_patch_points, m.src_patch_masks, m.tgt_patch_masks,
+                                      torch.from_numpy(transform).float(), loss_config.positive_radius)
+        loss_f = self.fine_loss(m.log_assignment, labels)
+        loss = loss_config.weight_coarse * loss_c + loss_config.weight_fine * loss_f
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
+        self.optimizer.step()
+        return StepLosses(float(loss_c.detach()), float(loss_f.detach()), float(loss.detach()))
 
     # ------------------------------------------------------------------ checkpoints
     def trainable_state(self) -> dict:

@@ -33,14 +33,14 @@ from service.geometry import (
 )
 from service.geometry.frames import transform_to_model_units
 from service.io.pairsets import Pair, PairSet, load_pair_set
+from service.runtime.bundle import sha256_of
 from service.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, run_chain
 
 from ..networks import TorchStepNetworks, head_inputs, step_index_for
 from ..nn.config import ModelConfig
-from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss, fine_matching_labels
+from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss
 from ..nn.model import MatchingHead, RegistrationModel
-from .base import sample_train_node_corr
-from .config import ExperimentConfig, OptimConfig
+from .config import ExperimentConfig, OptimConfig, changed_optim
 from .degradation import DEGRADATION_KINDS, degrade, group_levels, sample_level
 from .loop import CHECKPOINT_NAME, StepLosses, Trainer
 from .validation import summarise_validation, validate_step
@@ -120,19 +120,12 @@ class StepExperimentConfig:
                    optim=OptimConfig(**data.get("optim", {})))
 
     def with_optim(self, **changes) -> StepExperimentConfig:
-        current = asdict(self.optim)
-        unknown = sorted(set(changes) - set(current))
-        if unknown:
-            raise ValueError(f"unknown optim setting(s) {unknown}; known: {sorted(current)}")
-        return replace(self, optim=replace(self.optim, **{k: type(current[k])(v) for k, v in changes.items()}))
+        return replace(self, optim=changed_optim(self.optim, changes))
 
 
 def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    """sha256 of a checkpoint file (the bundle's hash function, so provenance matches manifests)."""
+    return sha256_of(path)
 
 
 def load_base(path: Path) -> tuple[RegistrationModel, ExperimentConfig]:
@@ -345,10 +338,7 @@ class StepTrainer(Trainer):
         return (source[i] for i in range(self.iteration, self.config.optim.iterations))
 
     def train_step(self, sample: StepSample) -> StepLosses | None:
-        matching = self.config.model.matching
-        rng = np.random.default_rng([self.config.optim.seed, self.iteration, 7])
-        train_corr = sample_train_node_corr(sample, matching.max_train_correspondences,
-                                            matching.positive_overlap, rng)
+        train_corr = self.refined_pairs(sample.node_corr)
         if len(train_corr) == 0:
             return None
         self.anchors_from_truth += int(sample.anchors_from_truth)
@@ -360,23 +350,10 @@ class StepTrainer(Trainer):
             tgt_anchor_mask=torch.from_numpy(sample.tgt_anchor_mask),
             step_index=step_index_for(self.model, self.config.step_model),
         )
-        loss_c = self.coarse_loss(output.src_feats_c, output.tgt_feats_c,
-                                  torch.from_numpy(sample.node_corr.indices),
-                                  torch.from_numpy(sample.node_corr.overlaps).float())
-        m = output.matching
-        labels = fine_matching_labels(m.src_patch_points, m.tgt_patch_points, m.src_patch_masks,
-                                      m.tgt_patch_masks, torch.from_numpy(sample.transform).float(),
-                                      self.config.model.loss.positive_radius)
-        loss_f = self.fine_loss(m.log_assignment, labels)
-        loss_config = self.config.model.loss
-        loss = loss_config.weight_coarse * loss_c + loss_config.weight_fine * loss_f
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
-        self.optimizer.step()
+        losses = self.optimise(output, sample.node_corr, sample.transform)
         for cloud in (sample.src, sample.tgt):
             cloud.cache.clear()  # the head's tensors of a cached scan are rebuilt per use
-        return StepLosses(float(loss_c.detach()), float(loss_f.detach()), float(loss.detach()))
+        return losses
 
     def validation_level(self) -> int:
         """The accuracy level validation priors are made at: the middle of the model's group."""
