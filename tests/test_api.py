@@ -43,10 +43,18 @@ def tiny(shared_tiny_bundle):
 
 
 @pytest.fixture(scope="module")
-def pair(tiny):
-    """The tiny bundle's pair: source (N, 3) and target (M, 3) float32 metres, and the truth (4, 4)."""
-    first = tiny.pair_set.pairs[0]
-    return types.SimpleNamespace(source=first.load_source(), target=first.load_target(),
+def pair():
+    """A real pair: two Kinect frames of the 7-Scenes kitchen (../shared/data), source (N, 3) and
+    target (M, 3) float32 metres, and the truth (4, 4)."""
+    from conftest import SHARED_DATA
+
+    from service.geometry import grid_subsample
+    from service.io.pairsets import load_pair_set
+
+    first = load_pair_set(SHARED_DATA / "7scenes_redkitchen_kinect_frames").pairs[0]
+    # thinned to 4 cm (a few thousand points) so the JSON bodies stay under the test server's 1 MB
+    return types.SimpleNamespace(source=grid_subsample(first.load_source().astype(np.float32), 0.04),
+                                 target=grid_subsample(first.load_target().astype(np.float32), 0.04),
                                  truth=first.T_target_source)
 
 
@@ -329,8 +337,9 @@ def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
          "invalid_point_cloud", "one line"),
         ("identical points", "POST", R, {"json": {"source": [[1.0, 2.0, 3.0]] * 500, "target": ok["target"]}}, 422,
          "invalid_point_cloud", "identical"),
-        ("too many points", "POST", R, {"json": {"source": b64(np.tile(src, (3, 1))[: MAX_POINTS + 1]),
-                                                 "target": ok["target"]}}, 422, "invalid_point_cloud",
+        ("too many points", "POST", R,
+         {"json": {"source": b64(np.tile(src, (MAX_POINTS // len(src) + 2, 1))[: MAX_POINTS + 1]),
+                   "target": ok["target"]}}, 422, "invalid_point_cloud",
          f"limit of {MAX_POINTS}"),
         ("bad base64", "POST", R, {"json": {"source": {"data": "not*base64!", "shape": [2, 3]}, "target": ok["target"]}},
          422, "decode_error", "base64"),
