@@ -216,6 +216,23 @@ def register_step(networks: StepNetworks, config: ChainConfig, step_model: int, 
     return StepOutput(result, correspondences, matches, src_anchor_mask, tgt_anchor_mask)
 
 
+def _network_step_result(step: int, step_model: int, output: StepOutput, current: np.ndarray,
+                         src: EncodedCloud, tgt: EncodedCloud, started: float,
+                         moved_rotation: float | None = None, moved_translation: float | None = None) -> StepResult:
+    """The report of one network step; current (4, 4) is the estimate after it, model units."""
+    result = output.result
+    return StepResult(
+        step, step_model, transform_to_data_units(current, src.frame, tgt.frame),
+        result.inlier_ratio if result else None, result.num_inliers if result else None,
+        len(output.correspondences),
+        None if output.src_anchor_mask is None else int(output.src_anchor_mask.sum()),
+        None if output.tgt_anchor_mask is None else int(output.tgt_anchor_mask.sum()),
+        time.perf_counter() - started, moved_rotation,
+        None if moved_translation is None else moved_translation / src.frame.scale,
+        failure=None if result else "no patch pair had enough fine correspondences",
+    )
+
+
 def run_chain(
     networks: StepNetworks,
     config: ChainConfig,
@@ -236,14 +253,8 @@ def run_chain(
     steps: list[StepResult] = []
     if isinstance(prior, str) and prior == "base":
         output = register_step(networks, config, 0, src, tgt, None)
-        result, num_corr = output.result, len(output.correspondences)
-        current = result.transform if result is not None else np.eye(4)
-        steps.append(StepResult(
-            0, 0, transform_to_data_units(current, src.frame, tgt.frame),
-            result.inlier_ratio if result else None, result.num_inliers if result else None, num_corr,
-            None, None, time.perf_counter() - start,
-            failure=None if result else "no patch pair had enough fine correspondences",
-        ))
+        current = output.result.transform if output.result is not None else np.eye(4)
+        steps.append(_network_step_result(0, 0, output, current, src, tgt, start))
     else:
         if isinstance(prior, str):
             if prior != "identity":
@@ -262,19 +273,12 @@ def run_chain(
             raise ValueError(f"step model {step_model} is not in 1..{networks.num_step_models}")
         step_start = time.perf_counter()
         output = register_step(networks, config, step_model, src, tgt, current)
-        result, num_corr = output.result, len(output.correspondences)
-        src_anchor_mask, tgt_anchor_mask = output.src_anchor_mask, output.tgt_anchor_mask
         previous = current
-        if result is not None:
-            current = result.transform
+        if output.result is not None:
+            current = output.result.transform
         moved_rotation, moved_translation = transform_change(current, previous)
-        steps.append(StepResult(
-            k, step_model, transform_to_data_units(current, src.frame, tgt.frame),
-            result.inlier_ratio if result else None, result.num_inliers if result else None, num_corr,
-            int(src_anchor_mask.sum()), int(tgt_anchor_mask.sum()), time.perf_counter() - step_start,
-            moved_rotation, moved_translation / src.frame.scale,
-            failure=None if result else "no patch pair had enough fine correspondences",
-        ))
+        steps.append(_network_step_result(k, step_model, output, current, src, tgt, step_start,
+                                          moved_rotation, moved_translation))
         if moved_rotation < config.stop_rotation_deg and moved_translation < config.stop_translation:
             stopped_early = k < len(schedule)
             break
