@@ -27,6 +27,19 @@ def head_inputs(cloud: EncodedCloud) -> tuple[CloudTensors, tuple[torch.Tensor, 
     return cloud.cache["torch"]
 
 
+def head_codes(head: MatchingHead, cloud: EncodedCloud, points_c: torch.Tensor) -> torch.Tensor | None:
+    """The cloud's structure-embedding codes (M, M, c) for `head`, computed once per cloud and kept in
+    cloud.cache under the embedding's settings (heads over one base share them); None when the
+    head's embedding is not linear in codes."""
+    embedding = head.transformer.embedding
+    if not embedding.linear:
+        return None
+    key = ("torch_codes", embedding.sigma_d, embedding.sigma_a_deg, embedding.angle_k, embedding.sinusoid_dim)
+    if key not in cloud.cache:
+        cloud.cache[key] = head.structure_codes(points_c)
+    return cloud.cache[key]
+
+
 def step_index_for(head: MatchingHead, step_model: int) -> torch.Tensor | None:
     """The () long step index a step-conditioned head reads; None for a head without conditioning."""
     return torch.tensor(step_model) if head.config.transformer.num_steps > 0 else None
@@ -70,6 +83,7 @@ class TorchStepNetworks:
             src_t, tgt_t, src_feats, tgt_feats,
             src_anchor_mask=anchor_tensor(src_anchor_mask), tgt_anchor_mask=anchor_tensor(tgt_anchor_mask),
             step_index=step_index_for(head, step_model),
+            src_codes=head_codes(head, src, src_t.points_c), tgt_codes=head_codes(head, tgt, tgt_t.points_c),
         )
         arrays = matching_to_numpy(output.matching)
         return PatchMatches(

@@ -4,8 +4,11 @@ Graph contracts (the runtime in service/runtime/onnx_networks.py feeds them by n
 
 backbone.onnx: FlatInputKPConvFPN's inputs (feats, points_i, neighbors_i, subsampling_i,
     upsampling_i) -> feats_c (S_last, C_c), feats_f (S_fine, C_f).
+codes.onnx: points_c (M, 3) f32 -> codes (M, M, c) f32, the weight-free codes of the geometric
+    structure embedding (`GeometricStructureEmbedding.codes`), also once per cloud: every head
+    folds its own projection of them into attention, so no head recomputes the N^2 k sinusoids.
 step_k.onnx (k = 0 the base head, 1..K the step heads; step index baked in):
-    src_/tgt_ points_c (M, 3) f32, feats_c (M, C_c) f32, points_f (N, 3) f32,
+    src_/tgt_ codes (M, M, c) f32, feats_c (M, C_c) f32, points_f (N, 3) f32,
     feats_f (N, C_f) f32, node_knn_indices (M, K) i64 (shadow N), node_knn_masks (M, K) bool,
     node_masks (M,) bool, and for k >= 1 anchor_mask (M,) bool
     -> src_node_corr (P,) i64, tgt_node_corr (P,) i64, node_corr_scores (P,) f32,
@@ -26,7 +29,7 @@ from .nn.backbone import FlatInputKPConvFPN
 from .nn.model import CloudTensors, MatchingHead, RegistrationModel
 
 OPSET = 17
-CLOUD_INPUTS = ("points_c", "feats_c", "points_f", "feats_f", "node_knn_indices", "node_knn_masks", "node_masks")
+CLOUD_INPUTS = ("codes", "feats_c", "points_f", "feats_f", "node_knn_indices", "node_knn_masks", "node_masks")
 HEAD_OUTPUTS = ("src_node_corr", "tgt_node_corr", "node_corr_scores", "score_matrices",
                 "src_patch_points", "tgt_patch_points", "src_patch_masks", "tgt_patch_masks")
 
@@ -41,7 +44,7 @@ def head_input_names(with_anchors: bool) -> list[str]:
 def head_dynamic_axes(with_anchors: bool) -> dict[str, dict[int, str]]:
     axes = {}
     for side, nodes, points in (("src", "M_s", "N_s"), ("tgt", "M_t", "N_t")):
-        axes |= {f"{side}_points_c": {0: nodes}, f"{side}_feats_c": {0: nodes}, f"{side}_points_f": {0: points},
+        axes |= {f"{side}_codes": {0: nodes, 1: nodes}, f"{side}_feats_c": {0: nodes}, f"{side}_points_f": {0: points},
                  f"{side}_feats_f": {0: points}, f"{side}_node_knn_indices": {0: nodes},
                  f"{side}_node_knn_masks": {0: nodes}, f"{side}_node_masks": {0: nodes}}
         if with_anchors:
@@ -65,27 +68,30 @@ class ExportableHead(nn.Module):
 
     def forward(self, *inputs: Tensor) -> tuple[Tensor, ...]:
         n = len(CLOUD_INPUTS)
-        clouds, feats = [], []
+        clouds, feats, codes_by_side = [], [], []
         for side in range(2):
-            points_c, feats_c, points_f, feats_f, knn, knn_masks, node_masks = inputs[side * n : (side + 1) * n]
-            clouds.append(CloudTensors(None, None, points_f, points_c, knn, knn_masks, node_masks))
+            codes, feats_c, points_f, feats_f, knn, knn_masks, node_masks = inputs[side * n : (side + 1) * n]
+            # points_c is read only through the structure embedding, which the codes replace
+            clouds.append(CloudTensors(None, None, points_f, None, knn, knn_masks, node_masks))
             feats.append((feats_c, feats_f))
+            codes_by_side.append(codes)
         anchors = inputs[2 * n :] if self.with_anchors else (None, None)
         output = self.head.head(
             clouds[0], clouds[1], feats[0], feats[1],
             src_anchor_mask=anchors[0], tgt_anchor_mask=anchors[1],
             step_index=self.step_index if self.conditioned else None,
+            src_codes=codes_by_side[0], tgt_codes=codes_by_side[1],
         )
         m = output.matching
         return (m.src_node_corr, m.tgt_node_corr, m.node_corr_scores, m.log_assignment[:, :-1, :-1].exp(),
                 m.src_patch_points, m.tgt_patch_points, m.src_patch_masks, m.tgt_patch_masks)
 
     @staticmethod
-    def example_inputs(src: CloudTensors, tgt: CloudTensors, src_backbone, tgt_backbone,
-                       anchors: tuple[Tensor, Tensor] | None) -> tuple[Tensor, ...]:
+    def example_inputs(src: CloudTensors, tgt: CloudTensors, src_backbone, tgt_backbone, src_codes: Tensor,
+                       tgt_codes: Tensor, anchors: tuple[Tensor, Tensor] | None) -> tuple[Tensor, ...]:
         flat = []
-        for cloud, (feats_c, feats_f) in ((src, src_backbone), (tgt, tgt_backbone)):
-            flat += [cloud.points_c, feats_c, cloud.points_f, feats_f, cloud.node_knn_indices,
+        for cloud, (feats_c, feats_f), codes in ((src, src_backbone, src_codes), (tgt, tgt_backbone, tgt_codes)):
+            flat += [codes, feats_c, cloud.points_f, feats_f, cloud.node_knn_indices,
                      cloud.node_knn_masks, cloud.node_masks]
         return (*flat, *(anchors or ()))
 
@@ -108,14 +114,36 @@ def export_backbone(base: RegistrationModel, example: CloudTensors, path: Path) 
     return flat.input_names()
 
 
+class ExportableCodes(nn.Module):
+    """points_c (M, 3) -> the structure-embedding codes (M, M, c) of a head's embedding."""
+
+    def __init__(self, head: MatchingHead) -> None:
+        super().__init__()
+        if not head.transformer.embedding.linear:
+            raise ValueError("the bundle format needs a structure embedding linear in its codes (reduction 'mean')")
+        self.embedding = head.transformer.embedding
+
+    def forward(self, points_c: Tensor) -> Tensor:
+        return self.embedding.codes(points_c)
+
+
+@torch.no_grad()
+def export_codes(head: MatchingHead, points_c: Tensor, path: Path) -> None:
+    """Writes codes.onnx (see the module docstring), traced on one example cloud's superpoints."""
+    _export(ExportableCodes(head).eval(), (points_c,), path, ["points_c"], ["codes"],
+            {"points_c": {0: "M"}, "codes": {0: "M", 1: "M"}})
+
+
 @torch.no_grad()
 def export_head(head: MatchingHead, step_index: int, src: CloudTensors, tgt: CloudTensors,
                 src_backbone, tgt_backbone, path: Path) -> None:
-    """Writes step_k.onnx for head (step 0 = the base head, without anchor inputs)."""
+    """Writes step_k.onnx for head (step 0 = the base head, without anchor inputs), traced on one
+    example pair (codes computed here from its superpoints)."""
     with_anchors = step_index > 0
     module = ExportableHead(head.eval(), step_index, with_anchors).eval()
     anchors = None
     if with_anchors:
         anchors = (torch.arange(len(src.points_c)) % 2 == 0, torch.arange(len(tgt.points_c)) % 3 == 0)
-    args = ExportableHead.example_inputs(src, tgt, src_backbone, tgt_backbone, anchors)
+    args = ExportableHead.example_inputs(src, tgt, src_backbone, tgt_backbone, head.structure_codes(src.points_c),
+                                         head.structure_codes(tgt.points_c), anchors)
     _export(module, args, path, head_input_names(with_anchors), list(HEAD_OUTPUTS), head_dynamic_axes(with_anchors))

@@ -11,6 +11,7 @@ from export.networks import TorchStepNetworks
 from export.train.steps import load_base, load_step_heads
 from service.runtime.bundle import BundleError, load_manifest
 from service.runtime.chain import register_pair
+from service.runtime.onnx_networks import OnnxStepNetworks
 from service.runtime.runtime import RegistrationOptions, Runtime
 
 pytest.importorskip("onnx")
@@ -21,12 +22,29 @@ def tiny_bundle(shared_tiny_bundle):
     return shared_tiny_bundle
 
 
+def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bundle):
+    manifest = load_manifest(tiny_bundle.dir)
+    networks = OnnxStepNetworks(tiny_bundle.dir, manifest)
+    codes_session, calls = networks.codes, []
+
+    class CountingSession:
+        def run(self, outputs, feed):
+            calls.append(len(feed["points_c"]))
+            return codes_session.run(outputs, feed)
+
+    networks.codes = CountingSession()
+    pair = tiny_bundle.pair_set.pairs[0]
+    result = register_pair(networks, manifest.chain, pair.load_source(), pair.load_target(), schedule=(1, 2))
+    assert len(result.steps) >= 2  # the base step and at least one step model read the codes
+    assert len(calls) == 2
+
+
 def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):
     manifest = load_manifest(tiny_bundle.dir)
     assert manifest.num_step_models == 2 and manifest.default_steps == 2
-    assert sorted(manifest.files) == ["MODEL_CARD.md", "backbone.onnx", "step_0.onnx", "step_1.onnx", "step_2.onnx"]
+    assert sorted(manifest.files) == ["MODEL_CARD.md", "backbone.onnx", "codes.onnx", "step_0.onnx", "step_1.onnx", "step_2.onnx"]
     parity = manifest.provenance["parity"]
-    assert parity["backbone"] < 1e-3 and parity["chain_identical_share"] == 1.0
+    assert parity["backbone"] < 1e-3 and parity["codes"] < 1e-4 and parity["chain_identical_share"] == 1.0
 
     runtime = Runtime.load(tiny_bundle.dir)
     base, _ = load_base(tiny_bundle.base_path)

@@ -136,13 +136,27 @@ class MatchingHead(nn.Module):
         src_anchor_mask: torch.Tensor | None = None,
         tgt_anchor_mask: torch.Tensor | None = None,
         step_index: torch.Tensor | None = None,
+        src_codes: torch.Tensor | None = None,
+        tgt_codes: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Geometric transformer, then L2 normalisation: (M_s, D), (M_t, D)."""
+        """Geometric transformer, then L2 normalisation: (M_s, D), (M_t, D).
+
+        src_codes (M_s, M_s, c), tgt_codes (M_t, M_t, c): optional precomputed structure-embedding
+        codes (`structure_codes`); weight-free, so one computation per scan serves every step."""
+        embeddings = [None if codes is None else self.transformer.compute_embedding(cloud.points_c, codes)
+                      for cloud, codes in ((src, src_codes), (tgt, tgt_codes))]
         src_feats, tgt_feats = self.transformer(
-            src.points_c, tgt.points_c, src_feats_c, tgt_feats_c,
-            src_anchor_mask=src_anchor_mask, tgt_anchor_mask=tgt_anchor_mask, step_index=step_index,
+            src.points_c, tgt.points_c, src_feats_c, tgt_feats_c, src_embedding=embeddings[0],
+            tgt_embedding=embeddings[1], src_anchor_mask=src_anchor_mask, tgt_anchor_mask=tgt_anchor_mask,
+            step_index=step_index,
         )
         return F.normalize(src_feats, p=2, dim=1), F.normalize(tgt_feats, p=2, dim=1)
+
+    def structure_codes(self, points_c: torch.Tensor) -> torch.Tensor | None:
+        """(M, 3) superpoints -> (M, M, c) weight-free structure-embedding codes, or None when this
+        head's embedding is not linear in codes (max reduction) and must be computed whole."""
+        embedding = self.transformer.embedding
+        return embedding.codes(points_c) if embedding.linear else None
 
     def fine_matching(
         self,
@@ -173,16 +187,19 @@ class MatchingHead(nn.Module):
         src_anchor_mask: torch.Tensor | None = None,
         tgt_anchor_mask: torch.Tensor | None = None,
         step_index: torch.Tensor | None = None,
+        src_codes: torch.Tensor | None = None,
+        tgt_codes: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Matches two encoded clouds; *_backbone = (feats_c (M, C_c), feats_f (N, C_f)).
 
         train_node_corr (P, 2) long: superpoint pairs to refine in training; at inference
         (None) they come from coarse matching. Anchor masks (M_s,), (M_t,) bool and the step
-        index () long are read by one-way attention and step conditioning.
+        index () long are read by one-way attention and step conditioning. *_codes: optional
+        cached structure-embedding codes (see `match_features`).
         """
         (src_feats_c, src_feats_f), (tgt_feats_c, tgt_feats_f) = src_backbone, tgt_backbone
         src_feats_c, tgt_feats_c = self.match_features(
-            src, tgt, src_feats_c, tgt_feats_c, src_anchor_mask, tgt_anchor_mask, step_index
+            src, tgt, src_feats_c, tgt_feats_c, src_anchor_mask, tgt_anchor_mask, step_index, src_codes, tgt_codes
         )
         if train_node_corr is None:
             with torch.no_grad():

@@ -4,6 +4,7 @@ Layout (one folder per bundle under models/):
 
     manifest.json   format version, K, preprocessing, chain settings, graphs, sha256 of files
     backbone.onnx   once per cloud
+    codes.onnx      once per cloud: the weight-free codes of the structure embedding
     step_0.onnx     the base head (X_0)
     step_k.onnx     the step heads f_1..f_K
     MODEL_CARD.md   training data and budget, measured results, limits
@@ -24,7 +25,9 @@ from service.geometry import LGRConfig, PreprocessConfig
 
 from .chain import ChainConfig
 
-FORMAT_VERSION = 1
+# 2: the heads read the structure-embedding codes (codes.onnx, once per cloud) instead of
+# recomputing them from points_c in every step.
+FORMAT_VERSION = 2
 MANIFEST_NAME = "manifest.json"
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "indoor"
 
@@ -71,6 +74,7 @@ class Manifest:
     preprocess: PreprocessConfig
     chain: ChainConfig
     backbone: GraphSpec
+    codes: GraphSpec
     steps: tuple[GraphSpec, ...]
     files: dict[str, str]
     mode: str = "amr"
@@ -101,7 +105,8 @@ class Manifest:
             "format_version": self.format_version, "name": self.name, "version": self.version, "mode": self.mode,
             "default_steps": self.default_steps, "reference_voxel": self.reference_voxel,
             "preprocess": asdict(self.preprocess), "chain": chain, "limits": asdict(self.limits),
-            "graphs": {"backbone": asdict(self.backbone), "steps": [asdict(s) for s in self.steps]},
+            "graphs": {"backbone": asdict(self.backbone), "codes": asdict(self.codes),
+                       "steps": [asdict(s) for s in self.steps]},
             "files": dict(self.files), "provenance": self.provenance,
         }
 
@@ -125,6 +130,7 @@ class Manifest:
                 preprocess=preprocess, chain=ChainConfig(preprocess=preprocess, lgr=lgr, **chain),
                 limits=Limits(**data.get("limits", {})),
                 backbone=GraphSpec(graphs["backbone"]["file"], tuple(graphs["backbone"]["inputs"])),
+                codes=GraphSpec(graphs["codes"]["file"], tuple(graphs["codes"]["inputs"])),
                 steps=tuple(GraphSpec(g["file"], tuple(g["inputs"]), g["step_model"]) for g in graphs["steps"]),
                 files=dict(data["files"]), provenance=dict(data.get("provenance", {})),
             )
@@ -149,7 +155,7 @@ def load_manifest(directory: Path, verify: bool = True) -> Manifest:
     except json.JSONDecodeError as exc:
         raise BundleError(f"{path} is not valid JSON: {exc}") from exc
     manifest = Manifest.from_dict(data)
-    needed = {manifest.backbone.file, *(s.file for s in manifest.steps)}
+    needed = {manifest.backbone.file, manifest.codes.file, *(s.file for s in manifest.steps)}
     unlisted = needed - set(manifest.files)
     if unlisted:
         raise BundleError(f"the manifest lists no sha256 for {sorted(unlisted)}")

@@ -41,11 +41,11 @@ def backbone_feed(prepared: PreparedCloud, input_names: tuple[str, ...]) -> dict
     return {name: arrays[name] for name in input_names}
 
 
-def cloud_feed(side: str, cloud: EncodedCloud) -> dict[str, np.ndarray]:
-    """The head graph's inputs for one cloud, prefixed `src_` or `tgt_`."""
+def cloud_feed(side: str, cloud: EncodedCloud, codes: np.ndarray) -> dict[str, np.ndarray]:
+    """The head graph's inputs for one cloud, prefixed `src_` or `tgt_`; codes (M, M, c) from codes.onnx."""
     patches = cloud.patches
     return {
-        f"{side}_points_c": np.ascontiguousarray(cloud.points_c, dtype=np.float32),
+        f"{side}_codes": codes,
         f"{side}_feats_c": np.ascontiguousarray(cloud.feats_c, dtype=np.float32),
         f"{side}_points_f": np.ascontiguousarray(cloud.points_f, dtype=np.float32),
         f"{side}_feats_f": np.ascontiguousarray(cloud.feats_f, dtype=np.float32),
@@ -63,6 +63,7 @@ class OnnxStepNetworks:
         self.manifest = manifest
         self.backbone = make_session(directory / manifest.backbone.file, threads)
         self.backbone_inputs = manifest.backbone.inputs
+        self.codes = make_session(directory / manifest.codes.file, threads)
         self.heads = {spec.step_model: make_session(directory / spec.file, threads) for spec in manifest.steps}
         if sorted(self.heads) != list(range(len(manifest.steps))):
             raise BundleError(f"the bundle's step graphs are {sorted(self.heads)}, not 0..{len(manifest.steps) - 1}")
@@ -75,6 +76,13 @@ class OnnxStepNetworks:
         feats_c, feats_f = self.backbone.run(["feats_c", "feats_f"], backbone_feed(prepared, self.backbone_inputs))
         return feats_c, feats_f
 
+    def structure_codes(self, cloud: EncodedCloud) -> np.ndarray:
+        """(M, M, c) float32 structure-embedding codes of one cloud, computed once and kept in its cache."""
+        if "onnx_codes" not in cloud.cache:
+            points_c = np.ascontiguousarray(cloud.points_c, dtype=np.float32)
+            cloud.cache["onnx_codes"] = self.codes.run(["codes"], {"points_c": points_c})[0]
+        return cloud.cache["onnx_codes"]
+
     def match(
         self,
         step_model: int,
@@ -83,7 +91,8 @@ class OnnxStepNetworks:
         src_anchor_mask: np.ndarray | None,
         tgt_anchor_mask: np.ndarray | None,
     ) -> PatchMatches:
-        feed = {**cloud_feed("src", src), **cloud_feed("tgt", tgt)}
+        feed = {**cloud_feed("src", src, self.structure_codes(src)),
+                **cloud_feed("tgt", tgt, self.structure_codes(tgt))}
         if step_model > 0:
             feed["src_anchor_mask"] = np.asarray(src_anchor_mask, dtype=bool)
             feed["tgt_anchor_mask"] = np.asarray(tgt_anchor_mask, dtype=bool)
