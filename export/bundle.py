@@ -148,7 +148,7 @@ def export_bundle(args) -> int:
 
         provenance = _provenance(base_path, step_configs, Path(args.steps) if args.steps else None)
         provenance["export_seconds"] = round(export_s, 1)
-        codes_spec = GraphSpec(CODES_FILE, ("points_c",))
+        codes_spec = GraphSpec(CODES_FILE, ("points_c", "row_indices"))
         files = {spec.file: sha256_of(staging / spec.file)
                  for spec in [GraphSpec("backbone.onnx", ()), codes_spec, *step_specs]}
         manifest = Manifest(

@@ -10,7 +10,7 @@ import pytest
 from export.networks import TorchStepNetworks
 from export.train.steps import load_base, load_step_heads
 from service.runtime.bundle import BundleError, load_manifest
-from service.runtime.chain import register_pair
+from service.runtime.chain import encode_cloud, register_pair
 from service.runtime.onnx_networks import OnnxStepNetworks
 from service.runtime.runtime import RegistrationOptions, Runtime
 
@@ -37,6 +37,19 @@ def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bund
     result = register_pair(networks, manifest.chain, pair.load_source(), pair.load_target(), schedule=(1, 2))
     assert len(result.steps) >= 2  # the base step and at least one step model read the codes
     assert len(calls) == 2
+
+
+def test_structure_codes_in_row_chunks_equal_the_whole(tiny_bundle):
+    manifest = load_manifest(tiny_bundle.dir)
+    whole, chunked = (OnnxStepNetworks(tiny_bundle.dir, manifest, codes_chunk_rows=rows) for rows in (4096, 7))
+    pair = tiny_bundle.pair_set.pairs[0]
+    cloud = encode_cloud(whole, pair.load_source(), manifest.preprocess)
+    assert len(cloud.points_c) > 7 * 2  # several chunks, the last one partial
+    expected = whole.structure_codes(cloud)
+    cloud.cache.clear()
+    codes = chunked.structure_codes(cloud)
+    assert codes.shape == (len(cloud.points_c), len(cloud.points_c), expected.shape[2])
+    np.testing.assert_allclose(codes, expected, rtol=0, atol=1e-6)  # SIMD tails round differently
 
 
 def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):

@@ -441,5 +441,7 @@ def test_factored_structure_embedding_equals_the_materialised_one_with_gradients
         (outputs[0].square().sum() + outputs[1].sum()).backward(retain_graph=True)
         grads.append(torch.cat([p.grad.flatten() for p in model.embedding.parameters()]))
     assert torch.allclose(grads[0], grads[1], atol=1e-4)
+    rows = torch.tensor([0, 5, 10, 3])
+    assert torch.equal(model.embedding.codes(src_points, rows), factored.codes[rows])
     with pytest.raises(ValueError, match="mean"):
         GeometricTransformer(dataclasses.replace(config, reduction="max")).embedding.codes(src_points)

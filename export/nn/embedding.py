@@ -142,7 +142,7 @@ def vector_angle(a: Tensor, b: Tensor) -> Tensor:
 
 
 def structure_indices(
-    points: Tensor, sigma_d: float, sigma_a_deg: float, angle_k: int
+    points: Tensor, sigma_d: float, sigma_a_deg: float, angle_k: int, row_indices: Tensor | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The scalar inputs of the structure embedding of one cloud (no learned parameters).
 
@@ -150,32 +150,38 @@ def structure_indices(
         points: (N, 3) superpoints.
         sigma_d: distance scale (model units); sigma_a_deg: angle scale in degrees.
         angle_k: neighbours per point for the triplet angles.
+        row_indices: optional (R,) long, the rows i to compute (default all N, R = N); a row
+            depends on all points but on no other row, so rows can be computed in chunks.
 
     Returns:
-        distance_indices: (N, N) d_ij / sigma_d.
-        angle_indices: (N, N, k) angle(x_k - x_i, x_j - x_i) in degrees / sigma_a, k = angle_k;
+        distance_indices: (R, N) d_ij / sigma_d.
+        angle_indices: (R, N, k) angle(x_k - x_i, x_j - x_i) in degrees / sigma_a, k = angle_k;
             invalid neighbours (N <= angle_k) repeat the nearest valid one.
-        neighbour_weights: (N, k) 1 / (number of valid neighbours of i) for valid neighbours,
+        neighbour_weights: (R, k) 1 / (number of valid neighbours of i) for valid neighbours,
             0 otherwise (all 0 when N == 1).
     """
     num_points = points.shape[0]
-    offsets = points.unsqueeze(0) - points.unsqueeze(1)  # (N, N, 3): offsets[i, j] = x_j - x_i
-    sq_distances = (offsets * offsets).sum(-1)  # (N, N), exact 0 on the diagonal
+    point_ids = torch.arange(num_points, device=points.device)
+    if row_indices is None:
+        row_indices, row_points = point_ids, points
+    else:
+        row_points = points[row_indices]
+    offsets = points.unsqueeze(0) - row_points.unsqueeze(1)  # (R, N, 3): offsets[i, j] = x_j - x_i
+    sq_distances = (offsets * offsets).sum(-1)  # (R, N), exact 0 on the diagonal
     distance_indices = _safe_norm(offsets) / sigma_d
 
-    point_ids = torch.arange(num_points, device=points.device)
-    is_self = point_ids.unsqueeze(1) == point_ids.unsqueeze(0)  # (N, N)
+    is_self = row_indices.unsqueeze(1) == point_ids.unsqueeze(0)  # (R, N)
     knn_scores = sq_distances + is_self.to(points.dtype) * _KNN_SENTINEL
     padding = torch.full_like(knn_scores[:, :1], 2.0 * _KNN_SENTINEL).expand(-1, angle_k)
-    knn_scores = torch.cat([knn_scores, padding], dim=1)  # (N, N + k)
+    knn_scores = torch.cat([knn_scores, padding], dim=1)  # (R, N + k)
     knn_sq_distances, knn_indices = torch.topk(knn_scores, angle_k, dim=1, largest=False)
-    knn_valid = knn_sq_distances < 0.5 * _KNN_SENTINEL  # (N, k)
+    knn_valid = knn_sq_distances < 0.5 * _KNN_SENTINEL  # (R, k)
     # Invalid slots repeat the nearest neighbour (slot 0; itself when N == 1), a real column.
     nearest = knn_indices[:, :1].expand(-1, angle_k)
     knn_indices = torch.where(knn_valid, knn_indices, nearest)
 
-    anchor_vectors = offsets.gather(1, knn_indices.unsqueeze(-1).expand(-1, -1, 3))  # (N, k, 3)
-    angles = vector_angle(anchor_vectors.unsqueeze(1), offsets.unsqueeze(2))  # (N, N, k)
+    anchor_vectors = offsets.gather(1, knn_indices.unsqueeze(-1).expand(-1, -1, 3))  # (R, k, 3)
+    angles = vector_angle(anchor_vectors.unsqueeze(1), offsets.unsqueeze(2))  # (R, N, k)
     angle_indices = angles * (180.0 / math.pi / sigma_a_deg)
 
     valid = knn_valid.to(points.dtype)
@@ -309,15 +315,17 @@ class GeometricStructureEmbedding(nn.Module):
         """With the mean over the k angles the embedding is linear in weight-free codes."""
         return self.reduction == "mean"
 
-    def codes(self, points: Tensor) -> Tensor:
-        """(N, 3) superpoints -> (N, N, 2 s + 1) codes, s = sinusoid_dim ("mean" reduction only):
-        [sin(d_ij), weighted mean over k of sin(angle_ijk), has_neighbour_i]."""
+    def codes(self, points: Tensor, row_indices: Tensor | None = None) -> Tensor:
+        """(N, 3) superpoints -> (R, N, 2 s + 1) codes, s = sinusoid_dim ("mean" reduction only):
+        [sin(d_ij), weighted mean over k of sin(angle_ijk), has_neighbour_i], for the rows
+        row_indices (R,) long (default all, R = N; see `structure_indices`)."""
         if not self.linear:
             raise ValueError("only the mean reduction is linear in its codes")
-        distance_indices, angle_indices, neighbour_weights = self.indices(points)
-        distance_codes = sinusoidal_embedding(distance_indices, self.sinusoid_dim)  # (N, N, s)
-        weights = neighbour_weights.unsqueeze(1).unsqueeze(-1)  # (N, 1, k, 1)
-        angle_codes = (sinusoidal_embedding(angle_indices, self.sinusoid_dim) * weights).sum(2)  # (N, N, s)
+        distance_indices, angle_indices, neighbour_weights = structure_indices(
+            points, self.sigma_d, self.sigma_a_deg, self.angle_k, row_indices)
+        distance_codes = sinusoidal_embedding(distance_indices, self.sinusoid_dim)  # (R, N, s)
+        weights = neighbour_weights.unsqueeze(1).unsqueeze(-1)  # (R, 1, k, 1)
+        angle_codes = (sinusoidal_embedding(angle_indices, self.sinusoid_dim) * weights).sum(2)  # (R, N, s)
         has_neighbour = neighbour_weights.sum(1).view(-1, 1, 1).expand(-1, distance_indices.shape[1], 1)
         return torch.cat([distance_codes, angle_codes, has_neighbour], dim=-1)
 

@@ -12,6 +12,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from .embedding import is_exporting
+
 # Score given to padded rows/columns of the optimal transport; finite so that
 # x - x stays 0 instead of NaN, and exp() of it is exactly 0 in float32.
 OT_MASK_VALUE = -1e12
@@ -97,6 +99,17 @@ def patch_match_scores(src_patch_feats: Tensor, tgt_patch_feats: Tensor) -> Tens
     )
 
 
+def logsumexp(x: Tensor, dim: int) -> Tensor:
+    """log sum exp over `dim` (dropped), x (...): torch's fused kernel in torch; when exported, the
+    max-shifted form written out (ReduceMax, Exp, ReduceSum, Log), because onnxruntime's
+    ReduceLogSumExp is about 4x slower on CPU (126 ms against 31 ms for 20 Sinkhorn iterations
+    on (256, 33, 33), one thread) and this loop is the largest part of a head graph."""
+    if not is_exporting():
+        return torch.logsumexp(x, dim=dim)
+    shift = x.amax(dim=dim, keepdim=True)
+    return (shift + torch.log(torch.exp(x - shift).sum(dim=dim, keepdim=True))).squeeze(dim)
+
+
 class LearnableLogOptimalTransport(nn.Module):
     """Log-domain Sinkhorn with a learnable dustbin score (SuperGlue, GeoTransformer).
 
@@ -108,9 +121,9 @@ class LearnableLogOptimalTransport(nn.Module):
     The output is the log assignment scaled so valid rows/columns sum to 1 (dustbins to n_t,
     n_s).
 
-    Export: the loop is unrolled by the tracer (2 ReduceLogSumExp per iteration);
-    onnxruntime's ReduceLogSumExp is max-shifted, so the -1e12 entries stay finite (the
-    export test checks padded entries and valid ones against torch).
+    Export: the loop is unrolled by the tracer (2 max-shifted log-sum-exps per iteration, see
+    `logsumexp`), so the -1e12 entries stay finite (the export test checks padded entries and
+    valid ones against torch).
 
     Args:
         num_iterations: fixed number of Sinkhorn iterations (unrolled when traced).
@@ -166,6 +179,6 @@ class LearnableLogOptimalTransport(nn.Module):
         u = torch.zeros_like(log_mu)
         v = torch.zeros_like(log_nu)
         for _ in range(self.num_iterations):
-            u = log_mu - torch.logsumexp(padded + v.unsqueeze(1), dim=2)
-            v = log_nu - torch.logsumexp(padded + u.unsqueeze(2), dim=1)
+            u = log_mu - logsumexp(padded + v.unsqueeze(1), dim=2)
+            v = log_nu - logsumexp(padded + u.unsqueeze(2), dim=1)
         return padded + u.unsqueeze(2) + v.unsqueeze(1) - norm.unsqueeze(2)

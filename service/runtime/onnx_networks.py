@@ -1,7 +1,7 @@
 """`StepNetworks` over a bundle's ONNX graphs, with onnxruntime: no torch anywhere.
 
 One InferenceSession per graph, each with `threads` intra-op threads (the chain runs them one
-after another, so inter-op parallelism buys nothing).
+after another, so inter-op parallelism buys nothing) and no memory arena (see make_session).
 """
 
 from __future__ import annotations
@@ -23,6 +23,11 @@ def make_session(path: Path, threads: int) -> ort.InferenceSession:
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Without the arena each run frees its temporaries: with it every session keeps its own
+    # high-water mark (60-75 MB per head graph at 1000 superpoints, 7 graphs), which took a
+    # 100k-point pair from 885 MB to 1.2 GB peak; the time per pair was the same (bench/memory.py,
+    # bench/latency.py).
+    options.enable_cpu_mem_arena = False
     try:
         return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types for a bad graph
@@ -58,12 +63,13 @@ def cloud_feed(side: str, cloud: EncodedCloud, codes: np.ndarray) -> dict[str, n
 class OnnxStepNetworks:
     """The bundle's backbone and heads (step model 0 = the base head) as onnxruntime sessions."""
 
-    def __init__(self, directory: Path, manifest: Manifest, threads: int = 1) -> None:
+    def __init__(self, directory: Path, manifest: Manifest, threads: int = 1, codes_chunk_rows: int = 64) -> None:
         directory = Path(directory)
         self.manifest = manifest
         self.backbone = make_session(directory / manifest.backbone.file, threads)
         self.backbone_inputs = manifest.backbone.inputs
         self.codes = make_session(directory / manifest.codes.file, threads)
+        self.codes_chunk_rows = max(int(codes_chunk_rows), 1)
         self.heads = {spec.step_model: make_session(directory / spec.file, threads) for spec in manifest.steps}
         if sorted(self.heads) != list(range(len(manifest.steps))):
             raise BundleError(f"the bundle's step graphs are {sorted(self.heads)}, not 0..{len(manifest.steps) - 1}")
@@ -77,10 +83,20 @@ class OnnxStepNetworks:
         return feats_c, feats_f
 
     def structure_codes(self, cloud: EncodedCloud) -> np.ndarray:
-        """(M, M, c) float32 structure-embedding codes of one cloud, computed once and kept in its cache."""
+        """(M, M, c) float32 structure-embedding codes of one cloud, computed once and kept in its
+        cache. Rows go through the graph `codes_chunk_rows` at a time into one preallocated array,
+        so the graph's (rows, M, k, s) temporaries stay bounded for large clouds."""
         if "onnx_codes" not in cloud.cache:
             points_c = np.ascontiguousarray(cloud.points_c, dtype=np.float32)
-            cloud.cache["onnx_codes"] = self.codes.run(["codes"], {"points_c": points_c})[0]
+            num_points = len(points_c)
+            codes = None
+            for start in range(0, num_points, self.codes_chunk_rows):
+                rows = np.arange(start, min(start + self.codes_chunk_rows, num_points), dtype=np.int64)
+                chunk = self.codes.run(["codes"], {"points_c": points_c, "row_indices": rows})[0]
+                if codes is None:
+                    codes = np.empty((num_points, num_points, chunk.shape[2]), dtype=np.float32)
+                codes[rows[0] : rows[-1] + 1] = chunk
+            cloud.cache["onnx_codes"] = codes
         return cloud.cache["onnx_codes"]
 
     def match(
