@@ -29,14 +29,19 @@ def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bund
 
     class CountingSession:
         def run(self, outputs, feed):
-            calls.append(len(feed["points_c"]))
+            calls.append((len(feed["points_c"]), tuple(feed["row_indices"])))
             return codes_session.run(outputs, feed)
 
     networks.codes = CountingSession()
     pair = tiny_bundle.pair_set.pairs[0]
     result = register_pair(networks, manifest.chain, pair.load_source(), pair.load_target(), schedule=(1, 2))
     assert len(result.steps) >= 2  # the base step and at least one step model read the codes
-    assert len(calls) == 2
+    rows_by_cloud = {}
+    for num_points, rows in calls:
+        rows_by_cloud.setdefault(num_points, []).extend(rows)
+    assert len(rows_by_cloud) == 2  # the two clouds (of different sizes here)
+    for num_points, rows in rows_by_cloud.items():
+        assert sorted(rows) == list(range(num_points))  # every row exactly once
 
 
 def test_structure_codes_in_row_chunks_equal_the_whole(tiny_bundle):
