@@ -67,6 +67,7 @@ def _chain_method(options: MethodOptions, mode: str):
             "estimated_overlap": result.estimated_overlap,
             "step_transforms": [step.transform.tolist() for step in result.steps],
             "step_inlier_ratios": [step.inlier_ratio for step in result.steps],
+            "step_times_s": [step.time_s for step in result.steps],
             **{f"time_{k}": v for k, v in result.timings.items()},
         }
         return MethodResult(result.transform, info)

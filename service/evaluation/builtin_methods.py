@@ -64,6 +64,7 @@ def _amr_onnx(options: MethodOptions):
         result = runtime.register(src_points, tgt_points, registration)
         info = {"steps_run": len(result.chain.steps) - 1, "stopped_early": result.chain.stopped_early,
                 **result.quality, "step_transforms": [s.transform.tolist() for s in result.chain.steps],
+                "step_times_s": [s.time_s for s in result.chain.steps],
                 **{f"time_{k}": v for k, v in result.timings.items()}}
         return MethodResult(result.transform, info)
 

@@ -101,11 +101,19 @@ def evaluate_pair(
                           error=f"{type(exc).__name__}: {exc}")
     elapsed = time.perf_counter() - start
     est = np.asarray(result.transform, dtype=np.float64)
+    rre, rte, rmse, success = score_estimate(est, gt, grid_subsample(src_points, options.voxel_size), families)
+    return PairResult(pair.id, est.tolist(), rre, rte, rmse, success, overlap, elapsed, info=result.info)
+
+
+def score_estimate(
+    est: np.ndarray, gt: np.ndarray, src_sampled: np.ndarray, families: Iterable[RecallThresholds]
+) -> tuple[float, float, float, dict[str, bool]]:
+    """(RRE degrees, RTE, RMSE, success per family) of an estimate (4, 4) against the ground truth
+    (4, 4); the RMSE is over src_sampled (N, 3), the source at the evaluation voxel."""
     rre = relative_rotation_error(est, gt)
     rte = relative_translation_error(est, gt)
-    rmse = registration_rmse(grid_subsample(src_points, options.voxel_size), est, gt)
-    success = {family.name: family.success(rmse, rre, rte) for family in families}
-    return PairResult(pair.id, est.tolist(), rre, rte, rmse, success, overlap, elapsed, info=result.info)
+    rmse = registration_rmse(src_sampled, est, gt)
+    return rre, rte, rmse, {family.name: family.success(rmse, rre, rte) for family in families}
 
 
 def evaluate_pair_set(

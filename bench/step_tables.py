@@ -1,0 +1,97 @@
+"""Tables of a K-step chain after each step, from `amr eval` runs of amr-K / peal-K / amr-onnx-K.
+
+    .venv/bin/python bench/step_tables.py --pairs data/benchmarks/synth-lomatch/test \\
+        --run amr=runs/eval/s3_amr-5_lomatch.json --run peal=runs/eval/s3_peal-5_lomatch.json \\
+        [--steps 0,1,2,5] [--bins]
+
+A chain method records every step's transform and time (info.step_transforms, step_times_s), and
+step k of a K-step run is exactly what the (k)-step method returns (the same models run in the
+same order; early stopping only ends the chain once a step no longer moves it, and then the
+later steps equal the last one run). So one 5-step run gives the rows for K = 0 (its prior),
+1, 2 and 5: each estimate is re-scored against the ground truth with the evaluation's own
+scoring, and its time is the encoding plus the steps up to k. Prints a markdown table: RR
+(primary family, RMSE < 0.2 m by default), median RRE / RTE of the successes, median time per
+pair, and with --bins RR per overlap bin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from service.evaluation.report import summarise
+from service.evaluation.runner import PairResult, score_estimate
+from service.geometry import grid_subsample
+from service.geometry.metrics import DEFAULT_FAMILIES
+from service.io.pairsets import load_pair_set
+
+
+def step_rows(run: dict, pairs: dict, sampled: dict, step: int, families) -> list[PairResult]:
+    """The run's rows re-scored at chain step `step` (clamped to the steps that ran)."""
+    rows = []
+    for row in run["rows"]:
+        info = row.get("info") or {}
+        transforms, times = info.get("step_transforms"), info.get("step_times_s")
+        if row.get("error") or not transforms:
+            rows.append(PairResult(row["id"], None, math.nan, math.nan, math.nan,
+                                   {f.name: False for f in families}, row.get("overlap"), row["time_s"],
+                                   error=row.get("error") or "no step transforms recorded"))
+            continue
+        k = min(step, len(transforms) - 1)
+        est = np.array(transforms[k])
+        rre, rte, rmse, success = score_estimate(est, pairs[row["id"]].T_target_source, sampled[row["id"]],
+                                                 families)
+        elapsed = info.get("time_encode_s", 0.0) + sum((times or [])[: k + 1])
+        rows.append(PairResult(row["id"], est.tolist(), rre, rte, rmse, success, row.get("overlap"), elapsed))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs", type=Path, required=True, help="the pair set the runs evaluated")
+    parser.add_argument("--run", action="append", required=True, metavar="LABEL=JSON",
+                        help="an amr eval --out file of a chain method (repeatable)")
+    parser.add_argument("--steps", default="0,1,2,5", help="chain steps to report (0 = the prior)")
+    parser.add_argument("--bins", action="store_true", help="add RR per overlap bin")
+    args = parser.parse_args()
+
+    pair_set = load_pair_set(args.pairs)
+    first = json.loads(Path(args.run[0].split("=", 1)[1]).read_text())
+    options = first["options"]
+    families = [family.scaled(options.get("threshold_scale", 1.0)) for family in DEFAULT_FAMILIES]
+    family_names = [f.name for f in families]
+    primary = first["summary"]["primary"]
+    pairs = {p.id: p for p in pair_set.pairs}
+    ids = {row["id"] for row in first["rows"]}
+    sampled = {p.id: grid_subsample(p.load_source(), options["voxel_size"]) for p in pair_set.pairs if p.id in ids}
+
+    header = "| method | pairs | RR | RRE med (deg) | RTE med | s / pair |"
+    rule = "|---|---|---|---|---|---|"
+    table = []
+    for spec in args.run:
+        label, path = spec.split("=", 1)
+        run = json.loads(Path(path).read_text())
+        if {row["id"] for row in run["rows"]} != ids:
+            raise SystemExit(f"{path} evaluated other pairs than {args.run[0]}")
+        for step in (int(s) for s in args.steps.split(",")):
+            summary = summarise(step_rows(run, pairs, sampled, step, families), family_names, primary)
+            fam = summary.family(primary)
+            name = f"{label} prior" if step == 0 else f"{label}-{step}"
+            line = (f"| {name} | {summary.num_pairs} | {100 * fam.recall:.1f}% | {fam.rre_median_deg:.2f} | "
+                    f"{fam.rte_median:.3f} | {summary.time_median_s:.2f} |")
+            if args.bins:
+                line += "".join(f" {'-' if n == 0 else f'{100 * r:.1f}%'} |" for _, n, r in summary.overlap_bins if n)
+                if not table:
+                    labels = [f"{b} (n={n})" for b, n, _ in summary.overlap_bins if n]
+                    header += "".join(f" {b} |" for b in labels)
+                    rule += "---|" * len(labels)
+            table.append(line)
+    print("\n".join([header, rule, *table]))
+
+
+if __name__ == "__main__":
+    main()
