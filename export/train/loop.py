@@ -237,26 +237,29 @@ class Trainer:
         optim = self.config.optim
         run_start = last_checkpoint = step_start = time.perf_counter()
         window: list[StepLosses] = []
+        window_steps = 0  # iterations since the last log (fewer than log_every right after a resume)
         for sample in self.samples():
             losses = self.train_step(sample)
             self.iteration += 1
+            window_steps += 1
             self.scheduler.step()
             now = time.perf_counter()
             self.elapsed_s += now - step_start
             step_start = now
             if losses is not None:
                 window.append(losses)
-            if self.iteration % optim.log_every == 0 and window:
-                self.log({
-                    "iteration": self.iteration,
-                    "hours": self.elapsed_s / 3600,
-                    "loss_c": float(np.mean([w.coarse for w in window])),
-                    "loss_f": float(np.mean([w.fine for w in window])),
-                    "loss": float(np.mean([w.total for w in window])),
-                    "skipped": optim.log_every - len(window),
-                    "lr": self.scheduler.get_last_lr()[0],
-                })
-                window = []
+            if self.iteration % optim.log_every == 0:
+                if window:
+                    self.log({
+                        "iteration": self.iteration,
+                        "hours": self.elapsed_s / 3600,
+                        "loss_c": float(np.mean([w.coarse for w in window])),
+                        "loss_f": float(np.mean([w.fine for w in window])),
+                        "loss": float(np.mean([w.total for w in window])),
+                        "skipped": window_steps - len(window),
+                        "lr": self.scheduler.get_last_lr()[0],
+                    })
+                window, window_steps = [], 0
             if self.iteration % optim.validate_every == 0:
                 self.log({"iteration": self.iteration, "hours": self.elapsed_s / 3600, **self.validate()})
                 step_start = time.perf_counter()  # validation time is not training time
