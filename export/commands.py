@@ -56,6 +56,9 @@ def add_train_command(subparsers) -> None:
     steps.add_argument("--no-step-conditioning", action="store_true", help="leave out the step embedding")
     steps.add_argument("--iterations", type=int, default=1000, help="iterations per step model")
     steps.add_argument("--max-pairs", type=int, help="train on the first N pairs only (pilots, tests)")
+    steps.add_argument("--init-from", type=Path,
+                       help="start every step head from this step-model checkpoint (latest.pt over the same "
+                            "base, e.g. a peal run's) instead of the base head")
     steps.add_argument("--optim-config", type=Path, help="JSON of OptimConfig fields (else from the base run)")
     steps.add_argument("--optim", action="append", metavar="KEY=VALUE", help="change an optim setting")
     steps.add_argument("--cache", type=Path, default=Path("runs/cache"),

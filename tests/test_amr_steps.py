@@ -252,6 +252,22 @@ def test_train_steps_command_and_the_amr_and_peal_methods(tiny_base, tmp_path):
     # a rerun finds the models done and trains nothing
     assert main([*common, "--k", "2"]) == 0
 
+    # AMR heads started from the PEAL model: its weights, and a neutral step embedding
+    peal_checkpoint = tmp_path / "steps" / "peal" / "latest.pt"
+    warm = init_step_head(tiny_base.base, step_config(tiny_base).model, peal_checkpoint)
+    peal_state = torch.load(peal_checkpoint, weights_only=False)["model"]
+    for name, value in warm.state_dict().items():
+        if name.startswith("transformer.step_conditioning."):
+            assert name not in peal_state
+        else:
+            assert torch.equal(value, peal_state[name]), name
+    assert not torch.equal(peal_state["transformer.out_proj.weight"],
+                           tiny_base.base.state_dict()["transformer.out_proj.weight"])  # PEAL training moved it
+    warm_out = tmp_path / "warm"
+    assert main([*common[:-1], str(warm_out), "--k", "2", "--init-from", str(peal_checkpoint)]) == 0
+    warm_state = torch.load(warm_out / "step_1" / "latest.pt", weights_only=False)
+    assert warm_state["config"]["init_from"] == str(peal_checkpoint)
+
 
 def test_chain_with_trained_heads_runs_through_run_chain(tiny_base, tmp_path):
     trainer = step_trainer(tiny_base, tmp_path, "run")

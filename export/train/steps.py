@@ -90,7 +90,8 @@ class StepExperimentConfig:
 
     base_checkpoint / base_sha256: the frozen base model (its backbone features are cached
     under the hash); model: the head's configuration (the base's with one-way attention and
-    step conditioning); preprocess: the base's.
+    step conditioning); preprocess: the base's; init_from: the step-model checkpoint the head
+    started from (None: the base head).
     """
 
     name: str
@@ -101,12 +102,13 @@ class StepExperimentConfig:
     base_checkpoint: str
     base_sha256: str
     optim: OptimConfig = field(default_factory=OptimConfig)
+    init_from: str | None = None
 
     def to_dict(self) -> dict:
         return {"name": self.name, "step_model": self.step_model, "steps": asdict(self.steps),
                 "model": self.model.to_dict(), "preprocess": asdict(self.preprocess),
                 "base_checkpoint": self.base_checkpoint, "base_sha256": self.base_sha256,
-                "optim": asdict(self.optim)}
+                "optim": asdict(self.optim), "init_from": self.init_from}
 
     @classmethod
     def from_dict(cls, data: dict) -> StepExperimentConfig:
@@ -117,7 +119,7 @@ class StepExperimentConfig:
         return cls(name=data["name"], step_model=data["step_model"], steps=StepTrainingConfig(**steps),
                    model=ModelConfig.from_dict(data["model"]), preprocess=PreprocessConfig(**preprocess),
                    base_checkpoint=data["base_checkpoint"], base_sha256=data["base_sha256"],
-                   optim=OptimConfig(**data.get("optim", {})))
+                   optim=OptimConfig(**data.get("optim", {})), init_from=data.get("init_from"))
 
     def with_optim(self, **changes) -> StepExperimentConfig:
         return replace(self, optim=changed_optim(self.optim, changes))
@@ -147,13 +149,19 @@ def step_head_config(base: ModelConfig, steps: StepTrainingConfig) -> ModelConfi
     return replace(base, transformer=transformer)
 
 
-def init_step_head(base: RegistrationModel, config: ModelConfig) -> MatchingHead:
-    """A step head starting from the base model's head weights (new parameters start neutral)."""
+def init_step_head(base: RegistrationModel, config: ModelConfig, init_from: Path | None = None) -> MatchingHead:
+    """A step head starting from the base model's head weights, or from another step model's
+    (init_from: its latest.pt, trained over the same base); parameters the source lacks (step
+    conditioning) start neutral."""
     head = MatchingHead(config)
-    base_head = {k: v for k, v in base.state_dict().items() if not k.startswith("backbone.")}
-    missing, unexpected = head.load_state_dict(base_head, strict=False)
+    if init_from is None:
+        source = {k: v for k, v in base.state_dict().items() if not k.startswith("backbone.")}
+    else:
+        state = torch.load(init_from, map_location="cpu", weights_only=False)
+        source = {k: v for k, v in state["model"].items() if not k.startswith("transformer.step_conditioning.")}
+    missing, unexpected = head.load_state_dict(source, strict=False)
     if unexpected or any(not k.startswith("transformer.step_conditioning.") for k in missing):
-        raise ValueError(f"the base head does not fit the step head: missing {missing}, unexpected {unexpected}")
+        raise ValueError(f"the initial head does not fit the step head: missing {missing}, unexpected {unexpected}")
     return head
 
 
@@ -312,7 +320,7 @@ class StepTrainer(Trainer):
         torch.manual_seed(config.optim.seed + 1000 * config.step_model)
         self.config = config
         self.base = base
-        self.model = init_step_head(base, config.model)
+        self.model = init_step_head(base, config.model, Path(config.init_from) if config.init_from else None)
         self.init_optimisation(out_dir)
         self.features, self.train_priors = features, train_priors
         self.train_set, self.val_set, self.val_priors = train_set, val_set, val_priors
@@ -439,11 +447,19 @@ def run_train_steps(args) -> int:
             print(f"  {i + 1}/{len(train_set.pairs)} pairs, {time.perf_counter() - start:.0f} s", flush=True)
     train_priors.save()
 
+    init_from = None
+    if args.init_from:
+        init_from = Path(args.init_from)
+        init_config = StepExperimentConfig.from_dict(
+            torch.load(init_from, map_location="cpu", weights_only=False)["config"])
+        if init_config.base_sha256 != base_sha:
+            raise SystemExit(f"{init_from} was trained over another base model than {base_path}")
     deadline = start + args.max_hours * 3600 if args.max_hours else None
     for k in range(1, steps.num_models + 1):
         config = StepExperimentConfig(
             name=f"{steps.mode}-{k}", step_model=k, steps=steps, model=step_head_config(base_config.model, steps),
             preprocess=base_config.preprocess, base_checkpoint=str(base_path), base_sha256=base_sha, optim=optim,
+            init_from=str(init_from) if init_from else None,
         )
         out = step_model_dir(args.out, steps, k)
         trainer = StepTrainer(config, base, features, train_priors, train_set, val_set, val_priors, out)
