@@ -2,13 +2,15 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/latency.py --pairs data/benchmarks/synth-match/test \\
         --bundle models/indoor [--checkpoint export/checkpoints/base/latest.pt] \\
-        [--steps-dir export/checkpoints/steps] [--num-pairs 5] [--threads 1]
+        [--steps-dir export/checkpoints/steps] [--num-pairs 5] [--threads 1] \\
+        [--methods amr-onnx-5,amr-onnx-5@2,amr-5,fpfh-ransac-icp]
 
 3DMatch fragments hold about 20k points at 2.5 cm; synthetic fragments hold about 13k, so each
 cloud here is a fragment merged with a neighbouring fragment of its scene (moved by their
 poses) and sampled at 2.5 cm, which gives about 20k points. Every method runs on every pair before the next
 pair, so a change in machine load hits all of them alike; the table gives medians and the ratio
-to the first method. Methods whose models are missing are skipped with the reason.
+to the first method. Methods whose models are missing are skipped with the reason; `amr-onnx-K@T` runs the bundle
+with T onnxruntime threads (both cores: T = 2).
 """
 
 from __future__ import annotations
@@ -61,13 +63,19 @@ def main() -> None:
     if args.steps_dir:
         torch_extra["steps_dir"] = str(args.steps_dir)
     methods = {}
-    for name in args.methods.split(","):
-        extra = {"bundle": str(args.bundle), "threads": args.threads} if name.startswith("amr-onnx") else (
+    for spec in args.methods.split(","):
+        # NAME@T runs an onnx method with T intra-op threads (its sessions' own setting; torch's
+        # thread count is process-wide, so torch methods all use --threads)
+        name, _, threads = spec.partition("@")
+        if threads and not name.startswith("amr-onnx"):
+            raise SystemExit(f"{spec}: only amr-onnx-K methods take a per-method thread count")
+        threads = int(threads) if threads else args.threads
+        extra = {"bundle": str(args.bundle), "threads": threads} if name.startswith("amr-onnx") else (
             dict(torch_extra) if name.startswith(("amr-", "peal-")) else {})
         try:
-            methods[name] = build_method(name, MethodOptions(voxel_size=0.025, extra=extra))
+            methods[spec] = build_method(name, MethodOptions(voxel_size=0.025, extra=extra))
         except Exception as exc:  # a missing bundle or checkpoint skips the method, with the reason
-            print(f"skipped {name}: {exc}")
+            print(f"skipped {spec}: {exc}")
     times: dict[str, list[float]] = {name: [] for name in methods}
     rmse: dict[str, list[float]] = {name: [] for name in methods}
     sizes = []
