@@ -197,6 +197,19 @@ def export_bundle(args) -> int:
     return 0
 
 
+def rewrite_model_card(directory: Path, results: Path) -> int:
+    """Re-renders MODEL_CARD.md of a verified bundle from new measured results and updates its
+    sha256 in the manifest; the graphs and the rest of the manifest are left as they are."""
+    directory = Path(directory)
+    manifest = load_manifest(directory)
+    (directory / CARD_NAME).write_text(render_model_card(manifest, Path(results)))
+    manifest.files[CARD_NAME] = sha256_of(directory / CARD_NAME)
+    write_manifest(directory, manifest)
+    load_manifest(directory)
+    print(f"rewrote {directory / CARD_NAME}")
+    return 0
+
+
 def render_model_card(manifest: Manifest, results: Path | None) -> str:
     """MODEL_CARD.md from the manifest's provenance and an optional measured-results section."""
     p = manifest.provenance
@@ -247,4 +260,4 @@ def render_model_card(manifest: Manifest, results: Path | None) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["export_bundle", "render_model_card", "MANIFEST_NAME"]
+__all__ = ["export_bundle", "render_model_card", "rewrite_model_card", "MANIFEST_NAME"]

@@ -77,8 +77,10 @@ def add_export_command(subparsers) -> None:
     from pathlib import Path
 
     parser = subparsers.add_parser("export", help="export trained checkpoints to an ONNX model bundle")
-    parser.add_argument("--base", type=Path, required=True, help="base checkpoint (amr train base)")
+    parser.add_argument("--base", type=Path, help="base checkpoint (amr train base); required unless --card-only")
     parser.add_argument("--steps", type=Path, help="folder of step models (amr train steps --out); none: K = 0")
+    parser.add_argument("--card-only", action="store_true",
+                        help="rewrite MODEL_CARD.md of the bundle at --out from --results (the graphs stay)")
     parser.add_argument("--mode", choices=("amr", "peal"), default="amr", help="which step models to export")
     parser.add_argument("--peal-steps", type=int, default=5, help="default steps of a peal bundle")
     parser.add_argument("--out", type=Path, required=True, help="bundle folder, e.g. models/indoor")
@@ -89,8 +91,14 @@ def add_export_command(subparsers) -> None:
     parser.add_argument("--results", type=Path, help="markdown of measured results for the model card")
 
     def run(args):
-        from .bundle import export_bundle
+        from .bundle import export_bundle, rewrite_model_card
 
+        if args.card_only:
+            if not args.results:
+                parser.error("--card-only needs --results")
+            return rewrite_model_card(args.out, args.results)
+        if not args.base:
+            parser.error("--base is required")
         return export_bundle(args)
 
     parser.set_defaults(func=run)

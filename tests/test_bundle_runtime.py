@@ -160,3 +160,21 @@ def test_amr_register_runs_the_bundle_and_amr_onnx_k_through_eval(tiny_bundle, t
     assert main(["eval", "--method", "amr-onnx-2", "--pairs", str(tiny_bundle.pair_set.root), "--quiet",
                  "--option", f"bundle={tiny_bundle.dir}"]) == 0
     assert "RR=" in capsys.readouterr().out
+
+
+def test_amr_export_card_only_rewrites_the_card_and_keeps_the_graphs(tiny_bundle, tmp_path):
+    import shutil
+
+    from service.cli import main
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle.dir, bundle)
+    before = load_manifest(bundle)
+    results = tmp_path / "results.md"
+    results.write_text("| data | RR |\n|---|---|\n| measured here | 42.0% |\n")
+    assert main(["export", "--card-only", "--out", str(bundle), "--results", str(results)]) == 0
+    after = load_manifest(bundle)  # verifies every sha256, the new card's included
+    assert "| measured here | 42.0% |" in (bundle / "MODEL_CARD.md").read_text()
+    assert after.files["MODEL_CARD.md"] != before.files["MODEL_CARD.md"]
+    assert {k: v for k, v in after.files.items() if k != "MODEL_CARD.md"} == \
+        {k: v for k, v in before.files.items() if k != "MODEL_CARD.md"}
