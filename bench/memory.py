@@ -80,12 +80,13 @@ def superpoints_of(points: np.ndarray, manifest) -> int:
 
 
 def room_at_superpoints(manifest, num_points: int, target: int) -> tuple[float, float, float]:
-    """A room size whose scan has just under `target` superpoints (bisection on its scale)."""
+    """A room size whose two scans have at most `target` superpoints each (bisection on its scale)."""
     base = np.array([5.0, 4.0, 2.6])
     low, high = 0.5, 4.0
     for _ in range(10):
         scale = 0.5 * (low + high)
-        count = superpoints_of(scan_pair(num_points, tuple(base * scale))[0], manifest)
+        src, tgt, _ = scan_pair(num_points, tuple(base * scale))
+        count = max(superpoints_of(src, manifest), superpoints_of(tgt, manifest))
         low, high = (scale, high) if count <= target else (low, scale)
     return tuple(base * low)
 
