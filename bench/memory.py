@@ -62,8 +62,9 @@ def room_scan(num_points: int, size: tuple[float, float, float], seed: int) -> n
 def scan_pair(num_points: int, size: tuple[float, float, float], seed: int = 0):
     """Source and target (each (num_points, 3) metres) of one room, overlapping on the middle 60% of
     its width, the target moved by a known rigid transform; returns (src, tgt, transform)."""
-    from service.geometry import make_transform
     from scipy.spatial.transform import Rotation
+
+    from service.geometry import make_transform
 
     room = room_scan(int(num_points / 0.6), size, seed)
     x = room[:, 0] / size[0]
