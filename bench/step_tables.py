@@ -60,7 +60,9 @@ def main() -> None:
     args = parser.parse_args()
 
     pair_set = load_pair_set(args.pairs)
-    first = json.loads(Path(args.run[0].split("=", 1)[1]).read_text())
+    runs = [(label, path, json.loads(Path(path).read_text()))
+            for label, path in (spec.split("=", 1) for spec in args.run)]
+    first = runs[0][2]
     options = first["options"]
     families = [family.scaled(options.get("threshold_scale", 1.0)) for family in DEFAULT_FAMILIES]
     family_names = [f.name for f in families]
@@ -72,11 +74,9 @@ def main() -> None:
     header = "| method | pairs | RR | RRE med (deg) | RTE med | s / pair |"
     rule = "|---|---|---|---|---|---|"
     table = []
-    for spec in args.run:
-        label, path = spec.split("=", 1)
-        run = json.loads(Path(path).read_text())
+    for label, path, run in runs:
         if {row["id"] for row in run["rows"]} != ids:
-            raise SystemExit(f"{path} evaluated other pairs than {args.run[0]}")
+            raise SystemExit(f"{path} evaluated other pairs than {runs[0][1]}")
         for step in (int(s) for s in args.steps.split(",")):
             summary = summarise(step_rows(run, pairs, sampled, step, families), family_names, primary)
             fam = summary.family(primary)
