@@ -1,4 +1,4 @@
-"""Matching heads (superpoint top-k, log-domain Sinkhorn) and the training losses (export/nn)."""
+"""Matching heads (superpoint top-k, Sinkhorn in log and scaling domains) and the training losses (export/nn)."""
 
 from __future__ import annotations
 
@@ -140,6 +140,26 @@ def test_sinkhorn_gradients_are_finite_with_padding():
     labels[0, 0, 0] = labels[1, 2, 1] = labels[2, 0, 5] = True
     PointMatchingLoss()(log_assignment, labels).backward()
     assert torch.isfinite(scores.grad).all() and torch.isfinite(ot.alpha.grad)
+
+
+@pytest.mark.parametrize("scale", [1.0, 8.0])
+def test_scaling_sinkhorn_of_the_export_equals_the_log_domain_loop(monkeypatch, scale):
+    """The exported graph runs Sinkhorn in the scaling domain; its log assignment must be the
+    log-domain one, padded entries included, over score spans up to about 50."""
+    import export.nn.matching as matching
+
+    scores, src_masks, tgt_masks = padded_problem(4)
+    scores = scores * scale
+    ot = LearnableLogOptimalTransport(num_iterations=20)
+    with torch.no_grad():
+        ot.alpha.fill_(0.9)
+        expected = ot(scores, src_masks, tgt_masks)
+        monkeypatch.setattr(matching, "is_exporting", lambda: True)
+        scaled = ot(scores, src_masks, tgt_masks)
+    valid = expected > -1e11
+    assert valid.sum() > 0 and torch.equal(valid, scaled > -1e11)
+    assert torch.allclose(scaled[valid], expected[valid], atol=1e-4)
+    assert torch.isfinite(scaled).all()
 
 
 def test_patch_match_scores():

@@ -99,15 +99,47 @@ def patch_match_scores(src_patch_feats: Tensor, tgt_patch_feats: Tensor) -> Tens
     )
 
 
-def logsumexp(x: Tensor, dim: int) -> Tensor:
-    """log sum exp over `dim` (dropped), x (...): torch's fused kernel in torch; when exported, the
-    max-shifted form written out (ReduceMax, Exp, ReduceSum, Log), because onnxruntime's
-    ReduceLogSumExp is about 4x slower on CPU (126 ms against 31 ms for 20 Sinkhorn iterations
-    on (256, 33, 33), one thread) and this loop is the largest part of a head graph."""
-    if not is_exporting():
-        return torch.logsumexp(x, dim=dim)
-    shift = x.amax(dim=dim, keepdim=True)
-    return (shift + torch.log(torch.exp(x - shift).sum(dim=dim, keepdim=True))).squeeze(dim)
+def log_domain_sinkhorn(padded: Tensor, log_mu: Tensor, log_nu: Tensor, num_iterations: int
+                        ) -> tuple[Tensor, Tensor]:
+    """Log-domain Sinkhorn scalings (training and torch inference: stable gradients).
+
+    padded (B, R, C) scores with masked entries at OT_MASK_VALUE; log_mu (B, R), log_nu (B, C)
+    log marginals. Returns the log scalings u (B, R), v (B, C), starting from v = 0."""
+    u = torch.zeros_like(log_mu)
+    v = torch.zeros_like(log_nu)
+    for _ in range(num_iterations):
+        u = log_mu - torch.logsumexp(padded + v.unsqueeze(1), dim=2)
+        v = log_nu - torch.logsumexp(padded + u.unsqueeze(2), dim=1)
+    return u, v
+
+
+def scaling_sinkhorn(padded: Tensor, log_mu: Tensor, log_nu: Tensor, num_iterations: int
+                     ) -> tuple[Tensor, Tensor]:
+    """The same iterates as `log_domain_sinkhorn`, in the exponential (scaling) domain: used
+    when exporting, where each iteration is two batched mat-vec products instead of two
+    log-sum-exps over the whole (B, R, C) tensor (which made the Sinkhorn loop about 40% of a
+    head graph in onnxruntime).
+
+    With G = exp(padded - m), m the largest score of each batch, a = exp(u + m) and
+    b = exp(v) follow a = mu / (G b), b = nu / (G^T a). Exact in real arithmetic; in float32 it
+    needs every row and column of G to keep one entry above exp(-87) (underflow), which the
+    dustbin entries (alpha, always valid) guarantee while the scores stay within about 80 of
+    alpha (fine-matching scores span about 13, measured on synth pairs). Padded marginals are
+    0, so their scalings are clamped to the smallest normal float instead of 0/0.
+    Same shapes and return values as `log_domain_sinkhorn`."""
+    tiny = torch.finfo(padded.dtype).tiny
+    shift = padded.amax(dim=(1, 2), keepdim=True)  # (B, 1, 1), a valid entry: the dustbins always are
+    kernel = torch.exp(padded - shift)  # masked entries are exactly 0
+    kernel_t = kernel.transpose(1, 2)
+    mu, nu = torch.exp(log_mu).unsqueeze(2), torch.exp(log_nu).unsqueeze(2)  # (B, R, 1), (B, C, 1)
+    b = torch.ones_like(nu)
+    a = torch.ones_like(mu)
+    for _ in range(num_iterations):
+        a = mu / torch.matmul(kernel, b).clamp(min=tiny)
+        b = nu / torch.matmul(kernel_t, a).clamp(min=tiny)
+    u = torch.log(a.clamp(min=tiny)).squeeze(2) - shift.squeeze(2)
+    v = torch.log(b.clamp(min=tiny)).squeeze(2)
+    return u, v
 
 
 class LearnableLogOptimalTransport(nn.Module):
@@ -121,9 +153,9 @@ class LearnableLogOptimalTransport(nn.Module):
     The output is the log assignment scaled so valid rows/columns sum to 1 (dustbins to n_t,
     n_s).
 
-    Export: the loop is unrolled by the tracer (2 max-shifted log-sum-exps per iteration, see
-    `logsumexp`), so the -1e12 entries stay finite (the export test checks padded entries and
-    valid ones against torch).
+    Export: the loop runs in the scaling domain (`scaling_sinkhorn`, two mat-vec products per
+    iteration) and is unrolled by the tracer; the -1e12 entries stay finite (the export test
+    checks padded entries and valid ones against torch's log domain).
 
     Args:
         num_iterations: fixed number of Sinkhorn iterations (unrolled when traced).
@@ -176,9 +208,6 @@ class LearnableLogOptimalTransport(nn.Module):
         log_nu = torch.where(tgt_masks, norm.expand_as(tgt_masks), masked[:, :-1])
         log_nu = torch.cat([log_nu, torch.log(num_src) + norm], dim=1)  # (B, K_t + 1)
 
-        u = torch.zeros_like(log_mu)
-        v = torch.zeros_like(log_nu)
-        for _ in range(self.num_iterations):
-            u = log_mu - logsumexp(padded + v.unsqueeze(1), dim=2)
-            v = log_nu - logsumexp(padded + u.unsqueeze(2), dim=1)
+        sinkhorn = scaling_sinkhorn if is_exporting() else log_domain_sinkhorn
+        u, v = sinkhorn(padded, log_mu, log_nu, self.num_iterations)
         return padded + u.unsqueeze(2) + v.unsqueeze(1) - norm.unsqueeze(2)
