@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -45,9 +46,10 @@ def _chain_method(options: MethodOptions, mode: str):
         schedule = tuple(range(1, steps + 1)) if mode == "amr" else (1,) * steps
     networks = TorchStepNetworks(base, heads)
     anchor_radius = configs[0].steps.anchor_radius if configs else 0.0375
-    chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=anchor_radius,
-                        stop_rotation_deg=float(options.extra.get("stop_rotation_deg", 0.05)),
-                        stop_translation=float(options.extra.get("stop_translation", 0.002)))
+    chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=anchor_radius)
+    chain = dataclasses.replace(chain, **{name: float(options.extra[name])
+                                          for name in ("stop_rotation_deg", "stop_translation")
+                                          if name in options.extra})
     prior = options.extra.get("prior", "base")
     if prior not in ("base", "identity", "fpfh"):
         raise ValueError(f"prior must be base, identity or fpfh, got {prior!r}")

@@ -112,14 +112,18 @@ class ChainConfig:
     anchor_radius: a fine point is matched under X_{k-1} when the other cloud has a fine
         point within this distance (AMR and PEAL: 0.0375 m).
     stop_rotation_deg, stop_translation: stop early when a step moves the estimate less
-        than both (translation in model units).
+        than both (translation in model units). Once registered, the chain moves by about
+        0.5-1 deg per step around the answer, so a tolerance much tighter than that never
+        stops it; 0.25 deg and 0.01 kept every registered pair of the session-3 chain on
+        synth-lomatch and synth-match test (200 pairs each) and cut the steps run from 4.9 to
+        4.2 and from 4.7 to 2.7 (docs/RESULTS.md, "Early stopping").
     """
 
     preprocess: PreprocessConfig
     lgr: LGRConfig = field(default_factory=LGRConfig)
     anchor_radius: float = 0.0375
-    stop_rotation_deg: float = 0.05
-    stop_translation: float = 0.002
+    stop_rotation_deg: float = 0.25
+    stop_translation: float = 0.01
 
 
 @dataclass(frozen=True)
