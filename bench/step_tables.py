@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/step_tables.py --pairs data/benchmarks/synth-lomatch/test \\
         --run amr=runs/eval/s3_amr-5_lomatch.json --run peal=runs/eval/s3_peal-5_lomatch.json \\
-        [--steps 0,1,2,5] [--bins]
+        [--steps 0,1,2,5] [--bins] [--stop 0.25,0.01 --stop 0.5,0.02]
 
 A chain method records every step's transform and time (info.step_transforms, step_times_s), and
 step k of a K-step run is exactly what the (k)-step method returns (the same models run in the
@@ -12,6 +12,12 @@ later steps equal the last one run). So one 5-step run gives the rows for K = 0 
 scoring, and its time is the encoding plus the steps up to k. Prints a markdown table: RR
 (primary family, RMSE < 0.2 m by default), median RRE / RTE of the successes, median time per
 pair, and with --bins RR per overlap bin.
+
+--stop ROT,TRANS replays the chain's early stopping at another tolerance (degrees, model units as
+in ChainConfig) on the recorded steps: a row ends at the first step that moved the estimate less
+than both, which is what the chain would have returned, and the label gives the mean steps run.
+It can only stop earlier than the run did, so record the runs with a tolerance of 0
+(`--option stop_rotation_deg=0`) to replay any.
 """
 
 from __future__ import annotations
@@ -26,12 +32,27 @@ import numpy as np
 from service.evaluation.report import summarise
 from service.evaluation.runner import PairResult, score_estimate
 from service.geometry import grid_subsample
+from service.geometry.frames import REFERENCE_VOXEL
 from service.geometry.metrics import DEFAULT_FAMILIES
 from service.io.pairsets import load_pair_set
+from service.runtime.chain import transform_change
 
 
-def step_rows(run: dict, pairs: dict, sampled: dict, step: int, families) -> list[PairResult]:
-    """The run's rows re-scored at chain step `step` (clamped to the steps that ran)."""
+def stop_step(transforms: list, step: int, stop: tuple[float, float], scale: float) -> int:
+    """The step (<= step) where early stopping at stop = (degrees, model units) ends a chain whose
+    step transforms (data units) are `transforms`; scale maps data to model units."""
+    for k in range(1, min(step, len(transforms) - 1) + 1):
+        moved_rotation, moved_translation = transform_change(np.array(transforms[k]), np.array(transforms[k - 1]))
+        if moved_rotation < stop[0] and moved_translation * scale < stop[1]:
+            return k
+    return step
+
+
+def step_rows(run: dict, pairs: dict, sampled: dict, step: int, families,
+              stop: tuple[float, float] | None = None) -> list[PairResult]:
+    """The run's rows re-scored at chain step `step` (clamped to the steps that ran), or where a
+    replayed early stop `stop` ends the chain first (see the module docstring)."""
+    scale = REFERENCE_VOXEL / run["options"]["voxel_size"]
     rows = []
     for row in run["rows"]:
         info = row.get("info") or {}
@@ -41,12 +62,13 @@ def step_rows(run: dict, pairs: dict, sampled: dict, step: int, families) -> lis
                                    {f.name: False for f in families}, row.get("overlap"), row["time_s"],
                                    error=row.get("error") or "no step transforms recorded"))
             continue
-        k = min(step, len(transforms) - 1)
+        k = min(step if stop is None else stop_step(transforms, step, stop, scale), len(transforms) - 1)
         est = np.array(transforms[k])
         rre, rte, rmse, success = score_estimate(est, pairs[row["id"]].T_target_source, sampled[row["id"]],
                                                  families)
         elapsed = info.get("time_encode_s", 0.0) + sum((times or [])[: k + 1])
-        rows.append(PairResult(row["id"], est.tolist(), rre, rte, rmse, success, row.get("overlap"), elapsed))
+        rows.append(PairResult(row["id"], est.tolist(), rre, rte, rmse, success, row.get("overlap"), elapsed,
+                               info={"steps_run": k}))
     return rows
 
 
@@ -57,7 +79,10 @@ def main() -> None:
                         help="an amr eval --out file of a chain method (repeatable)")
     parser.add_argument("--steps", default="0,1,2,5", help="chain steps to report (0 = the prior)")
     parser.add_argument("--bins", action="store_true", help="add RR per overlap bin")
+    parser.add_argument("--stop", action="append", default=[], metavar="ROT,TRANS",
+                        help="also replay early stopping at this tolerance (repeatable)")
     args = parser.parse_args()
+    stops = [tuple(float(x) for x in spec.split(",")) for spec in args.stop]
 
     pair_set = load_pair_set(args.pairs)
     runs = [(label, path, json.loads(Path(path).read_text()))
@@ -77,10 +102,16 @@ def main() -> None:
     for label, path, run in runs:
         if {row["id"] for row in run["rows"]} != ids:
             raise SystemExit(f"{path} evaluated other pairs than {runs[0][1]}")
-        for step in (int(s) for s in args.steps.split(",")):
-            summary = summarise(step_rows(run, pairs, sampled, step, families), family_names, primary)
+        cases = [(int(s), None) for s in args.steps.split(",")]
+        cases += [(max(c[0] for c in cases), stop) for stop in stops]
+        for step, stop in cases:
+            rows = step_rows(run, pairs, sampled, step, families, stop)
+            summary = summarise(rows, family_names, primary)
             fam = summary.family(primary)
             name = f"{label} prior" if step == 0 else f"{label}-{step}"
+            if stop is not None:
+                mean_steps = np.mean([r.info["steps_run"] for r in rows if r.error is None])
+                name += f" (stop {stop[0]:g} deg, {stop[1]:g}: {mean_steps:.2f} steps)"
             line = (f"| {name} | {summary.num_pairs} | {100 * fam.recall:.1f}% | {fam.rre_median_deg:.2f} | "
                     f"{fam.rte_median:.3f} | {summary.time_median_s:.2f} |")
             if args.bins:
