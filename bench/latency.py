@@ -3,14 +3,15 @@
     OMP_NUM_THREADS=1 .venv/bin/python bench/latency.py --pairs data/benchmarks/synth-match/test \\
         --bundle models/indoor [--checkpoint export/checkpoints/base/latest.pt] \\
         [--steps-dir export/checkpoints/steps] [--num-pairs 5] [--threads 1] \\
-        [--methods amr-onnx-5,amr-onnx-5@2,amr-5,fpfh-ransac-icp]
+        [--methods amr-onnx-5,amr-onnx-5@2,amr-onnx-5=OLD_BUNDLE,amr-5,fpfh-ransac-icp]
 
 3DMatch fragments hold about 20k points at 2.5 cm; synthetic fragments hold about 13k, so each
 cloud here is a fragment merged with a neighbouring fragment of its scene (moved by their
 poses) and sampled at 2.5 cm, which gives about 20k points. Every method runs on every pair before the next
 pair, so a change in machine load hits all of them alike; the table gives medians and the ratio
 to the first method. Methods whose models are missing are skipped with the reason; `amr-onnx-K@T` runs the bundle
-with T onnxruntime threads (both cores: T = 2).
+with T onnxruntime threads (both cores: T = 2), and `amr-onnx-K[@T]=DIR` runs the bundle in DIR instead of
+--bundle (an older bundle beside the new one, in the same run).
 """
 
 from __future__ import annotations
@@ -66,11 +67,12 @@ def main() -> None:
     for spec in args.methods.split(","):
         # NAME@T runs an onnx method with T intra-op threads (its sessions' own setting; torch's
         # thread count is process-wide, so torch methods all use --threads)
-        name, _, threads = spec.partition("@")
-        if threads and not name.startswith("amr-onnx"):
-            raise SystemExit(f"{spec}: only amr-onnx-K methods take a per-method thread count")
+        head, _, bundle = spec.partition("=")
+        name, _, threads = head.partition("@")
+        if (threads or bundle) and not name.startswith("amr-onnx"):
+            raise SystemExit(f"{spec}: only amr-onnx-K methods take a per-method thread count or bundle")
         threads = int(threads) if threads else args.threads
-        extra = {"bundle": str(args.bundle), "threads": threads} if name.startswith("amr-onnx") else (
+        extra = {"bundle": bundle or str(args.bundle), "threads": threads} if name.startswith("amr-onnx") else (
             dict(torch_extra) if name.startswith(("amr-", "peal-")) else {})
         try:
             methods[spec] = build_method(name, MethodOptions(voxel_size=0.025, extra=extra))
@@ -93,12 +95,13 @@ def main() -> None:
     if not times:
         return
     first = next(iter(times))
-    print(f"{'method':<18} {'median s':>9} {'min s':>7} {'max s':>7} {'x ' + first:>16} {'RR (RMSE<0.2)':>14}")
+    width = max(18, *(len(name) for name in times))
+    print(f"{'method':<{width}} {'median s':>9} {'min s':>7} {'max s':>7} {'x ' + first:>16} {'RR (RMSE<0.2)':>14}")
     reference = statistics.median(times[first])
     for name, values in times.items():
         median = statistics.median(values)
         success = np.mean(np.array(rmse[name]) < 0.2)
-        print(f"{name:<18} {median:>9.2f} {min(values):>7.2f} {max(values):>7.2f} {median / reference:>16.2f} "
+        print(f"{name:<{width}} {median:>9.2f} {min(values):>7.2f} {max(values):>7.2f} {median / reference:>16.2f} "
               f"{success:>14.0%}")
 
 
