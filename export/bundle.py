@@ -1,7 +1,8 @@
 """`amr export`: trained torch checkpoints -> a verified model bundle in the model repository.
 
-Writes backbone.onnx, codes.onnx, step_0.onnx (the base head), step_1..step_K.onnx, manifest.json (with
-sha256 of every file) and MODEL_CARD.md, then checks each graph against torch on real pairs
+Writes backbone.onnx, step_0.onnx (the base head), step_1..step_K.onnx, manifest.json (with
+sha256 of every file and the structure-embedding settings the runtime computes the heads'
+codes with) and MODEL_CARD.md, then checks each graph against torch on real pairs
 and the whole chain (torch vs onnxruntime) on them, and records those figures in the
 manifest's provenance.
 """
@@ -39,11 +40,10 @@ from service.runtime.onnx_networks import OnnxStepNetworks
 
 from .networks import TorchStepNetworks, head_inputs
 from .nn.model import CloudTensors
-from .onnx_export import export_backbone, export_codes, export_head, head_input_names
+from .onnx_export import export_backbone, export_head, head_input_names
 from .train.steps import file_sha256, load_base, load_step_heads
 
 CARD_NAME = "MODEL_CARD.md"
-CODES_FILE = "codes.onnx"
 
 
 def procedural_room(seed: int = 0, n: int = 20000) -> np.ndarray:
@@ -85,7 +85,7 @@ def _provenance(base_path: Path, step_configs, steps_dir: Path | None) -> dict:
 @torch.no_grad()
 def graph_parity(torch_networks: TorchStepNetworks, onnx_networks: OnnxStepNetworks, clouds) -> dict[str, float]:
     """Largest |onnx - torch| per graph output group on encoded real clouds (same inputs to both)."""
-    worst = {"backbone": 0.0, "codes": 0.0, "heads_scores": 0.0, "heads_node_corr_mismatch": 0.0}
+    worst = {"backbone": 0.0, "heads_scores": 0.0, "heads_node_corr_mismatch": 0.0}
     for src_points, tgt_points, preprocess in clouds:
         prepared = prepare_cloud(src_points - src_points.mean(axis=0), preprocess)
         t_c, t_f = torch_networks.encode(prepared)
@@ -93,9 +93,6 @@ def graph_parity(torch_networks: TorchStepNetworks, onnx_networks: OnnxStepNetwo
         worst["backbone"] = max(worst["backbone"], float(np.abs(t_c - o_c).max()), float(np.abs(t_f - o_f).max()))
         src = encode_cloud(torch_networks, src_points, preprocess)
         tgt = encode_cloud(torch_networks, tgt_points, preprocess)
-        for cloud in (src, tgt):
-            torch_codes = torch_networks.base.structure_codes(head_inputs(cloud)[0].points_c).numpy()
-            worst["codes"] = max(worst["codes"], float(np.abs(torch_codes - onnx_networks.structure_codes(cloud)).max()))
         for step_model in range(torch_networks.num_step_models + 1):
             anchors = (None, None)
             if step_model:
@@ -138,7 +135,6 @@ def export_bundle(args) -> int:
         src = encode_cloud(torch_networks, example_points, preprocess)
         tgt = encode_cloud(torch_networks, example_tgt, preprocess)
         (src_t, src_feats), (tgt_t, tgt_feats) = head_inputs(src), head_inputs(tgt)
-        export_codes(base, src_t.points_c, staging / CODES_FILE)
         step_specs = []
         for step_model, head in enumerate([base, *heads]):
             name = f"step_{step_model}.onnx"
@@ -148,12 +144,11 @@ def export_bundle(args) -> int:
 
         provenance = _provenance(base_path, step_configs, Path(args.steps) if args.steps else None)
         provenance["export_seconds"] = round(export_s, 1)
-        codes_spec = GraphSpec(CODES_FILE, ("points_c", "row_indices"))
-        files = {spec.file: sha256_of(staging / spec.file)
-                 for spec in [GraphSpec("backbone.onnx", ()), codes_spec, *step_specs]}
+        files = {spec.file: sha256_of(staging / spec.file) for spec in [GraphSpec("backbone.onnx", ()), *step_specs]}
         manifest = Manifest(
             name=args.name, version=args.version or provenance["exported"][:10], preprocess=preprocess, chain=chain,
-            backbone=GraphSpec("backbone.onnx", tuple(backbone_inputs)), codes=codes_spec, steps=tuple(step_specs),
+            structure=base.transformer.embedding.structure,
+            backbone=GraphSpec("backbone.onnx", tuple(backbone_inputs)), steps=tuple(step_specs),
             files=files,
             mode=args.mode, default_steps=len(heads) if args.mode == "amr" else (args.peal_steps if heads else 0),
             limits=Limits(), provenance=provenance,
@@ -222,8 +217,8 @@ def render_model_card(manifest: Manifest, results: Path | None) -> str:
         "",
         "## What it is",
         "",
-        f"- Graphs: `{manifest.backbone.file}` and `{manifest.codes.file}` (structure-embedding codes), once"
-        " per cloud; `step_0.onnx` (the base estimate X_0)"
+        f"- Graphs: `{manifest.backbone.file}` once per cloud (with the structure-embedding codes, computed"
+        " in numpy from the manifest's `structure` settings); `step_0.onnx` (the base estimate X_0)"
         + (f", `step_1..{manifest.num_step_models}.onnx` (step models, mode {manifest.mode})"
            if manifest.num_step_models else "; no step models yet (K = 0: the chain is the base model alone)"),
         f"- Input scale: model units are metres at a {manifest.reference_voxel} m reference voxel; data is"

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from service.geometry import PreparedCloud
-from service.runtime.chain import EncodedCloud, PatchMatches
+from service.runtime.chain import EncodedCloud, PatchMatches, cloud_structure_codes
 
 from .nn.model import CloudTensors, MatchingHead, RegistrationModel, matching_to_numpy
 
@@ -27,17 +27,14 @@ def head_inputs(cloud: EncodedCloud) -> tuple[CloudTensors, tuple[torch.Tensor, 
     return cloud.cache["torch"]
 
 
-def head_codes(head: MatchingHead, cloud: EncodedCloud, points_c: torch.Tensor) -> torch.Tensor | None:
-    """The cloud's structure-embedding codes (M, M, c) for `head`, computed once per cloud and kept in
-    cloud.cache under the embedding's settings (heads over one base share them); None when the
-    head's embedding is not linear in codes."""
+def head_codes(head: MatchingHead, cloud: EncodedCloud) -> torch.Tensor | None:
+    """The cloud's structure-embedding codes (M, M, c) for `head` (`cloud_structure_codes`: once
+    per cloud, shared with every head and the ONNX networks); None when the head's embedding is
+    not linear in codes."""
     embedding = head.transformer.embedding
     if not embedding.linear:
         return None
-    key = ("torch_codes", embedding.sigma_d, embedding.sigma_a_deg, embedding.angle_k, embedding.sinusoid_dim)
-    if key not in cloud.cache:
-        cloud.cache[key] = head.structure_codes(points_c)
-    return cloud.cache[key]
+    return torch.from_numpy(cloud_structure_codes(cloud, embedding.structure))
 
 
 def step_index_for(head: MatchingHead, step_model: int) -> torch.Tensor | None:
@@ -83,7 +80,7 @@ class TorchStepNetworks:
             src_t, tgt_t, src_feats, tgt_feats,
             src_anchor_mask=anchor_tensor(src_anchor_mask), tgt_anchor_mask=anchor_tensor(tgt_anchor_mask),
             step_index=step_index_for(head, step_model),
-            src_codes=head_codes(head, src, src_t.points_c), tgt_codes=head_codes(head, tgt, tgt_t.points_c),
+            src_codes=head_codes(head, src), tgt_codes=head_codes(head, tgt),
         )
         arrays = matching_to_numpy(output.matching)
         return PatchMatches(

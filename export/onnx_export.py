@@ -4,13 +4,10 @@ Graph contracts (the runtime in service/runtime/onnx_networks.py feeds them by n
 
 backbone.onnx: FlatInputKPConvFPN's inputs (feats, points_i, neighbors_i, subsampling_i,
     upsampling_i) -> feats_c (S_last, C_c), feats_f (S_fine, C_f).
-codes.onnx: points_c (M, 3) f32, row_indices (R,) i64 -> codes (R, M, c) f32, rows of the
-    weight-free codes of the geometric structure embedding (`GeometricStructureEmbedding.codes`),
-    also once per cloud: every head folds its own projection of them into attention, so no
-    head recomputes the N^2 k sinusoids. The runtime asks for rows in chunks, which bounds the
-    (R, M, k, s) temporaries of a large cloud.
 step_k.onnx (k = 0 the base head, 1..K the step heads; step index baked in):
-    src_/tgt_ codes (M, M, c) f32, feats_c (M, C_c) f32, points_f (N, 3) f32,
+    src_/tgt_ codes (M, M, c) f32 (the weight-free structure-embedding codes, computed once per
+    cloud in numpy by `service.geometry.structure.structure_codes`: every head folds its own
+    projection of them into attention, so no graph computes the N^2 k sinusoids), feats_c (M, C_c) f32, points_f (N, 3) f32,
     feats_f (N, C_f) f32, node_knn_indices (M, K) i64 (shadow N), node_knn_masks (M, K) bool,
     node_masks (M,) bool, and for k >= 1 anchor_mask (M,) bool
     -> src_node_corr (P,) i64, tgt_node_corr (P,) i64, node_corr_scores (P,) f32,
@@ -116,32 +113,13 @@ def export_backbone(base: RegistrationModel, example: CloudTensors, path: Path) 
     return flat.input_names()
 
 
-class ExportableCodes(nn.Module):
-    """points_c (M, 3), row_indices (R,) -> rows (R, M, c) of a head's structure-embedding codes."""
-
-    def __init__(self, head: MatchingHead) -> None:
-        super().__init__()
-        if not head.transformer.embedding.linear:
-            raise ValueError("the bundle format needs a structure embedding linear in its codes (reduction 'mean')")
-        self.embedding = head.transformer.embedding
-
-    def forward(self, points_c: Tensor, row_indices: Tensor) -> Tensor:
-        return self.embedding.codes(points_c, row_indices)
-
-
-@torch.no_grad()
-def export_codes(head: MatchingHead, points_c: Tensor, path: Path) -> None:
-    """Writes codes.onnx (see the module docstring), traced on one example cloud's superpoints."""
-    rows = torch.arange(0, len(points_c), 2)
-    _export(ExportableCodes(head).eval(), (points_c, rows), path, ["points_c", "row_indices"], ["codes"],
-            {"points_c": {0: "M"}, "row_indices": {0: "R"}, "codes": {0: "R", 1: "M"}})
-
-
 @torch.no_grad()
 def export_head(head: MatchingHead, step_index: int, src: CloudTensors, tgt: CloudTensors,
                 src_backbone, tgt_backbone, path: Path) -> None:
     """Writes step_k.onnx for head (step 0 = the base head, without anchor inputs), traced on one
     example pair (codes computed here from its superpoints)."""
+    if not head.transformer.embedding.linear:
+        raise ValueError("the bundle format needs a structure embedding linear in its codes (reduction 'mean')")
     with_anchors = step_index > 0
     module = ExportableHead(head.eval(), step_index, with_anchors).eval()
     anchors = None

@@ -22,26 +22,23 @@ def tiny_bundle(shared_tiny_bundle):
     return shared_tiny_bundle
 
 
-def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bundle):
+def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bundle, monkeypatch):
+    import service.runtime.chain as chain
+
     manifest = load_manifest(tiny_bundle.dir)
     networks = OnnxStepNetworks(tiny_bundle.dir, manifest)
-    codes_session, calls = networks.codes, []
+    compute, calls = chain.structure_codes, []
 
-    class CountingSession:
-        def run(self, outputs, feed):
-            calls.append((len(feed["points_c"]), tuple(feed["row_indices"])))
-            return codes_session.run(outputs, feed)
+    def counting(points, config, **kwargs):
+        calls.append((len(points), config))
+        return compute(points, config, **kwargs)
 
-    networks.codes = CountingSession()
+    monkeypatch.setattr(chain, "structure_codes", counting)
     pair = tiny_bundle.pair_set.pairs[0]
     result = register_pair(networks, manifest.chain, pair.load_source(), pair.load_target(), schedule=(1, 2))
     assert len(result.steps) >= 2  # the base step and at least one step model read the codes
-    rows_by_cloud = {}
-    for num_points, rows in calls:
-        rows_by_cloud.setdefault(num_points, []).extend(rows)
-    assert len(rows_by_cloud) == 2  # the two clouds (of different sizes here)
-    for num_points, rows in rows_by_cloud.items():
-        assert sorted(rows) == list(range(num_points))  # every row exactly once
+    assert len(calls) == 2 and calls[0][0] != calls[1][0]  # the two clouds (of different sizes here), once each
+    assert all(config == manifest.structure for _, config in calls)
 
 
 def test_structure_codes_in_row_chunks_equal_the_whole(tiny_bundle):
@@ -60,12 +57,13 @@ def test_structure_codes_in_row_chunks_equal_the_whole(tiny_bundle):
 def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):
     manifest = load_manifest(tiny_bundle.dir)
     assert manifest.num_step_models == 2 and manifest.default_steps == 2
-    assert sorted(manifest.files) == ["MODEL_CARD.md", "backbone.onnx", "codes.onnx", "step_0.onnx", "step_1.onnx", "step_2.onnx"]
+    assert sorted(manifest.files) == ["MODEL_CARD.md", "backbone.onnx", "step_0.onnx", "step_1.onnx", "step_2.onnx"]
     parity = manifest.provenance["parity"]
-    assert parity["backbone"] < 1e-3 and parity["codes"] < 1e-4 and parity["chain_identical_share"] == 1.0
+    assert parity["backbone"] < 1e-3 and parity["chain_identical_share"] == 1.0
 
     runtime = Runtime.load(tiny_bundle.dir)
     base, _ = load_base(tiny_bundle.base_path)
+    assert manifest.structure == base.transformer.embedding.structure  # the codes the heads were trained on
     heads, _ = load_step_heads(tiny_bundle.steps)
     torch_networks = TorchStepNetworks(base, heads)
     pair = tiny_bundle.pair_set.pairs[0]

@@ -19,19 +19,14 @@ from export.nn.attention import (  # noqa: E402
     TransformerLayer,
 )
 from export.nn.config import TransformerConfig  # noqa: E402
-from export.nn.embedding import (  # noqa: E402
-    GeometricStructureEmbedding,
-    cross_product,
-    sinusoidal_embedding,
-    structure_indices,
-    vector_angle,
-)
+from export.nn.embedding import GeometricStructureEmbedding  # noqa: E402
 from export.nn.transformer import (  # noqa: E402
     BLOCK_KINDS,
     GeometricTransformer,
     TransformerBlock,
     register_block_kind,
 )
+from service.geometry.structure import sinusoids  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -60,33 +55,7 @@ def superpoints(n: int, seed: int = 0) -> torch.Tensor:
     return torch.rand(n, 3, generator=generator) * 3.0
 
 
-def reference_indices(points: np.ndarray, sigma_d: float, sigma_a: float, k: int):
-    """float64 numpy reference: distances / sigma_d and k-NN triplet angles (deg) / sigma_a."""
-    offsets = points[None, :, :] - points[:, None, :]
-    distances = np.linalg.norm(offsets, axis=-1)
-    k = min(k, len(points) - 1)
-    order = np.argsort(distances + np.eye(len(points)) * 1e9, axis=1)[:, :k]
-    anchors = offsets[np.arange(len(points))[:, None], order]  # (N, k, 3)
-    cross = np.cross(anchors[:, None, :, :], offsets[:, :, None, :])
-    dot = np.sum(anchors[:, None, :, :] * offsets[:, :, None, :], axis=-1)
-    angles = np.degrees(np.arctan2(np.linalg.norm(cross, axis=-1), dot))
-    return distances / sigma_d, angles / sigma_a
-
-
 # ----------------------------------------------------------------------------- embedding
-
-
-def test_sinusoidal_embedding_layout():
-    x = torch.tensor([[0.0, 1.5], [2.0, -1.0]])
-    out = sinusoidal_embedding(x, 8)
-    assert out.shape == (2, 2, 8)
-    zero = out[0, 0]
-    assert torch.allclose(zero[0::2], torch.zeros(4)) and torch.allclose(zero[1::2], torch.ones(4))
-    frequencies = torch.tensor([10000.0 ** (-i / 8) for i in range(0, 8, 2)])
-    assert torch.allclose(out[0, 1, 0::2], torch.sin(1.5 * frequencies))
-    assert torch.allclose(out[0, 1, 1::2], torch.cos(1.5 * frequencies))
-    with pytest.raises(ValueError):
-        sinusoidal_embedding(x, 7)
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 17])
@@ -95,65 +64,6 @@ def test_embedding_shape_for_any_size(n):
     out = embedding(superpoints(n))
     assert out.shape == (n, n, 32)
     assert torch.isfinite(out).all()
-
-
-def test_vector_angle_matches_float64_reference():
-    generator = torch.Generator().manual_seed(3)
-    a = torch.randn(2000, 3, generator=generator, dtype=torch.float64)
-    b = torch.randn(2000, 3, generator=generator, dtype=torch.float64)
-    # Hard cases: nearly parallel and antiparallel, orthogonal, zero vectors, tiny scale.
-    b[:200] = a[:200] * 2.0 + 1e-4 * b[:200]
-    b[200:400] = -a[200:400] * 0.5 + 1e-4 * b[200:400]
-    b[400:500] = torch.linalg.cross(a[400:500], b[400:500])
-    b[500:510] = 0.0
-    a[510:520] = 0.0
-    a[520:600] *= 1e-3
-    reference = np.degrees(
-        np.arctan2(
-            np.linalg.norm(np.cross(a.numpy(), b.numpy()), axis=-1),
-            np.sum(a.numpy() * b.numpy(), -1),
-        )
-    )
-    ours = torch.rad2deg(vector_angle(a.float(), b.float())).double().numpy()
-    # The float32 inputs themselves carry ~1e-7 relative rounding; compare on those inputs.
-    a32, b32 = a.float().double().numpy(), b.float().double().numpy()
-    reference32 = np.degrees(
-        np.arctan2(np.linalg.norm(np.cross(a32, b32), axis=-1), np.sum(a32 * b32, -1))
-    )
-    assert np.abs(ours - reference32).max() < 1e-4
-    assert np.abs(ours - reference).max() < 1e-2  # degrees, includes the input rounding
-    assert np.all(ours[500:520] == 0.0)
-
-
-def test_vector_angle_gradient_is_finite_at_degenerate_vectors():
-    a = torch.tensor(
-        [[1.0, 0, 0], [1.0, 0, 0], [0.0, 0, 0], [1.0, 2, 3], [1.0, 0, 0]], requires_grad=True
-    )
-    b = torch.tensor(
-        [[2.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0], [0.0, 0, 0], [0.0, 1, 0]], requires_grad=True
-    )
-    angle = vector_angle(a, b)
-    assert torch.allclose(angle, torch.tensor([0.0, math.pi, 0.0, 0.0, math.pi / 2]))
-    angle.sum().backward()
-    assert torch.isfinite(a.grad).all() and torch.isfinite(b.grad).all()
-
-
-def test_cross_product_matches_torch():
-    generator = torch.Generator().manual_seed(1)
-    a, b = torch.randn(2, 10, 3, generator=generator)
-    assert torch.allclose(cross_product(a, b), torch.linalg.cross(a, b), atol=1e-6)
-
-
-@pytest.mark.parametrize("n", [2, 3, 4, 30])
-def test_structure_indices_match_float64_reference(n):
-    points = superpoints(n, seed=n)
-    distance_indices, angle_indices, weights = structure_indices(points, 0.2, 15.0, 3)
-    ref_distances, ref_angles = reference_indices(points.double().numpy(), 0.2, 15.0, 3)
-    assert np.abs(distance_indices.numpy() - ref_distances).max() < 1e-4
-    k = min(3, n - 1)
-    assert np.abs(angle_indices[:, :, :k].numpy() - ref_angles).max() < 1e-3
-    assert torch.allclose(weights[:, :k], torch.full((n, k), 1.0 / k))
-    assert torch.all(weights[:, k:] == 0)
 
 
 def test_small_cloud_equals_clamped_k():
@@ -167,7 +77,7 @@ def test_small_cloud_equals_clamped_k():
         assert torch.allclose(with_k3(points), with_k2(points), atol=1e-6)
     # N == 1: no neighbour, so only the distance part (d_ii = 0) remains.
     embedding = GeometricStructureEmbedding(32, 0.2, 15.0, 3)
-    distance_only = embedding.proj_d(sinusoidal_embedding(torch.zeros(1, 1), 32))
+    distance_only = embedding.proj_d(torch.from_numpy(sinusoids(np.zeros((1, 1)), 32)))
     assert torch.allclose(embedding(points[:1]), distance_only)
 
 
@@ -374,51 +284,51 @@ def _onnx_export(module, args, path, input_names, output_names, dynamic_axes):
         )
 
 
+class _TransformerOnCodes(torch.nn.Module):
+    """The transformer as a head graph sees it: features and weight-free codes in, no points."""
+
+    def __init__(self, model: GeometricTransformer) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, src_feats_c, tgt_feats_c, src_codes, tgt_codes):
+        return self.model(None, None, src_feats_c, tgt_feats_c,
+                          src_embedding=self.model.compute_embedding(None, src_codes),
+                          tgt_embedding=self.model.compute_embedding(None, tgt_codes))
+
+
 def test_transformer_exports_to_onnx_with_dynamic_sizes(tmp_path):
     pytest.importorskip("onnx")
     torch.manual_seed(0)
-    model = GeometricTransformer(SMALL_CONFIG).eval()
-    names = ["src_points_c", "tgt_points_c", "src_feats_c", "tgt_feats_c"]
-    axes = {"src_points_c": {0: "N"}, "src_feats_c": {0: "N"}, "src_feats": {0: "N"}}
-    axes |= {"tgt_points_c": {0: "M"}, "tgt_feats_c": {0: "M"}, "tgt_feats": {0: "M"}}
+    model = GeometricTransformer(dataclasses.replace(SMALL_CONFIG, reduction="mean", sinusoid_dim=8)).eval()
+
+    def inputs(n, m, seed=0):
+        src_points, tgt_points, src_feats, tgt_feats = transformer_inputs(n, m, seed)
+        return src_feats, tgt_feats, model.embedding.codes(src_points), model.embedding.codes(tgt_points)
+
+    names = ["src_feats_c", "tgt_feats_c", "src_codes", "tgt_codes"]
+    axes = {"src_feats_c": {0: "N"}, "src_codes": {0: "N", 1: "N"}, "src_feats": {0: "N"}}
+    axes |= {"tgt_feats_c": {0: "M"}, "tgt_codes": {0: "M", 1: "M"}, "tgt_feats": {0: "M"}}
     path = tmp_path / "transformer.onnx"
-    _onnx_export(model, transformer_inputs(20, 25), path, names, ["src_feats", "tgt_feats"], axes)
+    wrapper = _TransformerOnCodes(model)
+    _onnx_export(wrapper, inputs(20, 25), path, names, ["src_feats", "tgt_feats"], axes)
     ort = pytest.importorskip("onnxruntime")
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     for n, m in [(33, 7), (3, 2), (1, 4)]:  # none is the trace size; 3 and 1 are below angle_k + 1
-        inputs = transformer_inputs(n, m, seed=n)
+        args = inputs(n, m, seed=n)
         with torch.no_grad():
-            expected = model(*inputs)
-        outputs = session.run(
-            None, {name: x.numpy() for name, x in zip(names, inputs, strict=True)}
-        )
+            expected = wrapper(*args)
+        outputs = session.run(None, {name: x.numpy() for name, x in zip(names, args, strict=True)})
         for out, ref in zip(outputs, expected, strict=True):
             assert out.shape == tuple(ref.shape)
             assert np.abs(out - ref.numpy()).max() < 1e-4
 
 
-def test_exported_angle_formula_matches_float64_reference(tmp_path):
-    pytest.importorskip("onnx")
-    ort = pytest.importorskip("onnxruntime")
-
-    class Angle(torch.nn.Module):
-        def forward(self, a, b):
-            return vector_angle(a, b)
-
-    generator = torch.Generator().manual_seed(7)
-    a, b = torch.randn(2, 500, 3, generator=generator)
-    b[:50] = a[:50] * 3.0 + 1e-4 * b[:50]
-    b[50:100] = -a[50:100]
-    b[100:110] = 0.0
-    path = tmp_path / "angle.onnx"
-    _onnx_export(
-        Angle(), (a[:10], b[:10]), path, ["a", "b"], ["angle"], {"a": {0: "n"}, "b": {0: "n"}}
-    )
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    (angle,) = session.run(None, {"a": a.numpy(), "b": b.numpy()})
-    a64, b64 = a.double().numpy(), b.double().numpy()
-    reference = np.arctan2(np.linalg.norm(np.cross(a64, b64), axis=-1), np.sum(a64 * b64, -1))
-    assert np.abs(np.degrees(angle.astype(np.float64) - reference)).max() < 1e-4
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit.trace's own
+def test_the_numpy_structure_embedding_refuses_to_be_traced():
+    embedding = GeometricStructureEmbedding(16, 0.2, 15.0, 3)
+    with pytest.raises(RuntimeError, match="numpy"):
+        torch.jit.trace(embedding, (superpoints(5),))
 
 
 def test_factored_structure_embedding_equals_the_materialised_one_with_gradients():

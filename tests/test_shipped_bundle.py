@@ -32,7 +32,7 @@ def load_example(name: str):
 def test_the_default_bundle_is_the_shipped_one_and_verifies():
     manifest = load_manifest(DEFAULT_BUNDLE)
     assert manifest.name == "indoor" and manifest.default_steps >= 1
-    assert set(manifest.files) >= {"backbone.onnx", "codes.onnx", "step_0.onnx", "MODEL_CARD.md"}
+    assert set(manifest.files) >= {"backbone.onnx", "step_0.onnx", "MODEL_CARD.md"}
 
 
 def test_shipped_bundle_registers_the_synthetic_room_pair(runtime):

@@ -196,7 +196,7 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
         "outputs": [{"name": "transform", "datatype": "FP64", "shape": [4, 4],
                      "description": "row-major, maps source points into the target frame"}],
         "mode": "amr", "default_steps": 2, "num_step_models": 2, "model_voxel_size": 0.025,
-        "files": {"backbone.onnx": "9f2c...e1", "codes.onnx": "c0de...42", "step_0.onnx": "51aa...07"}, "opset": None,
+        "files": {"backbone.onnx": "9f2c...e1", "step_0.onnx": "51aa...07", "step_1.onnx": "c0de...42"}, "opset": None,
         "input_contract": {"formats": list(SUPPORTED_FORMATS), "encodings": ["rows", "base64 float32"],
                            "units": "metres unless a request gives voxel_size or unit_scale",
                            "reference_voxel": 0.025, "min_points": 100, "max_points": 2000000,

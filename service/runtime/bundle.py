@@ -2,9 +2,9 @@
 
 Layout (one folder per bundle under models/):
 
-    manifest.json   format version, K, preprocessing, chain settings, graphs, sha256 of files
+    manifest.json   format version, K, preprocessing, structure-embedding and chain settings,
+                    graphs, sha256 of files
     backbone.onnx   once per cloud
-    codes.onnx      once per cloud: the weight-free codes of the structure embedding
     step_0.onnx     the base head (X_0)
     step_k.onnx     the step heads f_1..f_K
     MODEL_CARD.md   training data and budget, measured results, limits
@@ -22,12 +22,15 @@ from pathlib import Path
 from typing import Any
 
 from service.geometry import LGRConfig, PreprocessConfig
+from service.geometry.structure import StructureConfig
 
 from .chain import ChainConfig
 
 # 2: the heads read the structure-embedding codes (codes.onnx, once per cloud) instead of
 # recomputing them from points_c in every step.
-FORMAT_VERSION = 2
+# 3: the codes come from numpy (service.geometry.structure, settings under "structure"), about
+# 4x faster than codes.onnx; the graph is gone.
+FORMAT_VERSION = 3
 MANIFEST_NAME = "manifest.json"
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "indoor"
 
@@ -67,14 +70,15 @@ class Limits:
 @dataclass(frozen=True)
 class Manifest:
     """What a bundle declares. `mode` "amr": step model k runs at step k; "peal": one step model
-    runs at every step. `default_steps`: K when the caller does not say."""
+    runs at every step. `default_steps`: K when the caller does not say. `structure`: how the
+    heads' structure-embedding codes are computed from the superpoints."""
 
     name: str
     version: str
     preprocess: PreprocessConfig
     chain: ChainConfig
+    structure: StructureConfig
     backbone: GraphSpec
-    codes: GraphSpec
     steps: tuple[GraphSpec, ...]
     files: dict[str, str]
     mode: str = "amr"
@@ -104,9 +108,9 @@ class Manifest:
         return {
             "format_version": self.format_version, "name": self.name, "version": self.version, "mode": self.mode,
             "default_steps": self.default_steps, "reference_voxel": self.reference_voxel,
-            "preprocess": asdict(self.preprocess), "chain": chain, "limits": asdict(self.limits),
-            "graphs": {"backbone": asdict(self.backbone), "codes": asdict(self.codes),
-                       "steps": [asdict(s) for s in self.steps]},
+            "preprocess": asdict(self.preprocess), "structure": asdict(self.structure), "chain": chain,
+            "limits": asdict(self.limits),
+            "graphs": {"backbone": asdict(self.backbone), "steps": [asdict(s) for s in self.steps]},
             "files": dict(self.files), "provenance": self.provenance,
         }
 
@@ -128,9 +132,9 @@ class Manifest:
                 default_steps=int(data.get("default_steps", 0)),
                 reference_voxel=float(data.get("reference_voxel", 0.025)),
                 preprocess=preprocess, chain=ChainConfig(preprocess=preprocess, lgr=lgr, **chain),
+                structure=StructureConfig(**data["structure"]),
                 limits=Limits(**data.get("limits", {})),
                 backbone=GraphSpec(graphs["backbone"]["file"], tuple(graphs["backbone"]["inputs"])),
-                codes=GraphSpec(graphs["codes"]["file"], tuple(graphs["codes"]["inputs"])),
                 steps=tuple(GraphSpec(g["file"], tuple(g["inputs"]), g["step_model"]) for g in graphs["steps"]),
                 files=dict(data["files"]), provenance=dict(data.get("provenance", {})),
             )
@@ -155,7 +159,7 @@ def load_manifest(directory: Path, verify: bool = True) -> Manifest:
     except json.JSONDecodeError as exc:
         raise BundleError(f"{path} is not valid JSON: {exc}") from exc
     manifest = Manifest.from_dict(data)
-    needed = {manifest.backbone.file, manifest.codes.file, *(s.file for s in manifest.steps)}
+    needed = {manifest.backbone.file, *(s.file for s in manifest.steps)}
     unlisted = needed - set(manifest.files)
     if unlisted:
         raise BundleError(f"the manifest lists no sha256 for {sorted(unlisted)}")

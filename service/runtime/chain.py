@@ -40,6 +40,7 @@ from service.geometry.frames import (
     transform_to_data_units,
     transform_to_model_units,
 )
+from service.geometry.structure import StructureConfig, structure_codes
 
 
 @dataclass
@@ -61,6 +62,16 @@ class EncodedCloud:
     feats_f: np.ndarray
     tree: cKDTree
     cache: dict = field(default_factory=dict)
+
+
+def cloud_structure_codes(cloud: EncodedCloud, config: StructureConfig, chunk_rows: int = 64) -> np.ndarray:
+    """(M, M, 2 s + 1) float32 structure-embedding codes of the cloud's superpoints, computed once
+    and kept in its cache: they depend on the geometry alone, so every step's head, torch or
+    ONNX, reads the same array. chunk_rows bounds the temporaries (see `structure_codes`)."""
+    key = ("structure_codes", config)
+    if key not in cloud.cache:
+        cloud.cache[key] = structure_codes(cloud.points_c, config, chunk_rows=chunk_rows)
+    return cloud.cache[key]
 
 
 @dataclass(frozen=True)

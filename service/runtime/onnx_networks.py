@@ -14,7 +14,7 @@ import onnxruntime as ort
 from service.geometry import PreparedCloud
 
 from .bundle import BundleError, Manifest
-from .chain import EncodedCloud, PatchMatches
+from .chain import EncodedCloud, PatchMatches, cloud_structure_codes
 
 
 def make_session(path: Path, threads: int) -> ort.InferenceSession:
@@ -47,7 +47,8 @@ def backbone_feed(prepared: PreparedCloud, input_names: tuple[str, ...]) -> dict
 
 
 def cloud_feed(side: str, cloud: EncodedCloud, codes: np.ndarray) -> dict[str, np.ndarray]:
-    """The head graph's inputs for one cloud, prefixed `src_` or `tgt_`; codes (M, M, c) from codes.onnx."""
+    """The head graph's inputs for one cloud, prefixed `src_` or `tgt_`; codes (M, M, c) from
+    `cloud_structure_codes`."""
     patches = cloud.patches
     return {
         f"{side}_codes": codes,
@@ -68,7 +69,6 @@ class OnnxStepNetworks:
         self.manifest = manifest
         self.backbone = make_session(directory / manifest.backbone.file, threads)
         self.backbone_inputs = manifest.backbone.inputs
-        self.codes = make_session(directory / manifest.codes.file, threads)
         self.codes_chunk_rows = max(int(codes_chunk_rows), 1)
         self.heads = {spec.step_model: make_session(directory / spec.file, threads) for spec in manifest.steps}
         if sorted(self.heads) != list(range(len(manifest.steps))):
@@ -83,21 +83,9 @@ class OnnxStepNetworks:
         return feats_c, feats_f
 
     def structure_codes(self, cloud: EncodedCloud) -> np.ndarray:
-        """(M, M, c) float32 structure-embedding codes of one cloud, computed once and kept in its
-        cache. Rows go through the graph `codes_chunk_rows` at a time into one preallocated array,
-        so the graph's (rows, M, k, s) temporaries stay bounded for large clouds."""
-        if "onnx_codes" not in cloud.cache:
-            points_c = np.ascontiguousarray(cloud.points_c, dtype=np.float32)
-            num_points = len(points_c)
-            codes = None
-            for start in range(0, num_points, self.codes_chunk_rows):
-                rows = np.arange(start, min(start + self.codes_chunk_rows, num_points), dtype=np.int64)
-                chunk = self.codes.run(["codes"], {"points_c": points_c, "row_indices": rows})[0]
-                if codes is None:
-                    codes = np.empty((num_points, num_points, chunk.shape[2]), dtype=np.float32)
-                codes[rows[0] : rows[-1] + 1] = chunk
-            cloud.cache["onnx_codes"] = codes
-        return cloud.cache["onnx_codes"]
+        """(M, M, c) float32 structure-embedding codes of one cloud, in numpy, computed once and
+        kept in its cache (`cloud_structure_codes`), `codes_chunk_rows` rows at a time."""
+        return cloud_structure_codes(cloud, self.manifest.structure, self.codes_chunk_rows)
 
     def match(
         self,
