@@ -41,6 +41,20 @@ def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bund
     assert all(config == manifest.structure for _, config in calls)
 
 
+def test_both_clouds_codes_in_two_threads_equal_the_serial_ones(tiny_bundle):
+    from service.geometry.structure import structure_codes
+    from service.runtime.chain import cloud_structure_codes, precompute_structure_codes
+
+    manifest = load_manifest(tiny_bundle.dir)
+    networks = OnnxStepNetworks(tiny_bundle.dir, manifest)
+    pair = tiny_bundle.pair_set.pairs[0]
+    clouds = [encode_cloud(networks, points, manifest.preprocess) for points in (pair.load_source(), pair.load_target())]
+    precompute_structure_codes(clouds, manifest.structure, workers=2)
+    for cloud in clouds:
+        cached = cloud_structure_codes(cloud, manifest.structure)
+        assert np.array_equal(cached, structure_codes(cloud.points_c, manifest.structure))
+
+
 def test_structure_codes_in_row_chunks_equal_the_whole(tiny_bundle):
     manifest = load_manifest(tiny_bundle.dir)
     whole, chunked = (OnnxStepNetworks(tiny_bundle.dir, manifest, codes_chunk_rows=rows) for rows in (4096, 7))

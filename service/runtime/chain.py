@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -72,6 +73,18 @@ def cloud_structure_codes(cloud: EncodedCloud, config: StructureConfig, chunk_ro
     if key not in cloud.cache:
         cloud.cache[key] = structure_codes(cloud.points_c, config, chunk_rows=chunk_rows)
     return cloud.cache[key]
+
+
+def precompute_structure_codes(clouds: Sequence[EncodedCloud], config: StructureConfig, chunk_rows: int = 64,
+                               workers: int = 1) -> None:
+    """`cloud_structure_codes` of several clouds, in `workers` threads: numpy's ufuncs release
+    the GIL, so the two clouds of a pair take the time of one when two cores are free."""
+    missing = [cloud for cloud in clouds if ("structure_codes", config) not in cloud.cache]
+    if workers > 1 and len(missing) > 1:
+        with ThreadPoolExecutor(min(workers, len(missing))) as pool:
+            list(pool.map(lambda cloud: cloud_structure_codes(cloud, config, chunk_rows), missing))
+    for cloud in missing:
+        cloud_structure_codes(cloud, config, chunk_rows)
 
 
 @dataclass(frozen=True)

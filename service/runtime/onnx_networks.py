@@ -14,7 +14,7 @@ import onnxruntime as ort
 from service.geometry import PreparedCloud
 
 from .bundle import BundleError, Manifest
-from .chain import EncodedCloud, PatchMatches, cloud_structure_codes
+from .chain import EncodedCloud, PatchMatches, cloud_structure_codes, precompute_structure_codes
 
 
 def make_session(path: Path, threads: int) -> ort.InferenceSession:
@@ -70,6 +70,7 @@ class OnnxStepNetworks:
         self.backbone = make_session(directory / manifest.backbone.file, threads)
         self.backbone_inputs = manifest.backbone.inputs
         self.codes_chunk_rows = max(int(codes_chunk_rows), 1)
+        self.threads = max(int(threads), 1)  # also the threads for the two clouds' codes
         self.heads = {spec.step_model: make_session(directory / spec.file, threads) for spec in manifest.steps}
         if sorted(self.heads) != list(range(len(manifest.steps))):
             raise BundleError(f"the bundle's step graphs are {sorted(self.heads)}, not 0..{len(manifest.steps) - 1}")
@@ -95,6 +96,7 @@ class OnnxStepNetworks:
         src_anchor_mask: np.ndarray | None,
         tgt_anchor_mask: np.ndarray | None,
     ) -> PatchMatches:
+        precompute_structure_codes((src, tgt), self.manifest.structure, self.codes_chunk_rows, self.threads)
         feed = {**cloud_feed("src", src, self.structure_codes(src)),
                 **cloud_feed("tgt", tgt, self.structure_codes(tgt))}
         if step_model > 0:
