@@ -190,3 +190,34 @@ def test_amr_export_card_only_rewrites_the_card_and_keeps_the_graphs(tiny_bundle
     assert after.files["MODEL_CARD.md"] != before.files["MODEL_CARD.md"]
     assert {k: v for k, v in after.files.items() if k != "MODEL_CARD.md"} == \
         {k: v for k, v in before.files.items() if k != "MODEL_CARD.md"}
+
+
+def test_a_peal_bundle_applies_its_one_step_model_every_step_like_torch(tiny_bundle, tmp_path):
+    import types
+
+    from export.bundle import export_bundle
+    from service.cli import main
+
+    pairs = str(tiny_bundle.pair_set.root)
+    assert main(["train", "steps", "--base", str(tiny_bundle.base_path), "--data", pairs, "--iterations", "1",
+                 "--k", "3", "--mode", "peal", "--one-way", "self", "--no-step-conditioning",
+                 "--out", str(tmp_path / "steps")]) == 0
+    args = types.SimpleNamespace(base=tiny_bundle.base_path, steps=tmp_path / "steps", mode="peal", peal_steps=3,
+                                 out=tmp_path / "peal", name="tiny-peal", version="test", val=tiny_bundle.pair_set.root,
+                                 parity_pairs=1, results=None)
+    assert export_bundle(args) == 0
+    manifest = load_manifest(tmp_path / "peal")
+    assert manifest.mode == "peal" and manifest.num_step_models == 1 and manifest.default_steps == 3
+    assert manifest.schedule(3) == (1, 1, 1)
+    with pytest.raises(ValueError, match="steps must be >= 0"):
+        manifest.schedule(-1)
+
+    base, _ = load_base(tiny_bundle.base_path)
+    heads, _ = load_step_heads(tmp_path / "steps", "peal")
+    pair = tiny_bundle.pair_set.pairs[0]
+    src, tgt = pair.load_source(), pair.load_target()
+    expected = register_pair(TorchStepNetworks(base, heads), manifest.chain, src, tgt, schedule=(1, 1, 1))
+    result = Runtime.load(tmp_path / "peal").register(src, tgt)
+    assert [step.model for step in result.chain.steps] == [step.model for step in expected.steps]
+    assert all(step.model == 1 for step in result.chain.steps[1:]) and len(result.chain.steps) >= 2
+    np.testing.assert_allclose(result.transform, expected.transform, atol=1e-4)
