@@ -78,6 +78,7 @@ def _provenance(base_path: Path, step_configs, steps_dir: Path | None) -> dict:
             "step_model": config.step_model, "mode": config.steps.mode, "degradation": config.steps.degradation,
             "one_way": list(config.steps.one_way), "iterations": step_state["iteration"],
             "hours": round(step_state["elapsed_s"] / 3600, 3), "last_validation": step_vals[-1] if step_vals else None,
+            "init_from": config.init_from,
         })
     return provenance
 
@@ -209,18 +210,24 @@ def render_model_card(manifest: Manifest, results: Path | None) -> str:
     """MODEL_CARD.md from the manifest's provenance and an optional measured-results section."""
     p = manifest.provenance
     base = p["base"]
+    method = ("AMR (adaptive multi-step refinement: step model k refines at step k)" if manifest.mode == "amr" else
+              "a PEAL-style refinement chain (one step model applied at every step: AMR's runtime in mode `peal`)")
+    if manifest.num_step_models == 0:
+        step_graphs = "; no step models yet (K = 0: the chain is the base model alone)"
+    elif manifest.mode == "amr":
+        step_graphs = f", `step_1..{manifest.num_step_models}.onnx` (step model k at step k, mode amr)"
+    else:
+        step_graphs = f", `step_1.onnx` (the step model, run at each of the K = {manifest.default_steps} steps of the default)"
     lines = [
         f"# Model card: {manifest.name} ({manifest.version})",
         "",
-        "Point cloud registration by AMR (adaptive multi-step refinement) over a GeoTransformer-style",
-        "base network, exported to ONNX for the torch-free runtime in `service/runtime`.",
+        f"Point cloud registration by {method} over a GeoTransformer-style base network, exported to ONNX",
+        "for the torch-free runtime in `service/runtime`.",
         "",
         "## What it is",
         "",
         f"- Graphs: `{manifest.backbone.file}` once per cloud (with the structure-embedding codes, computed"
-        " in numpy from the manifest's `structure` settings); `step_0.onnx` (the base estimate X_0)"
-        + (f", `step_1..{manifest.num_step_models}.onnx` (step models, mode {manifest.mode})"
-           if manifest.num_step_models else "; no step models yet (K = 0: the chain is the base model alone)"),
+        " in numpy from the manifest's `structure` settings); `step_0.onnx` (the base estimate X_0)" + step_graphs,
         f"- Input scale: model units are metres at a {manifest.reference_voxel} m reference voxel; data is"
         " scaled by reference_voxel / the caller's voxel size.",
         f"- Preprocessing: input voxel {manifest.preprocess.voxel_size} m, {manifest.preprocess.num_stages} stages,"
@@ -238,8 +245,9 @@ def render_model_card(manifest: Manifest, results: Path | None) -> str:
         lines.append(f"- Base validation at iteration {v['iteration']}: RR {v['val_rr']:.1%} on {v['val_pairs']}"
                      " synth-match val pairs.")
     for s in p["steps"]:
+        started = f", started from `{s['init_from']}`" if s.get("init_from") else ""
         lines.append(f"- Step model {s['step_model']} ({s['mode']}, {s['degradation']}, one-way {s['one_way']}):"
-                     f" {s['iterations']} iterations, {s['hours']} h.")
+                     f" {s['iterations']} iterations, {s['hours']} h{started}.")
     lines += ["", "## Export parity (torch vs onnxruntime)", ""]
     for key, value in p.get("parity", {}).items():
         lines.append(f"- {key}: {value:.3g}" if isinstance(value, float) else f"- {key}: {value}")

@@ -209,6 +209,8 @@ def test_a_peal_bundle_applies_its_one_step_model_every_step_like_torch(tiny_bun
     manifest = load_manifest(tmp_path / "peal")
     assert manifest.mode == "peal" and manifest.num_step_models == 1 and manifest.default_steps == 3
     assert manifest.schedule(3) == (1, 1, 1)
+    card = (tmp_path / "peal" / "MODEL_CARD.md").read_text()
+    assert "PEAL-style" in card and "`step_1.onnx` (the step model, run at each of the K = 3 steps" in card
     with pytest.raises(ValueError, match="steps must be >= 0"):
         manifest.schedule(-1)
 
