@@ -65,11 +65,15 @@ class EncodedCloud:
     cache: dict = field(default_factory=dict)
 
 
+def _codes_key(config: StructureConfig) -> tuple:
+    return ("structure_codes", config)
+
+
 def cloud_structure_codes(cloud: EncodedCloud, config: StructureConfig, chunk_rows: int = 64) -> np.ndarray:
     """(M, M, 2 s + 1) float32 structure-embedding codes of the cloud's superpoints, computed once
     and kept in its cache: they depend on the geometry alone, so every step's head, torch or
     ONNX, reads the same array. chunk_rows bounds the temporaries (see `structure_codes`)."""
-    key = ("structure_codes", config)
+    key = _codes_key(config)
     if key not in cloud.cache:
         cloud.cache[key] = structure_codes(cloud.points_c, config, chunk_rows=chunk_rows)
     return cloud.cache[key]
@@ -79,7 +83,7 @@ def precompute_structure_codes(clouds: Sequence[EncodedCloud], config: Structure
                                workers: int = 1) -> None:
     """`cloud_structure_codes` of several clouds, in `workers` threads: numpy's ufuncs release
     the GIL, so the two clouds of a pair take the time of one when two cores are free."""
-    missing = [cloud for cloud in clouds if ("structure_codes", config) not in cloud.cache]
+    missing = [cloud for cloud in clouds if _codes_key(config) not in cloud.cache]
     if workers > 1 and len(missing) > 1:
         with ThreadPoolExecutor(min(workers, len(missing))) as pool:
             list(pool.map(lambda cloud: cloud_structure_codes(cloud, config, chunk_rows), missing))
@@ -140,7 +144,7 @@ class ChainConfig:
         0.5-1 deg per step around the answer, so a tolerance much tighter than that never
         stops it; 0.25 deg and 0.01 kept every registered pair of the session-3 chain on
         synth-lomatch and synth-match test (200 pairs each) and cut the steps run from 4.9 to
-        4.2 and from 4.7 to 2.7 (docs/RESULTS.md, "Early stopping").
+        4.2 and from 4.7 to 2.7 (docs/RESULTS.md, "Runtime: ... early stopping", session 4).
     """
 
     preprocess: PreprocessConfig
