@@ -22,7 +22,8 @@ def add_train_command(subparsers) -> None:
     kinds = parser.add_subparsers(dest="kind", required=True)
     base = kinds.add_parser("base", help="train the base registration network")
     base.add_argument("--config", type=Path, required=True, help="experiment JSON (export/configs/)")
-    base.add_argument("--data", type=Path, required=True, help="training pair set (amr synth --split train)")
+    base.add_argument("--data", type=Path, nargs="+", required=True,
+                      help="training pair set(s) (amr synth --split train); several are trained on as one")
     base.add_argument("--val", type=Path, help="validation pair set, for validation RR in the log")
     base.add_argument("--out", type=Path, required=True, help="run folder: latest.pt and log.jsonl")
     base.add_argument("--resume", type=Path, help="checkpoint to resume from (exactly)")
@@ -43,7 +44,8 @@ def add_train_command(subparsers) -> None:
 
     steps = kinds.add_parser("steps", help="train the AMR step models f_1..f_K over a frozen base model")
     steps.add_argument("--base", type=Path, required=True, help="base checkpoint (amr train base)")
-    steps.add_argument("--data", type=Path, required=True, help="training pair set")
+    steps.add_argument("--data", type=Path, nargs="+", required=True,
+                       help="training pair set(s); several are trained on as one")
     steps.add_argument("--val", type=Path, help="validation pair set")
     steps.add_argument("--out", type=Path, required=True, help="folder of step_1..step_K/ (or peal/) runs")
     steps.add_argument("--k", type=int, default=5, help="number of step models K (default 5)")

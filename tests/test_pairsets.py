@@ -17,6 +17,7 @@ from service.io import (
     Pair,
     kitti_distance_pairs,
     load_pair_set,
+    load_pair_sets,
     read_point_cloud,
     save_cloud_npy,
     write_pair_set,
@@ -255,6 +256,28 @@ def test_write_pair_set_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match="lacks T_target_source"):
         write_pair_set(tmp_path, [{"id": "p", "source": "a", "target": "b"}], name="x")
     assert not (tmp_path / "pairs.json").exists()
+
+
+def test_load_pair_sets_concatenates_and_refuses_shared_ids(tmp_path):
+    cloud = np.random.default_rng(4).normal(size=(30, 3))
+    for name, ids in (("one", ["a", "b"]), ("two", ["c"]), ("clash", ["b"])):
+        root = tmp_path / name
+        source = save_cloud_npy(root, "s.npy", cloud)
+        write_pair_set(root, [{"id": i, "source": source, "target": source, "T_target_source": np.eye(4)}
+                              for i in ids], name=name)
+    single = load_pair_sets([tmp_path / "one"])
+    assert single.name == "one" and [p.id for p in single] == ["a", "b"]
+    merged = load_pair_sets([tmp_path / "one", tmp_path / "two" / "pairs.json", THREEDMATCH])
+    threedmatch = load_pair_set(THREEDMATCH)
+    assert merged.name == f"one+two+{threedmatch.name}" and merged.kind == "mixed"
+    assert [p.id for p in merged] == ["a", "b", "c"] + [p.id for p in threedmatch]
+    # Each pair keeps its own set's files.
+    assert merged.pairs[2].source == tmp_path / "two" / "s.npy" and merged.pairs[3].source == threedmatch.pairs[0].source
+    assert load_pair_sets([tmp_path / "one", tmp_path / "two"]).kind == "pairs_json"
+    with pytest.raises(ValueError, match="pair id 'b' appears twice"):
+        load_pair_sets([tmp_path / "one", tmp_path / "clash"])
+    with pytest.raises(ValueError, match="no pair set given"):
+        load_pair_sets([])
 
 
 def test_pairs_json_errors_name_the_pair(tmp_path):

@@ -12,7 +12,7 @@ from service.geometry import (
     calibrate_neighbor_limits,
     voxelise,
 )
-from service.io.pairsets import PairSet, load_pair_set
+from service.io.pairsets import PairSet, load_pair_set, load_pair_sets
 from service.runtime.chain import ChainConfig, encode_cloud
 
 from ..data.samples import PairSampleSource, TrainingSample
@@ -94,7 +94,7 @@ class BaseTrainer(Trainer):
 
 def run_train_base(args) -> int:
     config = ExperimentConfig.load(args.config)
-    train_set = load_pair_set(args.data)
+    train_set = load_pair_sets(args.data)
     val_set = load_pair_set(args.val) if args.val else None
     trainer = BaseTrainer(config, train_set, val_set, args.out)
     if args.resume:

@@ -32,7 +32,7 @@ from service.geometry import (
     patch_anchor_mask,
 )
 from service.geometry.frames import transform_to_model_units
-from service.io.pairsets import Pair, PairSet, load_pair_set
+from service.io.pairsets import Pair, PairSet, load_pair_set, load_pair_sets
 from service.runtime.bundle import sha256_of
 from service.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, run_chain
 
@@ -404,10 +404,10 @@ def step_model_dir(out: Path, steps: StepTrainingConfig, k: int) -> Path:
     return Path(out) / (f"step_{k}" if steps.mode == "amr" else "peal")
 
 
-def pair_set_key(path: Path) -> str:
-    """A short name for a pair-set folder in cache file names."""
-    path = Path(path).resolve()
-    return f"{path.name}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
+def pair_set_key(paths: Path | list[Path]) -> str:
+    """A short name for a pair-set folder (or several, trained on as one) in cache file names."""
+    paths = [Path(path).resolve() for path in (paths if isinstance(paths, list | tuple) else [paths])]
+    return "+".join(f"{path.name}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}" for path in paths)
 
 
 def run_train_steps(args) -> int:
@@ -431,7 +431,7 @@ def run_train_steps(args) -> int:
     cache = Path(args.cache) if args.cache else None
     features = FeatureStore(base, base_config.preprocess, base_sha, cache)
     chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=steps.anchor_radius)
-    train_set = load_pair_set(args.data)
+    train_set = load_pair_sets(args.data)
     if args.max_pairs:
         train_set = replace(train_set, pairs=train_set.pairs[: args.max_pairs])
     val_set = load_pair_set(args.val) if args.val else None

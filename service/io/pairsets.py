@@ -66,7 +66,7 @@ class Pair:
 class PairSet:
     name: str
     root: Path
-    kind: str  # "pairs_json" | "3dmatch" | "kitti"
+    kind: str  # "pairs_json" | "3dmatch" | "kitti" | "mixed" (load_pair_sets)
     pairs: list[Pair]
 
     def __len__(self) -> int:
@@ -118,6 +118,31 @@ def load_pair_set(path: str | os.PathLike[str]) -> PairSet:
         f"{path}: no known pair set layout; looked for pairs.json, gt.log "
         "(3DMatch: cloud_bin_*.ply + gt.log) and sequences/ + poses/ (KITTI odometry)"
     )
+
+
+def load_pair_sets(paths: list[str | os.PathLike[str]]) -> PairSet:
+    """Loads several pair sets (any layouts `load_pair_set` reads) as one, in the order given.
+
+    One path gives that set unchanged. Several give a set named "a+b" whose
+    pairs are the sets' pairs concatenated; `root` is the first set's (each
+    pair keeps its own absolute paths). Training reads a mixture this way,
+    for example the main synthetic split plus a low-overlap one.
+
+    Raises:
+        ValueError: no path, or two sets share a pair id (a pair's id keys
+            caches, so ids must stay unique; the message names the id).
+        FileNotFoundError, ValueError: as `load_pair_set`, for any one set.
+    """
+    if not paths:
+        raise ValueError("load_pair_sets: no pair set given")
+    sets = [load_pair_set(path) for path in paths]
+    if len(sets) == 1:
+        return sets[0]
+    pairs = [pair for pair_set in sets for pair in pair_set.pairs]
+    _check_unique_ids(pairs, Path("+".join(str(path) for path in paths)))
+    kinds = {pair_set.kind for pair_set in sets}
+    return PairSet(name="+".join(pair_set.name for pair_set in sets), root=sets[0].root,
+                   kind=kinds.pop() if len(kinds) == 1 else "mixed", pairs=pairs)
 
 
 # ---------------------------------------------------------------- pairs.json
