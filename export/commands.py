@@ -53,6 +53,9 @@ def add_train_command(subparsers) -> None:
                        help="amr: model k on accuracy group k; peal: one model on the prior itself")
     steps.add_argument("--degradation", choices=("slerp", "noise", "prior"), default="slerp",
                        help="how training priors are made (slerp is the method; the others are ablations)")
+    steps.add_argument("--levels", choices=("groups", "fixed"), default="groups",
+                       help="accuracy levels of model k: groups (the paper: uniform over group k) or "
+                            "fixed (AMR's released code: one level per model, 0.006..0.81 of the way)")
     steps.add_argument("--one-way", default="self,cross",
                        help="one-way attention kinds: self,cross (AMR), self (PEAL), cross, or none")
     steps.add_argument("--no-step-conditioning", action="store_true", help="leave out the step embedding")

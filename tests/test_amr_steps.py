@@ -13,7 +13,14 @@ from export.networks import TorchStepNetworks
 from export.nn.config import TransformerConfig
 from export.nn.transformer import GeometricTransformer
 from export.train.base import BaseTrainer
-from export.train.degradation import accuracy_group, degrade, group_levels, sample_level
+from export.train.degradation import (
+    accuracy_group,
+    degrade,
+    fixed_level,
+    group_levels,
+    model_levels,
+    sample_level,
+)
 from export.train.steps import (
     FeatureStore,
     PriorStore,
@@ -124,6 +131,17 @@ def test_accuracy_groups_follow_the_ceiling_rule(rng):
     assert group_levels(2, 10, 3) == (4, 6)  # ceil(t * 3 / 10) == 2 for t in 4..6
     draws = [sample_level(3, 1000, 5, rng) for _ in range(500)]
     assert min(draws) >= 401 and max(draws) <= 600 and len(set(draws)) > 100
+
+
+def test_fixed_levels_are_the_released_codes_weights(rng):
+    # REFERENCE_NOTES: w = sqrt(alpha_bar_T) at T = 999/800/600/400/200 is 0.006/0.039/0.160/0.440/0.810.
+    assert [fixed_level(k, 1000, 5) for k in range(1, 6)] == [6, 39, 160, 440, 810]
+    assert model_levels(4, 1000, 5, "fixed") == (440, 440) and model_levels(4, 1000, 5) == group_levels(4, 1000, 5)
+    assert {sample_level(2, 1000, 5, rng, "fixed") for _ in range(20)} == {39}
+    levels = [fixed_level(k, 1000, 3) for k in range(1, 4)]
+    assert levels == sorted(levels) and 0 <= levels[0] < 20 and levels[-1] < 1000
+    with pytest.raises(ValueError, match="unknown level schedule"):
+        model_levels(1, 1000, 5, "cosine")
 
 
 # ---------------------------------------------------------------------- the chain

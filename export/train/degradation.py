@@ -9,6 +9,13 @@ Three kinds, for the paper's ablations (Table 5):
 - "noise": the truth moved by a random rotation and translation of the sizes the Slerp path
   would leave at alpha (same error magnitudes, random directions instead of the path);
 - "prior": the prior itself at every level (no degradation: "only the prior").
+Two level schedules say which levels model k trains on:
+- "groups": uniform over group k (the paper, 3.2);
+- "fixed": one level per model, AMR's released code (`--fix_train_T --train_preset_T`):
+  model k of K uses the DDPM step T_k = T (K - k + 1) / K (999, 800, 600, 400, 200 for K = 5)
+  and the weight on the truth sqrt(alpha_bar(T_k)) of a linear beta schedule 1e-4..0.02,
+  which is 0.006, 0.039, 0.160, 0.440, 0.810: the first models see priors about as poor as
+  the base's own, and only the last one a near-truth prior.
 All transforms (4, 4) map source into target, in the model frames.
 """
 
@@ -22,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from service.geometry import compose, interpolate_transform, make_transform, rotation_error_deg
 
 DEGRADATION_KINDS = ("slerp", "noise", "prior")
+LEVEL_SCHEDULES = ("groups", "fixed")
 
 
 def accuracy_group(tau: int, num_levels: int, num_groups: int) -> int:
@@ -40,10 +48,31 @@ def group_levels(group: int, num_levels: int, num_groups: int) -> tuple[int, int
     return lowest, highest
 
 
-def sample_level(group: int, num_levels: int, num_groups: int, rng: np.random.Generator) -> int:
-    """An accuracy level drawn uniformly from group k."""
-    lowest, highest = group_levels(group, num_levels, num_groups)
+def sample_level(model: int, num_levels: int, num_models: int, rng: np.random.Generator,
+                 schedule: str = "groups") -> int:
+    """An accuracy level drawn uniformly from those model k trains on (`model_levels`)."""
+    lowest, highest = model_levels(model, num_levels, num_models, schedule)
     return int(rng.integers(lowest, highest + 1))
+
+
+def fixed_level(model: int, num_levels: int, num_models: int) -> int:
+    """The one accuracy level (0..T) of model k in 1..K under the released code's schedule."""
+    if not 1 <= model <= num_models:
+        raise ValueError(f"model {model} is outside 1..{num_models}")
+    diffusion_step = min(round(num_levels * (num_models - model + 1) / num_models), num_levels - 1)
+    betas = np.linspace(1e-4, 0.02, num_levels)
+    weight_on_truth = math.sqrt(float(np.prod(1.0 - betas[: diffusion_step + 1])))
+    return round(weight_on_truth * num_levels)
+
+
+def model_levels(model: int, num_levels: int, num_models: int, schedule: str = "groups") -> tuple[int, int]:
+    """(lowest, highest) accuracy level model k trains on, both included, under `schedule`."""
+    if schedule == "groups":
+        return group_levels(model, num_levels, num_models)
+    if schedule == "fixed":
+        level = fixed_level(model, num_levels, num_models)
+        return level, level
+    raise ValueError(f"unknown level schedule {schedule!r}; known: {LEVEL_SCHEDULES}")
 
 
 def noise_degradation(prior: np.ndarray, truth: np.ndarray, alpha: float, rng: np.random.Generator) -> np.ndarray:

@@ -41,7 +41,7 @@ from ..nn.config import ModelConfig
 from ..nn.losses import OverlapAwareCircleLoss, PointMatchingLoss
 from ..nn.model import MatchingHead, RegistrationModel
 from .config import ExperimentConfig, OptimConfig, changed_optim
-from .degradation import DEGRADATION_KINDS, degrade, group_levels, sample_level
+from .degradation import DEGRADATION_KINDS, LEVEL_SCHEDULES, degrade, model_levels, sample_level
 from .loop import CHECKPOINT_NAME, StepLosses, Trainer
 from .validation import summarise_validation, validate_step
 
@@ -56,6 +56,8 @@ class StepTrainingConfig:
     mode: "amr" trains model k on accuracy group k; "peal" trains one model on the prior
         itself (PEAL maps the prior to the truth), applied K times at inference.
     degradation: "slerp" (the method), "noise" or "prior" (ablations, see degradation.py).
+    levels: which accuracy levels model k trains on: "groups" (the paper: uniform over group
+        k) or "fixed" (AMR's released code: one level per model, most of them near the prior).
     one_way: one-way attention kinds, a subset of ("self", "cross"); PEAL uses ("self",).
     step_conditioning: add the learned step embedding (AMR) to the transformer.
     anchor_radius: fine points matched within it under the prior make anchors (AMR 0.0375 m).
@@ -68,6 +70,7 @@ class StepTrainingConfig:
     num_levels: int = 1000
     mode: str = "amr"
     degradation: str = "slerp"
+    levels: str = "groups"
     one_way: tuple[str, ...] = ("self", "cross")
     step_conditioning: bool = True
     anchor_radius: float = 0.0375
@@ -78,6 +81,8 @@ class StepTrainingConfig:
             raise ValueError(f"mode must be one of {STEP_MODES}, got {self.mode!r}")
         if self.degradation not in DEGRADATION_KINDS:
             raise ValueError(f"degradation must be one of {DEGRADATION_KINDS}, got {self.degradation!r}")
+        if self.levels not in LEVEL_SCHEDULES:
+            raise ValueError(f"levels must be one of {LEVEL_SCHEDULES}, got {self.levels!r}")
 
     @property
     def num_models(self) -> int:
@@ -284,7 +289,7 @@ class StepSampleSource:
         steps = self.config.steps
         if steps.mode == "peal":
             return 0
-        return sample_level(self.config.step_model, steps.num_levels, steps.num_steps, rng)
+        return sample_level(self.config.step_model, steps.num_levels, steps.num_steps, rng, steps.levels)
 
     def make(self, pair: Pair, tau: int, rng: np.random.Generator) -> StepSample:
         steps = self.config.steps
@@ -364,11 +369,11 @@ class StepTrainer(Trainer):
         return losses
 
     def validation_level(self) -> int:
-        """The accuracy level validation priors are made at: the middle of the model's group."""
+        """The accuracy level validation priors are made at: the middle of the model's levels."""
         steps = self.config.steps
         if steps.mode == "peal":
             return 0
-        lowest, highest = group_levels(self.config.step_model, steps.num_levels, steps.num_steps)
+        lowest, highest = model_levels(self.config.step_model, steps.num_levels, steps.num_steps, steps.levels)
         return (lowest + highest) // 2
 
     def validate(self) -> dict:
@@ -417,7 +422,7 @@ def run_train_steps(args) -> int:
     base_sha = file_sha256(base_path)
     one_way = () if args.one_way == "none" else tuple(k for k in args.one_way.split(",") if k)
     steps = StepTrainingConfig(
-        num_steps=args.k, mode=args.mode, degradation=args.degradation, one_way=one_way,
+        num_steps=args.k, mode=args.mode, degradation=args.degradation, levels=args.levels, one_way=one_way,
         step_conditioning=not args.no_step_conditioning,
     )
     optim = OptimConfig(**json.loads(Path(args.optim_config).read_text())) if args.optim_config else replace(
