@@ -409,10 +409,10 @@ def step_model_dir(out: Path, steps: StepTrainingConfig, k: int) -> Path:
     return Path(out) / (f"step_{k}" if steps.mode == "amr" else "peal")
 
 
-def pair_set_key(paths: Path | list[Path]) -> str:
-    """A short name for a pair-set folder (or several, trained on as one) in cache file names."""
-    paths = [Path(path).resolve() for path in (paths if isinstance(paths, list | tuple) else [paths])]
-    return "+".join(f"{path.name}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}" for path in paths)
+def pair_set_key(paths: list[Path]) -> str:
+    """A short name for pair-set folders (several are trained on as one) in cache file names."""
+    resolved = [Path(path).resolve() for path in paths]
+    return "+".join(f"{path.name}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}" for path in resolved)
 
 
 def run_train_steps(args) -> int:
@@ -441,7 +441,7 @@ def run_train_steps(args) -> int:
         train_set = replace(train_set, pairs=train_set.pairs[: args.max_pairs])
     val_set = load_pair_set(args.val) if args.val else None
     train_priors = PriorStore(features, chain, cache, pair_set_key(args.data))
-    val_priors = PriorStore(features, chain, cache, pair_set_key(args.val)) if val_set else None
+    val_priors = PriorStore(features, chain, cache, pair_set_key([args.val])) if val_set else None
 
     start = time.perf_counter()
     print(f"priors of the base model on {len(train_set.pairs)} training pairs (cached after the first run)", flush=True)
