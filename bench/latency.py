@@ -9,7 +9,8 @@
 cloud here is a fragment merged with a neighbouring fragment of its scene (moved by their
 poses) and sampled at 2.5 cm, which gives about 20k points. Every method runs on every pair before the next
 pair, so a change in machine load hits all of them alike; the table gives medians and the ratio
-to the first method. Methods whose models are missing are skipped with the reason; `amr-onnx-K@T` runs the bundle
+to the first method, and for chains the mean number of steps run (they stop early once a step no
+longer moves the estimate). Methods whose models are missing are skipped with the reason; `amr-onnx-K@T` runs the bundle
 with T onnxruntime threads (both cores: T = 2), and `amr-onnx-K[@T]=DIR` runs the bundle in DIR instead of
 --bundle (an older bundle beside the new one, in the same run).
 """
@@ -80,6 +81,7 @@ def main() -> None:
             print(f"skipped {spec}: {exc}")
     times: dict[str, list[float]] = {name: [] for name in methods}
     rmse: dict[str, list[float]] = {name: [] for name in methods}
+    steps: dict[str, list[int]] = {name: [] for name in methods}
     sizes = []
     for pair in pair_set.pairs[: args.num_pairs]:
         src = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
@@ -90,19 +92,22 @@ def main() -> None:
             result = method(src, tgt)
             times[name].append(time.perf_counter() - start)
             rmse[name].append(registration_rmse(src, result.transform, pair.T_target_source))
+            if "steps_run" in result.info:  # chains stop early, so their time depends on it
+                steps[name].append(result.info["steps_run"])
     print(f"{len(sizes) // 2} pairs, {int(np.median(sizes))} points per cloud at 2.5 cm (median; "
           f"{min(sizes)}-{max(sizes)}), {args.threads} thread(s)")
     if not times:
         return
     first = next(iter(times))
     width = max(18, *(len(name) for name in times))
-    print(f"{'method':<{width}} {'median s':>9} {'min s':>7} {'max s':>7} {'x ' + first:>16} {'RR (RMSE<0.2)':>14}")
+    print(f"{'method':<{width}} {'median s':>9} {'min s':>7} {'max s':>7} {'x ' + first:>16} {'RR (RMSE<0.2)':>14} {'steps':>6}")
     reference = statistics.median(times[first])
     for name, values in times.items():
         median = statistics.median(values)
         success = np.mean(np.array(rmse[name]) < 0.2)
+        mean_steps = f"{np.mean(steps[name]):.1f}" if steps[name] else "-"
         print(f"{name:<{width}} {median:>9.2f} {min(values):>7.2f} {max(values):>7.2f} {median / reference:>16.2f} "
-              f"{success:>14.0%}")
+              f"{success:>14.0%} {mean_steps:>6}")
 
 
 if __name__ == "__main__":
