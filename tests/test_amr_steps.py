@@ -282,9 +282,13 @@ def test_train_steps_command_and_the_amr_and_peal_methods(tiny_base, tmp_path):
     assert not torch.equal(peal_state["transformer.out_proj.weight"],
                            tiny_base.base.state_dict()["transformer.out_proj.weight"])  # PEAL training moved it
     warm_out = tmp_path / "warm"
-    assert main([*common[:-1], str(warm_out), "--k", "2", "--init-from", str(peal_checkpoint)]) == 0
-    warm_state = torch.load(warm_out / "step_1" / "latest.pt", weights_only=False)
+    warm = [*common[:-1], str(warm_out), "--k", "2", "--init-from", str(peal_checkpoint)]
+    assert main([*warm, "--models", "2"]) == 0  # a subset: what a second process trains beside the first
+    assert [p.name for p in warm_out.iterdir()] == ["step_2"]
+    warm_state = torch.load(warm_out / "step_2" / "latest.pt", weights_only=False)
     assert warm_state["config"]["init_from"] == str(peal_checkpoint)
+    with pytest.raises(SystemExit, match="step models 1..2"):
+        main([*warm, "--models", "3"])
 
 
 def test_chain_with_trained_heads_runs_through_run_chain(tiny_base, tmp_path):

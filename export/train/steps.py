@@ -459,8 +459,11 @@ def run_train_steps(args) -> int:
             torch.load(init_from, map_location="cpu", weights_only=False)["config"])
         if init_config.base_sha256 != base_sha:
             raise SystemExit(f"{init_from} was trained over another base model than {base_path}")
+    models = sorted(set(args.models)) if args.models else list(range(1, steps.num_models + 1))
+    if not all(1 <= k <= steps.num_models for k in models):
+        raise SystemExit(f"--models {models}: this run has step models 1..{steps.num_models}")
     deadline = start + args.max_hours * 3600 if args.max_hours else None
-    for k in range(1, steps.num_models + 1):
+    for k in models:
         config = StepExperimentConfig(
             name=f"{steps.mode}-{k}", step_model=k, steps=steps, model=step_head_config(base_config.model, steps),
             preprocess=base_config.preprocess, base_checkpoint=str(base_path), base_sha256=base_sha, optim=optim,
