@@ -161,6 +161,8 @@ def test_overlap_bins_share_the_pairs_evenly():
 def test_cli_refuses_bad_requests(tmp_path, capsys):
     assert cli.main(["--out", str(tmp_path), "--min-overlap", "0.5", "--max-overlap", "0.4"]) == 2
     assert cli.main(["benchmark", "synth-nothing", "--out", str(tmp_path)]) == 2
+    assert cli.main(["benchmark", "synth-lomatch-xl", "--split", "val", "--out", str(tmp_path)]) == 2  # test only
+    assert "has no val split" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["--out", str(tmp_path), "--max-overlap", "30"])  # a percentage, not a fraction
     assert not any(tmp_path.iterdir())

@@ -4,12 +4,18 @@
 |---------------|-----------|------------|-----------|------|
 | synth-match   | 0.3 - 0.9 | 200        | 100       | 1001 |
 | synth-lomatch | 0.1 - 0.3 | 200        | 100       | 1002 |
+| synth-lomatch-xl | 0.1 - 0.3 | 800      | -         | 1003 |
 
 (3DMatch / 3DLoMatch split their pairs at 30 % overlap the same way.) The
 seed is the scene seed inside each split; scenes of different splits never
 coincide (see seeds.py) and the two benchmarks use different seeds, so no
 scene is shared between any two of the four sets. Benchmarks always use the
 default SynthConfig, so a benchmark name means one fixed set of files.
+
+synth-lomatch-xl is four times synth-lomatch's test split on other scenes: on 200 pairs one
+RR has a standard error of about 3.4 points, too coarse to tell apart chains that differ by one
+or two; on the 1000 pairs of both sets it is about 1.5. It is left out of `all` (it takes some
+six minutes to build) and is built by name.
 """
 
 from __future__ import annotations
@@ -28,11 +34,13 @@ class BenchmarkSpec:
     min_overlap: float
     max_overlap: float
     pairs: dict[str, int] = field(default_factory=lambda: {"test": 200, "val": 100})
+    in_all: bool = True  # built by `--benchmark all`
 
 
 BENCHMARKS = {
     "synth-match": BenchmarkSpec("synth-match", 1001, 0.3, 0.9),
     "synth-lomatch": BenchmarkSpec("synth-lomatch", 1002, 0.1, 0.3),
+    "synth-lomatch-xl": BenchmarkSpec("synth-lomatch-xl", 1003, 0.1, 0.3, pairs={"test": 800}, in_all=False),
 }
 
 

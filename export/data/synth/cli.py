@@ -31,14 +31,15 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder (a benchmark goes to OUT/<name>/<split>)")
     parser.add_argument("--split", choices=("train", "val", "test"), default=None,
                         help="which scenes: the three splits never share a scene (default train; "
-                             "with --benchmark: test and val)")
+                             "with --benchmark: every split the benchmark has)")
     parser.add_argument("--pairs", type=_positive, default=100, help="number of pairs (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed within the split (default 0)")
     parser.add_argument("--min-overlap", type=_fraction, default=0.1, help="lowest overlap, fraction (default 0.1)")
     parser.add_argument("--max-overlap", type=_fraction, default=0.9, help="highest overlap, fraction (default 0.9)")
     parser.add_argument("--benchmark", default=None,
                         help="build a named benchmark with its fixed seed and size: synth-match, "
-                             "synth-lomatch, or all (ignores --pairs/--seed/--*-overlap)")
+                             "synth-lomatch, synth-lomatch-xl (800 test pairs), or all (the first two; "
+                             "ignores --pairs/--seed/--*-overlap)")
     parser.add_argument("--workers", type=_positive, default=1, help="processes, one scene each (default 1)")
     parser.add_argument("--threads", type=_positive, default=1, help="ray casting threads per process (default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -51,14 +52,15 @@ def run_synth(args: argparse.Namespace) -> int:
 
     progress = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     if args.benchmark is not None:
-        names = sorted(BENCHMARKS) if args.benchmark == "all" else [args.benchmark]
+        names = sorted(n for n, spec in BENCHMARKS.items() if spec.in_all) if args.benchmark == "all" else [
+            args.benchmark]
         unknown = [n for n in names if n not in BENCHMARKS]
         if unknown:
             print(f"unknown benchmark {unknown[0]!r}; known: {', '.join(sorted(BENCHMARKS))}, all",
                   file=sys.stderr)
             return 2
-        splits = [args.split] if args.split else ["test", "val"]
         for name in names:
+            splits = [args.split] if args.split else list(BENCHMARKS[name].pairs)  # every split it has
             for split in splits:
                 if split not in BENCHMARKS[name].pairs:
                     print(f"benchmark {name} has no {split} split", file=sys.stderr)
