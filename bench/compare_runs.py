@@ -3,8 +3,9 @@ apart their final transforms are (e.g. amr-onnx-K through the bundle against the
 
     .venv/bin/python bench/compare_runs.py runs/eval/s4/amr-5_lomatch.json runs/eval/s4/amr-onnx-5_lomatch.json
 
-Prints each run's RR (its primary family), the pairs that succeed in one run only, and the
-rotation (deg) and translation differences between the two estimates of each pair: max,
+Prints each run's RR (its primary family), the pairs that succeed in one run only with the exact
+two-sided sign test on them (McNemar's test: the chance of a split at least this uneven if
+both runs were equally good), and the rotation (deg) and translation differences between the two estimates of each pair: max,
 median, and the share below 1e-3 deg and 1e-5 (the pair set's units) together.
 """
 
@@ -15,8 +16,15 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import binomtest
 
 from service.geometry import relative_rotation_error, relative_translation_error
+
+
+def sign_test_p(first_only: int, second_only: int) -> float:
+    """Two-sided exact sign test on the discordant pairs (1.0 when there are none)."""
+    total = first_only + second_only
+    return 1.0 if total == 0 else float(binomtest(first_only, total, 0.5).pvalue)
 
 
 def main() -> None:
@@ -33,8 +41,9 @@ def main() -> None:
     success = [np.array([bool(r[i]["success"].get(primary)) for i in ids]) for r in rows]
     for path, run, ok in zip((args.first, args.second), runs, success, strict=True):
         print(f"{path}: {run['method']}, RR {100 * ok.mean():.1f}% ({primary}, {len(ids)} pairs)")
-    print(f"succeed in the first only: {int((success[0] & ~success[1]).sum())}, "
-          f"in the second only: {int((~success[0] & success[1]).sum())}")
+    first_only, second_only = int((success[0] & ~success[1]).sum()), int((~success[0] & success[1]).sum())
+    print(f"succeed in the first only: {first_only}, in the second only: {second_only} "
+          f"(sign test p = {sign_test_p(first_only, second_only):.2f})")
     both = [i for i in ids if rows[0][i]["transform"] is not None and rows[1][i]["transform"] is not None]
     rre = np.array([relative_rotation_error(np.array(rows[0][i]["transform"]), np.array(rows[1][i]["transform"]))
                     for i in both])
