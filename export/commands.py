@@ -71,7 +71,8 @@ def add_train_command(subparsers) -> None:
     steps.add_argument("--max-hours", type=float, help="stop (with a checkpoint) after this much wall time")
     steps.add_argument("--models", type=int, nargs="+", metavar="K",
                        help="train only these step models (default all). Each model trains on its own levels "
-                            "only, so processes given disjoint models can train one run side by side")
+                            "only, so processes given disjoint models can train one run side by side (start the "
+                            "second once the first has cached the priors)")
 
     def run_steps(args):
         from .train.steps import run_train_steps

@@ -425,6 +425,9 @@ def run_train_steps(args) -> int:
         num_steps=args.k, mode=args.mode, degradation=args.degradation, levels=args.levels, one_way=one_way,
         step_conditioning=not args.no_step_conditioning,
     )
+    models = sorted(set(args.models)) if args.models else list(range(1, steps.num_models + 1))
+    if not all(1 <= k <= steps.num_models for k in models):
+        raise SystemExit(f"--models {models}: this run has step models 1..{steps.num_models}")
     optim = OptimConfig(**json.loads(Path(args.optim_config).read_text())) if args.optim_config else replace(
         base_config.optim, iterations=args.iterations, validate_every=max(args.iterations // 4, 1),
         learning_rate=1e-4, decay_every=10**9, num_workers=0,
@@ -459,9 +462,6 @@ def run_train_steps(args) -> int:
             torch.load(init_from, map_location="cpu", weights_only=False)["config"])
         if init_config.base_sha256 != base_sha:
             raise SystemExit(f"{init_from} was trained over another base model than {base_path}")
-    models = sorted(set(args.models)) if args.models else list(range(1, steps.num_models + 1))
-    if not all(1 <= k <= steps.num_models for k in models):
-        raise SystemExit(f"--models {models}: this run has step models 1..{steps.num_models}")
     deadline = start + args.max_hours * 3600 if args.max_hours else None
     for k in models:
         config = StepExperimentConfig(

@@ -14,8 +14,8 @@ default SynthConfig, so a benchmark name means one fixed set of files.
 
 synth-lomatch-xl is four times synth-lomatch's test split on other scenes: on 200 pairs one
 RR has a standard error of about 3.4 points, too coarse to tell apart chains that differ by one
-or two; on the 1000 pairs of both sets it is about 1.5. It is left out of `all` (it takes some
-six minutes to build) and is built by name.
+or two; on the 1000 pairs of both sets it is about 1.5. It is left out of `all` (it took 11 minutes
+to build here, beside a training job) and is built by name.
 """
 
 from __future__ import annotations
