@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/step_tables.py --pairs data/benchmarks/synth-lomatch/test \\
         --run amr=runs/eval/s3_amr-5_lomatch.json --run peal=runs/eval/s3_peal-5_lomatch.json \\
-        [--steps 0,1,2,5] [--bins] [--stop 0.25,0.01 --stop 0.5,0.02]
+        [--steps 0,1,2,5] [--bins] [--stop 0.25,0.01 --stop 0.5,0.02] [--best-inlier-ratio]
 
 A chain method records every step's transform and time (info.step_transforms, step_times_s), and
 step k of a K-step run is exactly what the (k)-step method returns (the same models run in the
@@ -18,6 +18,10 @@ in ChainConfig) on the recorded steps: a row ends at the first step that moved t
 than both, which is what the chain would have returned, and the label gives the mean steps run.
 It can only stop earlier than the run did, so record the runs with a tolerance of 0
 (`--option stop_rotation_deg=0`) to replay any.
+
+--best-inlier-ratio adds a row per run that returns, of X_0..X_K as run, the estimate whose step
+had the highest inlier ratio (info.step_inlier_ratios) instead of the last: a chain that keeps
+its prior when a step makes the matches worse.
 """
 
 from __future__ import annotations
@@ -49,9 +53,10 @@ def stop_step(transforms: list, step: int, stop: tuple[float, float], scale: flo
 
 
 def step_rows(run: dict, pairs: dict, sampled: dict, step: int, families,
-              stop: tuple[float, float] | None = None) -> list[PairResult]:
+              stop: tuple[float, float] | None = None, best_inlier_ratio: bool = False) -> list[PairResult]:
     """The run's rows re-scored at chain step `step` (clamped to the steps that ran), or where a
-    replayed early stop `stop` ends the chain first (see the module docstring)."""
+    replayed early stop `stop` ends the chain first, or (best_inlier_ratio) at the step up to
+    there whose inlier ratio was highest (see the module docstring)."""
     scale = REFERENCE_VOXEL / run["options"]["voxel_size"]
     rows = []
     for row in run["rows"]:
@@ -62,11 +67,13 @@ def step_rows(run: dict, pairs: dict, sampled: dict, step: int, families,
                                    {f.name: False for f in families}, row.get("overlap"), row["time_s"],
                                    error=row.get("error") or "no step transforms recorded"))
             continue
-        k = min(step if stop is None else stop_step(transforms, step, stop, scale), len(transforms) - 1)
+        last = min(step if stop is None else stop_step(transforms, step, stop, scale), len(transforms) - 1)
+        # the chosen step's estimate, but the time of every step run up to `last`
+        k = int(np.argmax(info["step_inlier_ratios"][: last + 1])) if best_inlier_ratio else last
         est = np.array(transforms[k])
         rre, rte, rmse, success = score_estimate(est, pairs[row["id"]].T_target_source, sampled[row["id"]],
                                                  families)
-        elapsed = info.get("time_encode_s", 0.0) + sum((times or [])[: k + 1])
+        elapsed = info.get("time_encode_s", 0.0) + sum((times or [])[: last + 1])
         rows.append(PairResult(row["id"], est.tolist(), rre, rte, rmse, success, row.get("overlap"), elapsed,
                                info={"steps_run": k}))
     return rows
@@ -79,6 +86,8 @@ def main() -> None:
                         help="an amr eval --out file of a chain method (repeatable)")
     parser.add_argument("--steps", default="0,1,2,5", help="chain steps to report (0 = the prior)")
     parser.add_argument("--bins", action="store_true", help="add RR per overlap bin")
+    parser.add_argument("--best-inlier-ratio", action="store_true",
+                        help="add a row that returns the step with the highest inlier ratio")
     parser.add_argument("--stop", action="append", default=[], metavar="ROT,TRANS",
                         help="also replay early stopping at this tolerance (repeatable)")
     args = parser.parse_args()
@@ -102,13 +111,18 @@ def main() -> None:
     for label, path, run in runs:
         if {row["id"] for row in run["rows"]} != ids:
             raise SystemExit(f"{path} evaluated other pairs than {runs[0][1]}")
-        cases = [(int(s), None) for s in args.steps.split(",")]
-        cases += [(max(c[0] for c in cases), stop) for stop in stops]
-        for step, stop in cases:
-            rows = step_rows(run, pairs, sampled, step, families, stop)
+        cases = [(int(s), None, False) for s in args.steps.split(",")]
+        last_step = max(c[0] for c in cases)
+        cases += [(last_step, stop, False) for stop in stops]
+        if args.best_inlier_ratio:
+            cases.append((last_step, None, True))
+        for step, stop, best in cases:
+            rows = step_rows(run, pairs, sampled, step, families, stop, best)
             summary = summarise(rows, family_names, primary)
             fam = summary.family(primary)
             name = f"{label} prior" if step == 0 else f"{label}-{step}"
+            if best:
+                name += " (best inlier ratio of X_0..X_K)"
             if stop is not None:
                 mean_steps = np.mean([r.info["steps_run"] for r in rows if r.error is None])
                 name += f" (stop {stop[0]:g} deg, {stop[1]:g}: {mean_steps:.2f} steps)"
