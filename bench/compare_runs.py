@@ -4,9 +4,10 @@ apart their final transforms are (e.g. amr-onnx-K through the bundle against the
     .venv/bin/python bench/compare_runs.py runs/eval/s4/amr-5_lomatch.json runs/eval/s4/amr-onnx-5_lomatch.json
 
 Prints each run's RR (its primary family), the pairs that succeed in one run only with the exact
-two-sided sign test on them (McNemar's test: the chance of a split at least this uneven if
-both runs were equally good), and the rotation (deg) and translation differences between the two estimates of each pair: max,
-median, and the share below 1e-3 deg and 1e-5 (the pair set's units) together.
+two-sided sign test on them (McNemar's test: the chance of a split at least this uneven if both
+runs were equally good), and the rotation (deg) and translation differences between the two
+estimates of each pair: max, median, and the share below 1e-3 deg and 1e-5 (the pair set's
+units) together.
 """
 
 from __future__ import annotations

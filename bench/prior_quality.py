@@ -77,13 +77,12 @@ def main() -> None:
             success.append(ok[primary.name])
             rotation_error.append(rre)
             overlap.append(pair.overlap)
-        success, overlap = np.array(success), np.array(overlap)
+        success, overlap, rotation_error = np.array(success), np.array(overlap), np.array(rotation_error)
         cells = []
         for lo, hi in bins:
             in_bin = (overlap >= lo) & (overlap < hi)
             cells.append(f" {success[in_bin].mean():.1%} (n={in_bin.sum()}) |" if in_bin.any() else " - |")
-        counts = " / ".join(str(int(np.sum((np.array(rotation_error) >= lo) & (np.array(rotation_error) < hi))))
-                            for lo, hi in rotation_bins)
+        counts = " / ".join(str(int(np.sum((rotation_error >= lo) & (rotation_error < hi)))) for lo, hi in rotation_bins)
         print(f"| {label} | {len(pairs)} | {success.mean():.1%} | {counts} |" + "".join(cells))
 
 

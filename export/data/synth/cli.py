@@ -52,8 +52,10 @@ def run_synth(args: argparse.Namespace) -> int:
 
     progress = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     if args.benchmark is not None:
-        names = sorted(n for n, spec in BENCHMARKS.items() if spec.in_all) if args.benchmark == "all" else [
-            args.benchmark]
+        if args.benchmark == "all":
+            names = sorted(name for name, spec in BENCHMARKS.items() if spec.in_all)
+        else:
+            names = [args.benchmark]
         unknown = [n for n in names if n not in BENCHMARKS]
         if unknown:
             print(f"unknown benchmark {unknown[0]!r}; known: {', '.join(sorted(BENCHMARKS))}, all",
