@@ -14,13 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
+# `amr eval --out` rewrites its report after this many pairs (and at the end)
+EVAL_REPORT_EVERY = 25
+
 
 def _add_eval(subparsers) -> None:
     p = subparsers.add_parser("eval", help="run a method on every pair of a pair set and print the table")
     p.add_argument("--method", required=True, help="method name (see `amr methods`)")
     p.add_argument("--pairs", required=True, type=Path,
                    help="pair set: a pairs.json folder, a 3DMatch-style folder or a KITTI odometry folder")
-    p.add_argument("--out", type=Path, help="write the summary and per-pair rows as JSON here")
+    p.add_argument("--out", type=Path, help="write the summary and per-pair rows as JSON here (rewritten every "
+                   f"{EVAL_REPORT_EVERY} pairs with complete=false, so a long run that stops keeps its rows)")
     p.add_argument("--voxel-size", type=float, default=0.025,
                    help="voxel size in the data's units (default 0.025, 3DMatch's 2.5 cm)")
     p.add_argument("--threshold-scale", type=float, default=1.0,
@@ -66,34 +70,47 @@ def _run_eval(args) -> int:
     primary = args.primary or ("kitti_rre5_rte2" if pair_set.kind == "kitti" else "3dmatch_rmse")
     pairs_to_run = pair_set.pairs[: args.limit]
 
+    thresholds = {f.name: _describe(f) for f in families}
+    finished = []
+
+    def write_report(rows, complete: bool) -> None:
+        # rewritten every EVAL_REPORT_EVERY pairs, so a long run that dies keeps its rows;
+        # "complete" tells a partial file from a finished one
+        report = {
+            "method": args.method,
+            "pairs": str(args.pairs),
+            "complete": complete,
+            "options": {"voxel_size": args.voxel_size, "seed": args.seed, "threshold_scale": args.threshold_scale,
+                        "random_rotation_deg": args.random_rotation, "extra": options.extra},
+            "thresholds": thresholds,
+            "summary": summarise(rows, [f.name for f in families], primary).to_json(),
+            "rows": [row.to_json() for row in rows],
+        }
+        temporary = args.out.with_name(args.out.name + ".tmp")
+        temporary.write_text(json.dumps(report, indent=1))
+        temporary.replace(args.out)
+
     def progress(row) -> None:
+        finished.append(row)
+        if args.out and len(finished) % EVAL_REPORT_EVERY == 0 and len(finished) < len(pairs_to_run):
+            write_report(finished, complete=False)
         if args.quiet:
             return
         status = "ok  " if row.success[primary] else ("ERR " if row.error else "fail")
-        done = progress.count = getattr(progress, "count", 0) + 1
-        print(f"[{done}/{len(pairs_to_run)}] {status} {row.id}: RRE={row.rre_deg:.3g} deg "
+        print(f"[{len(finished)}/{len(pairs_to_run)}] {status} {row.id}: RRE={row.rre_deg:.3g} deg "
               f"RTE={row.rte:.3g} time={row.time_s:.2f}s" + (f" {row.error}" if row.error else ""),
               file=sys.stderr, flush=True)
 
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
     rows = evaluate_pair_set(pair_set, method, options, families, args.limit, on_result=progress,
                              random_rotation_deg=args.random_rotation)
     summary = summarise(rows, [f.name for f in families], primary)
-    thresholds = {f.name: _describe(f) for f in families}
     title = (f"method {args.method} on {pair_set.name} ({pair_set.kind}, {len(rows)} pairs), "
              f"voxel {args.voxel_size:g}, threshold scale {args.threshold_scale:g}"
              + (f", source rotated up to {args.random_rotation:g} deg" if args.random_rotation else ""))
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        report = {
-            "method": args.method,
-            "pairs": str(args.pairs),
-            "options": {"voxel_size": args.voxel_size, "seed": args.seed, "threshold_scale": args.threshold_scale,
-                        "random_rotation_deg": args.random_rotation, "extra": options.extra},
-            "thresholds": thresholds,
-            "summary": summary.to_json(),
-            "rows": [row.to_json() for row in rows],
-        }
-        args.out.write_text(json.dumps(report, indent=1))
+        write_report(rows, complete=True)
     print(format_table(summary, title, thresholds))
     return 0
 

@@ -108,3 +108,35 @@ def test_amr_register_refuses_a_bad_file(tmp_path, capsys):
     np.save(bad, np.full((10, 3), np.nan))
     assert main(["register", str(bad), str(EXAMPLE / "target.npy")]) == 2
     assert "NaN" in capsys.readouterr().err
+
+
+def test_amr_eval_out_keeps_the_rows_of_a_run_that_stops(tmp_path, monkeypatch):
+    import service.cli as cli
+    import service.evaluation.runner as runner
+
+    pair_set = load_pair_set(FIXTURES / "threedmatch_tiny")
+    assert len(pair_set.pairs) >= 2
+    real_evaluate_pair, calls = runner.evaluate_pair, []
+
+    def stop_at_the_last_pair(pair, *args):
+        calls.append(pair.id)
+        if len(calls) == len(pair_set.pairs):
+            raise KeyboardInterrupt  # the run is stopped while the last pair is under way
+        return real_evaluate_pair(pair, *args)
+
+    monkeypatch.setattr(cli, "EVAL_REPORT_EVERY", 1)
+    monkeypatch.setattr(runner, "evaluate_pair", stop_at_the_last_pair)
+    out = tmp_path / "partial.json"
+    with pytest.raises(KeyboardInterrupt):
+        main(["eval", "--method", "identity", "--pairs", str(FIXTURES / "threedmatch_tiny"), "--out", str(out), "--quiet"])
+    partial = json.loads(out.read_text())
+    assert partial["complete"] is False
+    assert [row["id"] for row in partial["rows"]] == calls[:-1]
+    assert partial["summary"]["num_pairs"] == len(calls) - 1
+
+    monkeypatch.setattr(runner, "evaluate_pair", real_evaluate_pair)
+    assert main(["eval", "--method", "identity", "--pairs", str(FIXTURES / "threedmatch_tiny"), "--out", str(out),
+                 "--quiet"]) == 0
+    finished = json.loads(out.read_text())
+    assert finished["complete"] is True and len(finished["rows"]) == len(pair_set.pairs)
+    assert not list(tmp_path.glob("*.tmp"))
