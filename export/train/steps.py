@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -203,7 +204,9 @@ class FeatureStore:
         else:
             cloud = encode_cloud(self.networks, load(), self.preprocess)
             if file is not None:
-                tmp = file.with_suffix(".tmp")
+                # one temporary name per process: two trainers sharing a run (--models) may encode
+                # the same scan at once, and each must rename its own file
+                tmp = file.with_suffix(f".{os.getpid()}.tmp")
                 with open(tmp, "wb") as f:
                     pickle.dump(cloud, f, protocol=pickle.HIGHEST_PROTOCOL)
                 tmp.replace(file)
@@ -234,7 +237,7 @@ class PriorStore:
 
     def save(self) -> None:
         if self.file is not None:
-            tmp = self.file.with_suffix(".tmp")
+            tmp = self.file.with_suffix(f".{os.getpid()}.tmp")
             tmp.write_text(json.dumps(self.priors))
             tmp.replace(self.file)
 
