@@ -215,6 +215,22 @@ def step_trainer(tiny_base, tmp_path, name, **steps) -> StepTrainer:
                        tmp_path / name)
 
 
+def test_base_priors_are_cached_on_disk_and_leave_no_per_scan_tensors_in_memory(tiny_base, tmp_path):
+    config = step_config(tiny_base)
+    features = FeatureStore(tiny_base.base, config.preprocess, config.base_sha256, tmp_path / "cache")
+    chain = ChainConfig(config.preprocess)
+    priors = PriorStore(features, chain, tmp_path / "cache", "tiny")
+    pair = tiny_base.pair_set.pairs[0]
+    prior = priors.get(pair)
+    src, tgt = features.pair(pair)
+    # the chain's per-scan tensors (structure codes, several MB a scan) must not stay behind for
+    # every training scan
+    assert not src.cache and not tgt.cache
+    priors.save()
+    assert np.array_equal(PriorStore(features, chain, tmp_path / "cache", "tiny").priors[pair.id], prior.tolist())
+    assert not list((tmp_path / "cache").rglob("*.tmp"))
+
+
 def test_step_head_losses_fall_on_one_pair_and_the_backbone_stays_frozen(tiny_base, tmp_path):
     trainer = step_trainer(tiny_base, tmp_path, "run")
     backbone_before = {k: v.clone() for k, v in tiny_base.base.backbone.state_dict().items()}

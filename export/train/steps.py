@@ -233,6 +233,10 @@ class PriorStore:
             src, tgt = self.features.pair(pair)
             result = run_chain(self.features.networks, self.chain, src, tgt, schedule=(), prior="base")
             self.priors[pair.id] = result.transform.tolist()
+            for cloud in (src, tgt):
+                # the chain keeps each scan's structure codes ((M, M, c), several MB) in its cache;
+                # kept for every training scan they filled the memory at 2400 pairs
+                cloud.cache.clear()
         return np.asarray(self.priors[pair.id], dtype=np.float64)
 
     def save(self) -> None:
