@@ -61,6 +61,7 @@ def _run_eval(args) -> int:
     from .evaluation.report import format_table, summarise
     from .evaluation.runner import evaluate_pair_set
     from .geometry import DEFAULT_FAMILIES
+    from .io import write_atomically
     from .io.pairsets import load_pair_set
 
     pair_set = load_pair_set(args.pairs)
@@ -71,11 +72,11 @@ def _run_eval(args) -> int:
     pairs_to_run = pair_set.pairs[: args.limit]
 
     thresholds = {f.name: _describe(f) for f in families}
+    family_names = [f.name for f in families]
     finished = []
 
-    def write_report(rows, complete: bool) -> None:
-        # rewritten every EVAL_REPORT_EVERY pairs, so a long run that dies keeps its rows;
-        # "complete" tells a partial file from a finished one
+    def write_report(rows, summary, complete: bool) -> None:
+        # "complete" tells a partial report (a run that stopped) from a finished one
         report = {
             "method": args.method,
             "pairs": str(args.pairs),
@@ -83,17 +84,15 @@ def _run_eval(args) -> int:
             "options": {"voxel_size": args.voxel_size, "seed": args.seed, "threshold_scale": args.threshold_scale,
                         "random_rotation_deg": args.random_rotation, "extra": options.extra},
             "thresholds": thresholds,
-            "summary": summarise(rows, [f.name for f in families], primary).to_json(),
+            "summary": summary.to_json(),
             "rows": [row.to_json() for row in rows],
         }
-        temporary = args.out.with_name(args.out.name + ".tmp")
-        temporary.write_text(json.dumps(report, indent=1))
-        temporary.replace(args.out)
+        write_atomically(args.out, json.dumps(report, indent=1).encode())
 
     def progress(row) -> None:
         finished.append(row)
         if args.out and len(finished) % EVAL_REPORT_EVERY == 0 and len(finished) < len(pairs_to_run):
-            write_report(finished, complete=False)
+            write_report(finished, summarise(finished, family_names, primary), complete=False)
         if args.quiet:
             return
         status = "ok  " if row.success[primary] else ("ERR " if row.error else "fail")
@@ -101,16 +100,14 @@ def _run_eval(args) -> int:
               f"RTE={row.rte:.3g} time={row.time_s:.2f}s" + (f" {row.error}" if row.error else ""),
               file=sys.stderr, flush=True)
 
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
     rows = evaluate_pair_set(pair_set, method, options, families, args.limit, on_result=progress,
                              random_rotation_deg=args.random_rotation)
-    summary = summarise(rows, [f.name for f in families], primary)
+    summary = summarise(rows, family_names, primary)
     title = (f"method {args.method} on {pair_set.name} ({pair_set.kind}, {len(rows)} pairs), "
              f"voxel {args.voxel_size:g}, threshold scale {args.threshold_scale:g}"
              + (f", source rotated up to {args.random_rotation:g} deg" if args.random_rotation else ""))
     if args.out:
-        write_report(rows, complete=True)
+        write_report(rows, summary, complete=True)
     print(format_table(summary, title, thresholds))
     return 0
 

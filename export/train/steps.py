@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -33,6 +32,7 @@ from service.geometry import (
     patch_anchor_mask,
 )
 from service.geometry.frames import transform_to_model_units
+from service.io import write_atomically
 from service.io.pairsets import Pair, PairSet, load_pair_set, load_pair_sets
 from service.runtime.bundle import sha256_of
 from service.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, run_chain
@@ -204,12 +204,8 @@ class FeatureStore:
         else:
             cloud = encode_cloud(self.networks, load(), self.preprocess)
             if file is not None:
-                # one temporary name per process: two trainers sharing a run (--models) may encode
-                # the same scan at once, and each must rename its own file
-                tmp = file.with_suffix(f".{os.getpid()}.tmp")
-                with open(tmp, "wb") as f:
-                    pickle.dump(cloud, f, protocol=pickle.HIGHEST_PROTOCOL)
-                tmp.replace(file)
+                # two trainers sharing a run (--models) may encode the same scan at once
+                write_atomically(file, pickle.dumps(cloud, protocol=pickle.HIGHEST_PROTOCOL))
         cloud.cache.clear()
         self.memory[key] = cloud
         return cloud
@@ -241,9 +237,7 @@ class PriorStore:
 
     def save(self) -> None:
         if self.file is not None:
-            tmp = self.file.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(self.priors))
-            tmp.replace(self.file)
+            write_atomically(self.file, json.dumps(self.priors).encode())
 
 
 # ---------------------------------------------------------------------- samples

@@ -21,6 +21,7 @@ from .errors import (
     PointCloudError,
     UnsupportedFormatError,
 )
+from .files import write_atomically
 from .npy import decode_npy, encode_npy
 from .pairsets import (
     CONVENTION,
@@ -78,5 +79,6 @@ __all__ = [
     "save_cloud_npy",
     "validate_points",
     "write_pair_set",
+    "write_atomically",
     "write_point_cloud",
 ]

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .clouds import read_point_cloud, read_velodyne_bin
+from .files import write_atomically
 
 CONVENTION = "T_target_source maps source into target: p_tgt = R @ p_src + t"
 PAIR_KEYS = ("id", "source", "target", "T_target_source", "overlap")
@@ -265,11 +266,7 @@ def write_pair_set(root: str | os.PathLike[str], pairs: list[dict], name: str) -
         raise ValueError(f"write_pair_set: duplicate pair ids {duplicates}")
     document = {"set": name, "convention": CONVENTION, "pairs": entries}
     target = root / "pairs.json"
-    temporary = root / "pairs.json.tmp"
-    temporary.write_text(
-        json.dumps(document, indent=1, default=_json_default) + "\n", encoding="utf-8"
-    )
-    temporary.replace(target)
+    write_atomically(target, (json.dumps(document, indent=1, default=_json_default) + "\n").encode("utf-8"))
     return target
 
 

@@ -24,7 +24,6 @@ import concurrent.futures
 import hashlib
 import json
 import multiprocessing
-import os
 import pickle
 import sys
 import time
@@ -36,7 +35,13 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from service.geometry import apply, grid_subsample, invert
-from service.io import SUPPORTED_FORMATS, PointCloudError, read_point_cloud, write_point_cloud
+from service.io import (
+    SUPPORTED_FORMATS,
+    PointCloudError,
+    read_point_cloud,
+    write_atomically,
+    write_point_cloud,
+)
 
 from .bundle import DEFAULT_BUNDLE, BundleError
 from .chain import EncodedCloud
@@ -272,14 +277,6 @@ def pair_error_record(pair: PlannedPair, error: dict[str, str]) -> dict[str, Any
 
 
 # --- the encoding cache ----------------------------------------------------------------------------
-
-
-def write_atomically(path: Path, data: bytes) -> None:
-    """Writes through a temporary file and a rename, so a killed run never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
 
 
 def load_encoding(path: Path) -> EncodedCloud:
