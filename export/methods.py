@@ -57,11 +57,11 @@ def _chain_method(options: MethodOptions, mode: str):
     if prior == "fpfh":
         from service.evaluation.methods import build_method
 
-        fpfh = build_method("fpfh-ransac", MethodOptions(options.voxel_size, options.seed))
+        fpfh = build_method("fpfh-ransac", MethodOptions(options.sampling_voxel, options.seed))
 
     def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
         initial = fpfh(src_points, tgt_points).transform if fpfh is not None else prior
-        result = register_pair(networks, chain, src_points, tgt_points, schedule, initial, options.voxel_size)
+        result = register_pair(networks, chain, src_points, tgt_points, schedule, initial, options.sampling_voxel)
         info = {
             "steps_run": len(result.steps) - 1,
             "stopped_early": result.stopped_early,

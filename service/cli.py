@@ -25,8 +25,9 @@ def _add_eval(subparsers) -> None:
                    help="pair set: a pairs.json folder, a 3DMatch-style folder or a KITTI odometry folder")
     p.add_argument("--out", type=Path, help="write the summary and per-pair rows as JSON here (rewritten every "
                    f"{EVAL_REPORT_EVERY} pairs with complete=false, so a long run that stops keeps its rows)")
-    p.add_argument("--voxel-size", type=float, default=0.025,
-                   help="voxel size in the data's units (default 0.025, 3DMatch's 2.5 cm)")
+    p.add_argument("--voxel-size", type=float,
+                   help="voxel size in the data's units (default: the bundle's automatic scale for amr-onnx "
+                        "methods, 0.025 = 3DMatch's 2.5 cm for the others and for scoring)")
     p.add_argument("--threshold-scale", type=float, default=1.0,
                    help="multiply the metric success thresholds (RMSE, RTE) by this, for data not in "
                         "metres at room scale (e.g. 0.08 for the 15 cm Stanford bunny)")
@@ -104,7 +105,7 @@ def _run_eval(args) -> int:
                              random_rotation_deg=args.random_rotation)
     summary = summarise(rows, family_names, primary)
     title = (f"method {args.method} on {pair_set.name} ({pair_set.kind}, {len(rows)} pairs), "
-             f"voxel {args.voxel_size:g}, threshold scale {args.threshold_scale:g}"
+             f"voxel {options.sampling_voxel:g}{'' if args.voxel_size else ' (default)'}, threshold scale {args.threshold_scale:g}"
              + (f", source rotated up to {args.random_rotation:g} deg" if args.random_rotation else ""))
     if args.out:
         write_report(rows, summary, complete=True)
@@ -142,9 +143,12 @@ def _add_runtime_options(p, noun: str, threads_help: str) -> None:
     p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
     units = p.add_mutually_exclusive_group()
     units.add_argument("--voxel-size", type=float,
-                       help=f"the {noun}' equivalent of 2.5 cm, in their units (default: metres, 0.025)")
+                       help=f"the {noun}' equivalent of 2.5 cm, in their units (default: automatic scale "
+                            "from the clouds' superpoint counts, see the README)")
     units.add_argument("--unit-scale", type=float, help=f"metres per unit of the {noun} (0.001 for millimetres)")
     p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
+    p.add_argument("--hypotheses", type=int, help="source rotations tried when the first result is not "
+                                                  "confidently right (default: the bundle's; 1 = one chain)")
     p.add_argument("--threads", type=int, default=1, help=threads_help)
 
 
@@ -188,7 +192,8 @@ def _run_register(args) -> int:
 
         runtime = Runtime.load(_bundle_dir(args), threads=args.threads)
         options = RegistrationOptions(steps=args.steps, voxel_size=args.voxel_size, unit_scale=args.unit_scale,
-                                      init=_read_transform(args.init) if args.init else None, refine=args.refine)
+                                      init=_read_transform(args.init) if args.init else None, refine=args.refine,
+                                      hypotheses=args.hypotheses)
         registration = runtime.register(src, tgt, options)
         transform, details = registration.transform, registration.to_dict()
         details.pop("transform")
@@ -240,7 +245,7 @@ def _run_batch(args) -> int:
     from .runtime.runtime import RegistrationOptions
 
     options = RegistrationOptions(steps=args.steps, voxel_size=args.voxel_size, unit_scale=args.unit_scale,
-                                  refine=args.refine)
+                                  refine=args.refine, hypotheses=args.hypotheses)
     workers = args.workers or max(1, (os.cpu_count() or 1) // max(args.threads, 1))
     try:
         summary = run_batch(args.scans, args.out, args.pairs, _bundle_dir(args), options, workers=workers,

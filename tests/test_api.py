@@ -363,8 +363,8 @@ def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
          "not [0 0 0 1]"),
         ("unknown refinement", "POST", R, options(refine="ndt"), 422, "invalid_request", "refine"),
         ("unknown option", "POST", R, options(voxel=0.1), 422, "invalid_request", "voxel"),
-        ("voxel so small the superpoints overflow", "POST", R, options(voxel_size=1e-4), 422, "invalid_point_cloud",
-         "superpoints"),
+        ("no hypotheses", "POST", R, options(hypotheses=0), 422, "invalid_request", "hypotheses"),
+        ("more hypotheses than rotations", "POST", R, options(hypotheses=25), 422, "invalid_request", "hypotheses"),
         ("coordinates beyond any grid", "POST", R, {"json": {"source": b64(src * 1e30), "target": ok["target"]}},
          422, "registration_failed", "cannot be registered"),
         ("text/plain", "POST", R, _json(json.dumps(ok).encode(), "text/plain"), 415, "unsupported_media_type",
@@ -401,6 +401,15 @@ def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
          "voxel"),
         ("files: sent as JSON", "POST", F, {"json": ok}, 415, "unsupported_media_type", "multipart/form-data"),
     ]
+
+
+def test_a_voxel_too_fine_for_the_superpoint_limit_is_coarsened_not_refused(server, pair):
+    response = server.client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target),
+                                                         "options": {"voxel_size": 1e-4, "steps": 0}})
+    assert response.status_code == 200, response.text
+    scale = response.json()["scale"]
+    assert scale["strategy"] == "coarsened" and scale["voxel_size"] > 1e-4
+    assert max(scale["superpoints"]) <= 1200
 
 
 def test_bad_inputs_get_a_clear_4xx_and_the_server_stays_up(server, pair):

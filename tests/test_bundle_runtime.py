@@ -91,7 +91,11 @@ def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):
     payload = result.to_dict()
     assert np.allclose(np.array(payload["transform"]), result.transform)
     assert payload["model"] == {"name": "tiny", "version": "test"}
-    assert set(payload["quality"]) == {"inlier_ratio", "estimated_overlap", "num_inliers"}
+    from service.runtime.verification import FEATURE_NAMES
+
+    assert set(payload["quality"]) == {"inlier_ratio", "estimated_overlap", "num_inliers", *FEATURE_NAMES}
+    # a bundle without a calibration gives no verdict rather than a made-up one
+    assert payload["registered"] is None and payload["confidence"] is None
 
 
 def test_runtime_units_steps_and_init(tiny_bundle):

@@ -56,6 +56,8 @@ REGISTER_RESPONSE_EXAMPLE = {
     "rotation": [row[:3] for row in _TRANSFORM[:3]],
     "quaternion_xyzw": [0.0, 0.0, 0.2588, 0.9659],
     "translation": [0.12, -0.03, 0.4],
+    "registered": True,
+    "confidence": 0.997,
     "steps": [
         {"step": 0, "model": 0, "transform": _TRANSFORM, "inlier_ratio": 0.41, "num_inliers": 105,
          "num_correspondences": 256, "src_anchors": None, "tgt_anchors": None, "time_s": 0.05,

@@ -18,6 +18,7 @@ from pydantic import (
 )
 
 from service.io.pairsets import check_transform
+from service.runtime.hypotheses import MAX_HYPOTHESES
 from service.runtime.runtime import RegistrationOptions
 
 CONVENTION = ("row-major 4x4 that maps source points into the target frame: p_target = R @ p_source + t, "
@@ -64,11 +65,15 @@ class RegistrationParams(BaseModel):
                                                  "voxel, in the data's units (0.002 for a 15 cm object)")
     unit_scale: float | None = Field(None, gt=0, allow_inf_nan=False,
                                      description="metres per data unit (0.001 for millimetres); give this "
-                                                 "or voxel_size, not both; neither means metres")
+                                                 "or voxel_size, not both; neither: automatic scale from "
+                                                 "the clouds (see `scale` in the response)")
     init: Matrix4 | None = Field(None, description="initial transform X_0 (source into target, row-major "
                                                    "4x4, rigid) used instead of the base model's estimate")
     refine: Literal["icp", "gicp"] | None = Field(None, description="classical refinement after the chain: "
                                                   "point-to-plane ICP or VGICP")
+    hypotheses: int | None = Field(None, ge=1, le=MAX_HYPOTHESES,
+                                   description="source rotations tried when the first result is not "
+                                               "confidently right; default the model's; 1: one chain only")
 
     @field_validator("init")
     @classmethod
@@ -86,7 +91,7 @@ class RegistrationParams(BaseModel):
     def to_options(self) -> RegistrationOptions:
         init = None if self.init is None else np.asarray(self.init, dtype=np.float64)
         return RegistrationOptions(steps=self.steps, voxel_size=self.voxel_size, unit_scale=self.unit_scale,
-                                   init=init, refine=self.refine)
+                                   init=init, refine=self.refine, hypotheses=self.hypotheses)
 
 
 class RegisterRequest(BaseModel):
@@ -140,10 +145,47 @@ class StepReport(BaseModel):
 
 
 class Quality(BaseModel):
-    inlier_ratio: float | None = Field(description="final step's inlier ratio: threshold on this")
+    inlier_ratio: float | None = Field(description="final step's inlier ratio")
     estimated_overlap: float | None = Field(description="share of source points with a target point near "
                                                         "them under the final transform")
     num_inliers: int | None
+    log_inliers: float | None = Field(None, description="verification feature: log(1 + num_inliers) of the "
+                                                        "last network step")
+    overlap_src: float | None = Field(None, description="verification feature: share of source fine points "
+                                                        "with a target fine point within 3.75 cm (model scale)")
+    overlap_tgt: float | None = Field(None, description="verification feature: the same, target to source")
+    residual: float | None = Field(None, description="verification feature: mean distance of those "
+                                                     "neighbours, in radii")
+    normal_agreement: float | None = Field(None, description="verification feature: mean |cos| between "
+                                                             "the neighbours' normals")
+
+
+class ScaleReport(BaseModel):
+    voxel_size: float = Field(description="the data voxel used, in the clouds' units")
+    strategy: str = Field(description="given, unit_scale, auto-units (a power of ten of 2.5 cm), "
+                                      "auto-fitted (fitted to the clouds), coarsened (a given scale made "
+                                      "coarser to stay under the superpoint limit)")
+    superpoints: list[int] = Field(description="source and target superpoints at that voxel")
+
+
+class CandidateReport(BaseModel):
+    rotation_index: int = Field(description="the source frame's turn (0: none)")
+    screen_inliers: int | None = Field(description="the base head's inliers in that frame (None: not screened)")
+    refined: bool
+    num_inliers: int
+    confidence: float | None
+    features: dict[str, float] | None
+    transform: Matrix4 | None = Field(description="the refined estimate, when refined")
+    screen_transform: Matrix4 | None = Field(description="the base head's estimate in that frame")
+
+
+class HypothesesReport(BaseModel):
+    tried: int
+    refined: int
+    chosen: int = Field(description="index into candidates of the result returned")
+    chosen_rotation_index: int
+    stopped_after_first: bool = Field(description="the first chain was confidently right, nothing else ran")
+    candidates: list[CandidateReport]
 
 
 class ModelRef(BaseModel):
@@ -166,9 +208,17 @@ class RegisterResponse(BaseModel):
         description="R as a unit quaternion, scalar last (x, y, z, w)")
     translation: Annotated[list[float], Field(min_length=3, max_length=3)] = Field(
         description="t, in the clouds' units")
-    steps: list[StepReport] = Field(description="X_0 .. X_k as run (the chain may stop early)")
+    registered: bool | None = Field(description="the calibrated verdict: true when confidence reaches the "
+                                                "model's threshold (chosen for 98% precision on validation "
+                                                "pairs); null when the model has no calibration")
+    confidence: float | None = Field(description="calibrated probability that the transform is right "
+                                                 "(RMSE < 0.2 m at room scale)")
+    steps: list[StepReport] = Field(description="X_0 .. X_k as run for the chosen hypothesis (the chain may "
+                                                "stop early)")
     stopped_early: bool
     quality: Quality
+    hypotheses: HypothesesReport | None = Field(None, description="the hypotheses tried and how each verified")
+    scale: ScaleReport | None = Field(None, description="the scale the pair was registered at, and why")
     timings: dict[str, float] = Field(description="seconds per stage: decode_s, queue_s, encode_s, chain_s, "
                                                   "refine_s (when refined), total_s (encode to end), server_s "
                                                   "(the whole request in the server)")

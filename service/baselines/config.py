@@ -199,7 +199,7 @@ class ClassicalConfig:
         """
         fields = {f.name for f in dataclasses.fields(cls)}
         changes: dict[str, Any] = {
-            "voxel_size": float(options.voxel_size),
+            "voxel_size": options.sampling_voxel,
             "seed": int(options.seed),
         }
         extra = getattr(options, "extra", None) or {}

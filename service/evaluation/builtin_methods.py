@@ -48,23 +48,29 @@ for _global, _global_label in (("ransac", "fpfh-ransac"), ("fgr", "fgr")):
         register_method(_name, _text)(_classical_factory(_global, _refine))
 
 
-@register_method("amr-onnx-K", "the shipped bundle through onnxruntime, K steps (amr-onnx-5; --option bundle=DIR)")
+@register_method("amr-onnx-K", "the shipped bundle through onnxruntime, K steps (amr-onnx-5; --option bundle=DIR, "
+                 "hypotheses=N, exhaustive=true)")
 def _amr_onnx(options: MethodOptions):
     from ..runtime.runtime import RegistrationOptions, Runtime
 
-    known = {"steps", "bundle", "threads", "refine"}
+    known = {"steps", "bundle", "threads", "refine", "hypotheses", "exhaustive"}
     unknown = set(options.extra) - known
     if unknown:
         raise ValueError(f"unknown options for amr-onnx-K: {sorted(unknown)}; known: {sorted(known)}")
     runtime = Runtime.load(options.extra.get("bundle"), threads=int(options.extra.get("threads", 1)))
     registration = RegistrationOptions(steps=options.extra.get("steps"), voxel_size=options.voxel_size,
-                                       refine=options.extra.get("refine"))
+                                       refine=options.extra.get("refine"),
+                                       hypotheses=options.extra.get("hypotheses"))
+    exhaustive = bool(options.extra.get("exhaustive", False))
 
     def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
-        result = runtime.register(src_points, tgt_points, registration)
+        result = runtime.register(src_points, tgt_points, registration, exhaustive=exhaustive)
         info = {"steps_run": len(result.chain.steps) - 1, "stopped_early": result.chain.stopped_early,
+                "registered": result.registered, "confidence": result.confidence,
                 **result.quality, "step_transforms": [s.transform.tolist() for s in result.chain.steps],
                 "step_times_s": [s.time_s for s in result.chain.steps],
+                "hypotheses": None if result.search is None else result.search.summary(),
+                "scale": None if result.scale is None else result.scale.to_dict(),
                 **{f"time_{k}": v for k, v in result.timings.items()}}
         return MethodResult(result.transform, info)
 

@@ -13,6 +13,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+DEFAULT_VOXEL = 0.025
+
 
 @dataclass(frozen=True)
 class MethodOptions:
@@ -21,13 +23,20 @@ class MethodOptions:
     voxel_size: the scale of the data, in its units: the voxel that plays the
         role of 3DMatch's 2.5 cm for this data. Classical methods sample at it;
         learned models scale the data by 0.025 / voxel_size into their own units.
+        None: not given; the bundle's runtime then chooses the scale from the clouds,
+        and everything else (classical methods, the scoring) uses 0.025.
     seed: for methods with randomness (RANSAC), so runs repeat.
     extra: method-specific options by name (for example `steps`).
     """
 
-    voxel_size: float = 0.025
+    voxel_size: float | None = None
     seed: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def sampling_voxel(self) -> float:
+        """The voxel to sample at: the given one, else 3DMatch's 2.5 cm."""
+        return DEFAULT_VOXEL if self.voxel_size is None else float(self.voxel_size)
 
 
 @dataclass

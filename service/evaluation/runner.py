@@ -88,7 +88,7 @@ def evaluate_pair(
     """
     src_points, tgt_points = pair.load_source(), pair.load_target()
     gt = pair.T_target_source
-    overlap = pair_overlap(pair, src_points, tgt_points, options.voxel_size)
+    overlap = pair_overlap(pair, src_points, tgt_points, options.sampling_voxel)
     if source_rotation is not None:
         src_points, gt = rotate_source(src_points, gt, source_rotation)
     start = time.perf_counter()
@@ -101,7 +101,7 @@ def evaluate_pair(
                           error=f"{type(exc).__name__}: {exc}")
     elapsed = time.perf_counter() - start
     est = np.asarray(result.transform, dtype=np.float64)
-    rre, rte, rmse, success = score_estimate(est, gt, grid_subsample(src_points, options.voxel_size), families)
+    rre, rte, rmse, success = score_estimate(est, gt, grid_subsample(src_points, options.sampling_voxel), families)
     return PairResult(pair.id, est.tolist(), rre, rte, rmse, success, overlap, elapsed, info=result.info)
 
 

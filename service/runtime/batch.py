@@ -35,6 +35,7 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from service.geometry import apply, grid_subsample, invert
+from service.geometry.frames import REFERENCE_VOXEL
 from service.io import (
     SUPPORTED_FORMATS,
     PointCloudError,
@@ -46,6 +47,7 @@ from service.io import (
 from .bundle import DEFAULT_BUNDLE, BundleError
 from .chain import EncodedCloud
 from .runtime import RegistrationOptions, Runtime
+from .scale import ScaleChoice
 
 PAIR_MODES = ("consecutive", "all")
 ENCODING_CACHE_SUFFIX = ".encodings"
@@ -370,7 +372,9 @@ class ProgressLine:
 class BatchSummary:
     """What a batch did. done / failed: pairs registered / recorded as errors by this run;
     skipped: pairs an earlier run had finished; backbone_runs: scans this run encoded (the
-    others came from the cache); pairs_per_second: (done + failed) / seconds."""
+    others came from the cache); registered / not_registered: this run's done pairs by their
+    calibrated flag (not_registered_pairs names the second kind: check them); scale: the voxel
+    every scan was encoded at and why; pairs_per_second: (done + failed) / seconds."""
 
     scans: int
     pairs: int
@@ -379,6 +383,10 @@ class BatchSummary:
     skipped: int = 0
     backbone_runs: int = 0
     encodings_reused: int = 0
+    registered: int = 0
+    not_registered: int = 0
+    not_registered_pairs: list[str] = field(default_factory=list)
+    scale: dict[str, Any] | None = None
     failed_scans: dict[str, dict] = field(default_factory=dict)
     seconds: float = 0.0
     encode_seconds: float = 0.0
@@ -393,6 +401,19 @@ class BatchSummary:
         summary = {name: getattr(self, name) for name in self.__dataclass_fields__}
         summary["pairs_per_second"] = self.pairs_per_second
         return summary
+
+
+def batch_scale(runtime: Runtime, options: RegistrationOptions, scan_by_name: dict[str, Path],
+                plan: list[PlannedPair]) -> ScaleChoice:
+    """One voxel for the whole folder (each scan is encoded once and reused in every pair): the
+    scale the runtime chooses for the first planned pair (see service.runtime.scale)."""
+    if not plan:
+        return ScaleChoice(options.voxel_size or REFERENCE_VOXEL, "given", (0, 0))
+    limits = runtime.manifest.limits
+    first = plan[0]
+    clouds = [read_point_cloud(scan_by_name[name], min_points=limits.min_points, max_points=limits.max_points)
+              for name in (first.source, first.target)]
+    return runtime.choose_scale(clouds[0], clouds[1], options)
 
 
 def load_bundle_runtime(bundle: Path | str | None, threads: int) -> Runtime:
@@ -437,13 +458,14 @@ def run_batch(
     scan_by_name = {scan.name: scan for scan in scans}
     plan = plan_pairs(list(scan_by_name), pairs)
     runtime = load_bundle_runtime(bundle, threads)
-    voxel = options.data_voxel(runtime.manifest.reference_voxel)
+    scale = batch_scale(runtime, options, scan_by_name, plan)
+    voxel = scale.voxel_size
     # a step count the bundle lacks fails here, once, rather than in every pair
     runtime.manifest.schedule(runtime.manifest.default_steps if options.steps is None else options.steps)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     records = read_results(out, retry_errors)
-    summary = BatchSummary(scans=len(scans), pairs=len(plan))
+    summary = BatchSummary(scans=len(scans), pairs=len(plan), scale=scale.to_dict())
     todo = [pair for pair in plan if pair.id not in records]
     summary.skipped = len(plan) - len(todo)
 
@@ -481,6 +503,11 @@ def run_batch(
                 failed = "error" in record
                 summary.failed += failed
                 summary.done += not failed
+                if not failed and record.get("registered") is not None:
+                    summary.registered += bool(record["registered"])
+                    if not record["registered"]:
+                        summary.not_registered += 1
+                        summary.not_registered_pairs.append(record["id"])
                 progress.advance(failed)
                 if on_result is not None:
                     on_result(record)

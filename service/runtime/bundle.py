@@ -7,6 +7,8 @@ Layout (one folder per bundle under models/):
     backbone.onnx   once per cloud
     step_0.onnx     the base head (X_0)
     step_k.onnx     the step heads f_1..f_K
+    calibration.json  optional: the verification model behind `registered` and `confidence`,
+                    the hypothesis-search defaults and the automatic-scale range
     MODEL_CARD.md   training data and budget, measured results, limits
 
 A bundle whose format version is not this runtime's, or whose files are missing or do not
@@ -87,6 +89,7 @@ class Manifest:
     limits: Limits = field(default_factory=Limits)
     provenance: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
+    calibration: str | None = None
 
     @property
     def num_step_models(self) -> int:
@@ -111,7 +114,7 @@ class Manifest:
             "preprocess": asdict(self.preprocess), "structure": asdict(self.structure), "chain": chain,
             "limits": asdict(self.limits),
             "graphs": {"backbone": asdict(self.backbone), "steps": [asdict(s) for s in self.steps]},
-            "files": dict(self.files), "provenance": self.provenance,
+            "files": dict(self.files), "provenance": self.provenance, "calibration": self.calibration,
         }
 
     @classmethod
@@ -137,6 +140,7 @@ class Manifest:
                 backbone=GraphSpec(graphs["backbone"]["file"], tuple(graphs["backbone"]["inputs"])),
                 steps=tuple(GraphSpec(g["file"], tuple(g["inputs"]), g["step_model"]) for g in graphs["steps"]),
                 files=dict(data["files"]), provenance=dict(data.get("provenance", {})),
+                calibration=data.get("calibration"),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"the manifest is malformed ({type(exc).__name__}: {exc})") from exc
@@ -160,6 +164,8 @@ def load_manifest(directory: Path, verify: bool = True) -> Manifest:
         raise BundleError(f"{path} is not valid JSON: {exc}") from exc
     manifest = Manifest.from_dict(data)
     needed = {manifest.backbone.file, *(s.file for s in manifest.steps)}
+    if manifest.calibration is not None:
+        needed.add(manifest.calibration)
     unlisted = needed - set(manifest.files)
     if unlisted:
         raise BundleError(f"the manifest lists no sha256 for {sorted(unlisted)}")

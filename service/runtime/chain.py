@@ -28,6 +28,7 @@ from service.geometry import (
     Patches,
     PreparedCloud,
     PreprocessConfig,
+    Pyramid,
     compute_anchors,
     extract_patch_correspondences,
     local_to_global_registration,
@@ -52,7 +53,8 @@ class EncodedCloud:
     model units; patches: the fine points of each superpoint; feats_c (M, C_c) superpoint
     and feats_f (N, C_f) fine-point backbone features; tree: KD-tree over points_f, reused by
     the anchors of every step; cache: room for a network implementation to keep per-cloud
-    tensors across steps. The pyramid is not kept: after the backbone nothing needs it.
+    tensors across steps; pyramid: the backbone's input, kept so that the cloud can be encoded
+    again in a turned frame (`rotate_encoded_cloud`) without voxelising it again.
     """
 
     frame: ScaledFrame
@@ -63,6 +65,7 @@ class EncodedCloud:
     feats_f: np.ndarray
     tree: cKDTree
     cache: dict = field(default_factory=dict)
+    pyramid: Pyramid | None = None
 
 
 def _codes_key(config: StructureConfig) -> tuple:
@@ -208,7 +211,31 @@ def encode_cloud(networks: StepNetworks, points: np.ndarray, preprocess: Preproc
     prepared = prepare_cloud(frame.to_model(points), preprocess)
     feats_c, feats_f = networks.encode(prepared)
     return EncodedCloud(frame, prepared.points_f, prepared.points_c, prepared.patches, feats_c, feats_f,
-                        cKDTree(prepared.points_f))
+                        cKDTree(prepared.points_f), pyramid=prepared.pyramid)
+
+
+def rotate_encoded_cloud(networks: StepNetworks, cloud: EncodedCloud, rotation: np.ndarray,
+                         fine_stage: int) -> EncodedCloud:
+    """The same cloud encoded again with its model frame turned by rotation (3, 3), composed
+    after any turn it already has.
+
+    Only the backbone runs again: the voxel grid, neighbours and patches are indices, which a
+    rotation leaves as they are, and the structure codes are rotation invariant, so they are
+    shared. Estimates on the result are in the caller's frame like any other (see ScaledFrame).
+    """
+    if cloud.pyramid is None:
+        raise ValueError("this encoding kept no pyramid; encode the cloud again to rotate it")
+    rotation = np.asarray(rotation, dtype=np.float64)
+    turn = rotation.T.astype(np.float32)
+    pyramid = Pyramid(tuple(np.ascontiguousarray(p @ turn) for p in cloud.pyramid.points),
+                      cloud.pyramid.neighbors, cloud.pyramid.subsampling, cloud.pyramid.upsampling)
+    prepared = PreparedCloud(pyramid, cloud.patches, fine_stage)
+    feats_c, feats_f = networks.encode(prepared)
+    frame = ScaledFrame(cloud.frame.centre, cloud.frame.scale, rotation @ cloud.frame.rotation_matrix)
+    shared = {key: value for key, value in cloud.cache.items()
+              if isinstance(key, tuple) and key[0] == "structure_codes"}
+    return EncodedCloud(frame, prepared.points_f, prepared.points_c, cloud.patches, feats_c, feats_f,
+                        cKDTree(prepared.points_f), shared, pyramid)
 
 
 def transform_change(new: np.ndarray, old: np.ndarray) -> tuple[float, float]:
@@ -272,6 +299,7 @@ def run_chain(
     tgt: EncodedCloud,
     schedule: Sequence[int],
     prior: str | np.ndarray = "base",
+    resume: ChainResult | None = None,
 ) -> ChainResult:
     """Runs X_0 = prior, then the step models of `schedule` in order, on two encoded clouds.
 
@@ -279,11 +307,16 @@ def run_chain(
         PEAL-style model applied three times; () runs the prior alone.
     prior: "base" (step model 0), "identity", or a (4, 4) transform in data units (a caller's
         guess or a classical estimate).
+    resume: a chain already run on these two clouds (a prior screened alone); its steps are
+        kept and the schedule runs after them, so its prior is not computed twice.
     A step whose LGR finds no hypothesis keeps the previous estimate and says so.
     """
     start = time.perf_counter()
     steps: list[StepResult] = []
-    if isinstance(prior, str) and prior == "base":
+    if resume is not None:
+        steps.extend(resume.steps)
+        current = transform_to_model_units(resume.transform, src.frame, tgt.frame)
+    elif isinstance(prior, str) and prior == "base":
         output = register_step(networks, config, 0, src, tgt, None)
         current = output.result.transform if output.result is not None else np.eye(4)
         steps.append(_network_step_result(0, 0, output, current, src, tgt, start))
@@ -300,7 +333,8 @@ def run_chain(
         steps.append(StepResult(0, None, prior_data, None, None, 0, None, None, time.perf_counter() - start))
 
     stopped_early = False
-    for k, step_model in enumerate(schedule, start=1):
+    first = len(steps)
+    for k, step_model in enumerate(schedule, start=first):
         if not 1 <= step_model <= networks.num_step_models:
             raise ValueError(f"step model {step_model} is not in 1..{networks.num_step_models}")
         step_start = time.perf_counter()
@@ -312,7 +346,7 @@ def run_chain(
         steps.append(_network_step_result(k, step_model, output, current, src, tgt, step_start,
                                           moved_rotation, moved_translation))
         if moved_rotation < config.stop_rotation_deg and moved_translation < config.stop_translation:
-            stopped_early = k < len(schedule)
+            stopped_early = k - first + 1 < len(schedule)
             break
 
     matched = matched_point_mask(src.points_f, tgt.tree, current, config.anchor_radius)

@@ -16,26 +16,33 @@ from typing import Any
 import numpy as np
 
 from service.geometry import matrix_to_quaternion
+from service.geometry.frames import REFERENCE_VOXEL
 from service.io.errors import InvalidPointCloudError
 from service.io.validate import validate_points
 
-from .bundle import DEFAULT_BUNDLE, Manifest, load_manifest
-from .chain import ChainResult, EncodedCloud, encode_cloud, run_chain, transform_change
+from .bundle import DEFAULT_BUNDLE, BundleError, Manifest, load_manifest
+from .chain import ChainResult, EncodedCloud, encode_cloud, transform_change
+from .hypotheses import MAX_HYPOTHESES, HypothesisSearch, search_hypotheses
 from .onnx_networks import OnnxStepNetworks
+from .scale import ScaleChoice, choose_voxel
+from .verification import Calibration, CalibrationError
 
 REFINE_METHODS = ("icp", "gicp")
 
 
 @dataclass(frozen=True)
 class RegistrationOptions:
-    """What a caller may choose per registration.
+    """What a caller may choose per registration: one object for the library, the CLI, the HTTP
+    API and batch.
 
     steps: refinement steps K (None: the bundle's default; 0: the base estimate alone).
     voxel_size: the data's equivalent of the model's 2.5 cm reference voxel, in the data's
         units; or unit_scale: metres per data unit (0.001 for millimetres). At most one;
-        neither means metres.
+        neither: automatic scale from the clouds (`service.runtime.scale`).
     init: (4, 4) initial transform (source into target) used as X_0 instead of the base model.
     refine: None, "icp" (open3d point-to-plane) or "gicp" (small_gicp VGICP) after the chain.
+    hypotheses: rotations of the source tried when the first result is not confidently right
+        (None: the bundle's calibrated default; 1: the single chain alone), 1..24.
     """
 
     steps: int | None = None
@@ -43,25 +50,21 @@ class RegistrationOptions:
     unit_scale: float | None = None
     init: np.ndarray | None = None
     refine: str | None = None
+    hypotheses: int | None = None
 
-    def data_voxel(self, reference_voxel: float) -> float:
+    def __post_init__(self) -> None:
         if self.voxel_size is not None and self.unit_scale is not None:
             raise ValueError("give voxel_size or unit_scale, not both")
-        if self.voxel_size is not None:
-            if not np.isfinite(self.voxel_size) or self.voxel_size <= 0:
-                raise ValueError(f"voxel_size must be a positive number, got {self.voxel_size}")
-            return float(self.voxel_size)
-        if self.unit_scale is not None:
-            if not np.isfinite(self.unit_scale) or self.unit_scale <= 0:
-                raise ValueError(f"unit_scale must be a positive number, got {self.unit_scale}")
-            return reference_voxel / float(self.unit_scale)
-        return reference_voxel
+        if self.hypotheses is not None and not 1 <= int(self.hypotheses) <= MAX_HYPOTHESES:
+            raise ValueError(f"hypotheses must be in 1..{MAX_HYPOTHESES}, got {self.hypotheses}")
 
 
 @dataclass(frozen=True)
 class RegistrationResult:
-    """transform: (4, 4) source into target in the caller's units; chain: every step;
-    quality: figures to threshold on (final inlier ratio, estimated overlap); timings in s."""
+    """transform: (4, 4) source into target in the caller's units; chain: every step of the chosen
+    hypothesis; quality: figures to threshold on; registered / confidence: the calibrated verdict
+    (None when the bundle has no calibration); search: the hypotheses tried; scale: the voxel
+    used and why; timings in s."""
 
     transform: np.ndarray
     chain: ChainResult
@@ -69,6 +72,10 @@ class RegistrationResult:
     timings: dict[str, float]
     model: dict[str, str]
     refinement: dict[str, Any] = field(default_factory=dict)
+    registered: bool | None = None
+    confidence: float | None = None
+    search: HypothesisSearch | None = None
+    scale: ScaleChoice | None = None
 
     def to_dict(self) -> dict:
         rotation = self.transform[:3, :3]
@@ -77,9 +84,13 @@ class RegistrationResult:
             "rotation": rotation.tolist(),
             "quaternion_xyzw": matrix_to_quaternion(rotation).tolist(),
             "translation": self.transform[:3, 3].tolist(),
+            "registered": self.registered,
+            "confidence": self.confidence,
             "steps": [step.to_dict() for step in self.chain.steps],
             "stopped_early": self.chain.stopped_early,
             "quality": self.quality,
+            "hypotheses": None if self.search is None else self.search.summary(),
+            "scale": None if self.scale is None else self.scale.to_dict(),
             "timings": self.timings,
             "model": self.model,
             "refinement": self.refinement,
@@ -89,14 +100,28 @@ class RegistrationResult:
 class Runtime:
     """A loaded bundle. `threads`: onnxruntime intra-op threads per session."""
 
-    def __init__(self, directory: Path, manifest: Manifest, networks: OnnxStepNetworks) -> None:
+    def __init__(self, directory: Path, manifest: Manifest, networks: OnnxStepNetworks,
+                 calibration: Calibration | None = None) -> None:
         self.directory, self.manifest, self.networks = Path(directory), manifest, networks
+        self.calibration = calibration
 
     @classmethod
     def load(cls, directory: Path | str | None = None, threads: int = 1, verify: bool = True) -> Runtime:
         directory = Path(directory) if directory is not None else DEFAULT_BUNDLE
         manifest = load_manifest(directory, verify=verify)
-        return cls(directory, manifest, OnnxStepNetworks(directory, manifest, threads))
+        return cls(directory, manifest, OnnxStepNetworks(directory, manifest, threads), load_calibration(directory,
+                                                                                                         manifest))
+
+    def default_hypotheses(self) -> int:
+        return 1 if self.calibration is None else int(self.calibration.search.get("hypotheses", 1))
+
+    def choose_scale(self, src_points: np.ndarray, tgt_points: np.ndarray,
+                     options: RegistrationOptions) -> ScaleChoice:
+        """The voxel the pair is registered at (see service.runtime.scale), both clouds (N, 3)
+        validated and in the caller's units."""
+        return choose_voxel(src_points, tgt_points, self.manifest.preprocess, self.manifest.limits.max_superpoints,
+                            None if self.calibration is None else self.calibration.scale_range,
+                            options.voxel_size, options.unit_scale)
 
     @property
     def model_info(self) -> dict[str, str]:
@@ -125,8 +150,10 @@ class Runtime:
 
     def register_encoded(self, src: EncodedCloud, tgt: EncodedCloud, options: RegistrationOptions,
                          src_points: np.ndarray | None = None, tgt_points: np.ndarray | None = None,
-                         timings: dict[str, float] | None = None) -> RegistrationResult:
-        """Runs the chain on two encoded clouds (refinement needs the raw points too)."""
+                         timings: dict[str, float] | None = None, scale: ScaleChoice | None = None,
+                         exhaustive: bool = False) -> RegistrationResult:
+        """Runs the hypothesis search and its chains on two encoded clouds (refinement needs the
+        raw points too). exhaustive: refine every hypothesis (measuring the oracle; slow)."""
         manifest = self.manifest
         steps = manifest.default_steps if options.steps is None else int(options.steps)
         schedule = manifest.schedule(steps)
@@ -135,9 +162,14 @@ class Runtime:
             prior = np.asarray(options.init, dtype=np.float64)
             if prior.shape != (4, 4) or not np.all(np.isfinite(prior)):
                 raise ValueError("init must be a finite 4x4 transform")
+        hypotheses = self.default_hypotheses() if options.hypotheses is None else int(options.hypotheses)
+        refine_top = 2 if self.calibration is None else int(self.calibration.search.get("refine_top", 2))
         start = time.perf_counter()
-        chain = run_chain(self.networks, manifest.chain, src, tgt, schedule, prior)
-        timings = {**(timings or {}), "chain_s": time.perf_counter() - start}
+        search = search_hypotheses(self.networks, manifest.chain, src, tgt, schedule, prior, hypotheses,
+                                   refine_top, self.calibration, manifest.preprocess.fine_stage, exhaustive)
+        chain = search.best.chain
+        timings = {**(timings or {}), "chain_s": time.perf_counter() - start,
+                   **{f"hypotheses_{k}": v for k, v in search.timings.items()}}
         transform, refinement = chain.transform, {}
         if options.refine is not None:
             if options.refine not in REFINE_METHODS:
@@ -145,26 +177,41 @@ class Runtime:
             if src_points is None or tgt_points is None:
                 raise ValueError("refinement needs the raw points")
             start = time.perf_counter()
-            transform, refinement = refine_transform(src_points, tgt_points, transform, options.refine,
-                                                     options.data_voxel(manifest.reference_voxel))
+            voxel = scale.voxel_size if scale is not None else REFERENCE_VOXEL / src.frame.scale
+            transform, refinement = refine_transform(src_points, tgt_points, transform, options.refine, voxel)
             timings["refine_s"] = time.perf_counter() - start
+        confidence = search.best.confidence
+        registered = None
+        if confidence is not None:
+            registered = bool(confidence >= self.calibration.registered_threshold)
         quality = {"inlier_ratio": chain.inlier_ratio, "estimated_overlap": chain.estimated_overlap,
-                   "num_inliers": chain.steps[-1].num_inliers}
-        return RegistrationResult(transform, chain, quality, timings, self.model_info, refinement)
+                   "num_inliers": chain.steps[-1].num_inliers, **(search.best.features or {})}
+        return RegistrationResult(transform, chain, quality, timings, self.model_info, refinement, registered,
+                                  confidence, search, scale)
 
     def register(self, src_points: np.ndarray, tgt_points: np.ndarray,
-                 options: RegistrationOptions = RegistrationOptions()) -> RegistrationResult:
+                 options: RegistrationOptions = RegistrationOptions(), exhaustive: bool = False) -> RegistrationResult:
         """Registers source (N, 3) onto target (M, 3), both in the caller's units."""
-        voxel = options.data_voxel(self.manifest.reference_voxel)
         start = time.perf_counter()
         src_points = self.check_cloud(src_points, "source")
         tgt_points = self.check_cloud(tgt_points, "target")
-        src = self.encode(src_points, voxel, "source", validated=True)
-        tgt = self.encode(tgt_points, voxel, "target", validated=True)
+        scale = self.choose_scale(src_points, tgt_points, options)
+        src = self.encode(src_points, scale.voxel_size, "source", validated=True)
+        tgt = self.encode(tgt_points, scale.voxel_size, "target", validated=True)
         timings = {"encode_s": time.perf_counter() - start}
-        result = self.register_encoded(src, tgt, options, src_points, tgt_points, timings)
+        result = self.register_encoded(src, tgt, options, src_points, tgt_points, timings, scale, exhaustive)
         result.timings["total_s"] = time.perf_counter() - start
         return result
+
+
+def load_calibration(directory: Path, manifest: Manifest) -> Calibration | None:
+    """The bundle's calibration (verified with the other files by load_manifest), or None."""
+    if manifest.calibration is None:
+        return None
+    try:
+        return Calibration.load(Path(directory) / manifest.calibration)
+    except (OSError, CalibrationError) as exc:
+        raise BundleError(f"the bundle's calibration cannot be used: {exc}") from exc
 
 
 def refine_transform(src_points: np.ndarray, tgt_points: np.ndarray, init: np.ndarray, method: str,

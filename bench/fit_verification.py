@@ -1,0 +1,216 @@
+"""Fits the bundle's verification calibration on synthetic validation pairs (never test pairs).
+
+    # 1. every hypothesis of every validation pair, refined, with its features and its label
+    python bench/fit_verification.py collect --pairs data/benchmarks/synth-lomatch/val \
+        --out runs/s8/verif_lomatch_val.jsonl [--hypotheses 12] [--part 0/2]
+    # 2. the logistic model, the thresholds, the search defaults and the scale range
+    python bench/fit_verification.py fit --records runs/s8/verif_*_val.jsonl \
+        --scale-from data/benchmarks/synth-lomatch/val data/benchmarks/synth-match/val \
+        --out models/indoor/calibration.json
+    # 3. the bundle lists it (sha256 in the manifest)
+    python bench/fit_verification.py install --bundle models/indoor
+
+A candidate's label is the benchmark's success criterion (RMSE < 0.2 m under the ground
+truth). `fit` prints, for each search policy, what it achieves on the records (selected RR, the
+oracle, chains run), and precision / recall of `registered` at the chosen threshold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.geometry import grid_subsample  # noqa: E402
+from service.geometry.metrics import registration_rmse  # noqa: E402
+from service.io import write_atomically  # noqa: E402
+from service.io.pairsets import load_pair_set  # noqa: E402
+from service.runtime.bundle import load_manifest, sha256_of, write_manifest  # noqa: E402
+from service.runtime.runtime import RegistrationOptions, Runtime  # noqa: E402
+from service.runtime.scale import count_sample, superpoint_count  # noqa: E402
+from service.runtime.verification import FEATURE_NAMES, Calibration, ScaleRange  # noqa: E402
+
+SUCCESS_RMSE = 0.2
+VOXEL = 0.025
+TARGET_PRECISION = 0.98
+
+
+def collect(args) -> None:
+    runtime = Runtime.load(args.bundle)
+    pair_set = load_pair_set(args.pairs)
+    part, parts = (int(x) for x in args.part.split("/"))
+    pairs = [p for i, p in enumerate(pair_set.pairs) if i % parts == part]
+    out = Path(args.out)
+    done = set()
+    if out.is_file():
+        done = {json.loads(line)["id"] for line in out.read_text().splitlines() if line.strip()}
+    with open(out, "a") as f:
+        for pair in pairs:
+            if pair.id in done:
+                continue
+            src, tgt = pair.load_source(), pair.load_target()
+            sampled = grid_subsample(src, VOXEL)
+            start = time.perf_counter()
+            result = runtime.register(src, tgt, RegistrationOptions(voxel_size=VOXEL, hypotheses=args.hypotheses),
+                                      exhaustive=True)
+            elapsed = time.perf_counter() - start
+            candidates = result.search.summary()["candidates"]
+            for candidate in candidates:
+                for key in ("transform", "screen_transform"):
+                    if candidate[key] is not None:
+                        rmse = registration_rmse(sampled, np.array(candidate[key]), pair.T_target_source)
+                        candidate[key.replace("transform", "rmse")] = rmse
+                        candidate[key.replace("transform", "label")] = bool(rmse < SUCCESS_RMSE)
+            record = {"id": pair.id, "set": str(args.pairs), "overlap": pair.overlap, "time_s": elapsed,
+                      "timings": result.timings, "candidates": candidates}
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            print(f"{pair.id}: {sum(c['label'] for c in candidates)}/{len(candidates)} right, "
+                  f"first {'ok' if candidates[0]['label'] else 'wrong'}, {elapsed:.1f} s", flush=True)
+
+
+def _records(paths: list[str]) -> list[dict]:
+    return [json.loads(line) for path in paths for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+def simulate(records: list[dict], calibration: Calibration, hypotheses: int, refine_top: int,
+             accept: float | None) -> dict:
+    """Replays the runtime's search policy on exhaustive records: selected successes, chains run."""
+    successes = oracle = chains = screens = 0
+    for record in records:
+        candidates = record["candidates"]
+        first = candidates[0]
+        conf = {id(c): calibration.confidence(c["features"]) for c in candidates if c["features"]}
+        chains += 1
+        pool = [first]
+        if hypotheses > 1 and not (accept is not None and conf[id(first)] >= accept):
+            screened = [c for c in candidates[1:] if c["rotation_index"] < hypotheses]
+            screens += len(screened)
+            screened.sort(key=lambda c: -(c["screen_inliers"] or 0))
+            for candidate in screened[:refine_top]:
+                chains += 1
+                pool.append(candidate)
+                if accept is not None and conf[id(candidate)] >= accept:
+                    break
+        chosen = max(pool, key=lambda c: (conf[id(c)], c["num_inliers"]))
+        successes += chosen["label"]
+        oracle += any(c["label"] for c in candidates if c["rotation_index"] < hypotheses and c["features"])
+    n = len(records)
+    return {"hypotheses": hypotheses, "refine_top": refine_top, "accept": accept, "selected_rr": successes / n,
+            "oracle_rr": oracle / n, "chains_per_pair": chains / n, "screens_per_pair": screens / n, "pairs": n}
+
+
+def scale_range(folders: list[str], manifest) -> ScaleRange:
+    counts = []
+    for folder in folders:
+        for pair in load_pair_set(folder).pairs:
+            for points in (pair.load_source(), pair.load_target()):
+                counts.append(superpoint_count(count_sample(points), VOXEL, manifest.preprocess))
+    counts = np.array(counts)
+    p1, median, p99 = np.percentile(counts, [1, 50, 99])
+    print(f"superpoints of {len(counts)} validation fragments at {VOXEL}: min {counts.min()}, p1 {p1:.0f}, "
+          f"median {median:.0f}, p99 {p99:.0f}, max {counts.max()}")
+    # the range a cloud must fall in to keep a power-of-ten scale: the trained fragments' spread,
+    # widened by half at each end (real scans are less uniform than ours), within the bundle's cap
+    return ScaleRange(low=float(0.5 * p1), median=float(median),
+                      high=float(min(1.5 * p99, manifest.limits.max_superpoints)))
+
+
+def fit(args) -> None:
+    from sklearn.linear_model import LogisticRegression
+
+    manifest = load_manifest(args.bundle)
+    records = _records(args.records)
+    rows = [c for r in records for c in r["candidates"] if c["features"]]
+    features = np.array([[c["features"][name] for name in FEATURE_NAMES] for c in rows])
+    labels = np.array([c["label"] for c in rows], dtype=int)
+    mean, scale = features.mean(axis=0), features.std(axis=0)
+    scale[scale < 1e-9] = 1.0
+    model = LogisticRegression(C=1.0, max_iter=1000).fit((features - mean) / scale, labels)
+    print(f"{len(rows)} refined candidates from {len(records)} pairs, {labels.mean():.1%} right; weights "
+          + ", ".join(f"{n} {w:+.2f}" for n, w in zip(FEATURE_NAMES, model.coef_[0], strict=True)))
+
+    def calibration(registered: float, accept: float, search: dict) -> Calibration:
+        return Calibration(FEATURE_NAMES, tuple(mean), tuple(scale), tuple(model.coef_[0]),
+                           float(model.intercept_[0]), registered, accept, scale_range(args.scale_from, manifest)
+                           if args.scale_from else None, search, provenance)
+
+    provenance = {"fitted_on": [r for r in sorted({r["set"] for r in records})], "pairs": len(records),
+                  "candidates": len(rows), "label": f"RMSE < {SUCCESS_RMSE} m under the ground truth",
+                  "target_precision": TARGET_PRECISION, "date": time.strftime("%Y-%m-%d")}
+    probe = calibration(0.5, 0.5, {})
+    # registered: the lowest threshold whose precision over the selected results stays at the target
+    policies = [simulate(records, probe, n, m, a) for n in (1, 4, 8, 12) for m in (1, 2, 3)
+                for a in (0.8, 0.9, 0.95, None) if n >= 1 and not (n == 1 and (m > 1 or a is not None))]
+    for policy in policies:
+        print(json.dumps(policy))
+    chosen = dict(hypotheses=args.hypotheses, refine_top=args.refine_top)
+    accept = args.accept
+    final_confidences, final_labels = [], []
+    for record in records:
+        candidates = [c for c in record["candidates"] if c["features"]]
+        best = max(candidates, key=lambda c: (probe.confidence(c["features"]), c["num_inliers"]))
+        final_confidences.append(probe.confidence(best["features"]))
+        final_labels.append(best["label"])
+    final_confidences, final_labels = np.array(final_confidences), np.array(final_labels)
+    threshold = 1.0
+    for t in np.sort(np.unique(final_confidences)):
+        kept = final_confidences >= t
+        if kept.sum() and final_labels[kept].mean() >= TARGET_PRECISION:
+            threshold = float(t)
+            break
+    kept = final_confidences >= threshold
+    print(f"registered threshold {threshold:.3f}: precision {final_labels[kept].mean():.3f}, recall "
+          f"{kept[final_labels == 1].mean():.3f} over {len(records)} validation pairs")
+    provenance.update(search_replay=simulate(records, probe, chosen["hypotheses"], chosen["refine_top"], accept))
+    result = calibration(threshold, accept, chosen)
+    write_atomically(Path(args.out), (json.dumps(result.to_dict(), indent=1) + "\n").encode())
+    print(f"wrote {args.out}")
+
+
+def install(args) -> None:
+    """Lists calibration.json in the bundle's manifest with its sha256."""
+    import dataclasses
+
+    bundle = Path(args.bundle)
+    manifest = load_manifest(bundle)
+    Calibration.load(bundle / "calibration.json")  # refuse to install a file the runtime cannot read
+    files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
+    write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
+    print(f"{bundle}: calibration.json installed, sha256 {files['calibration.json'][:12]}...")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(required=True)
+    p = sub.add_parser("collect")
+    p.add_argument("--pairs", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--bundle", default="models/indoor")
+    p.add_argument("--hypotheses", type=int, default=12)
+    p.add_argument("--part", default="0/1", help="K/N: every N-th pair from the K-th, to split a run")
+    p.set_defaults(func=collect)
+    p = sub.add_parser("fit")
+    p.add_argument("--records", nargs="+", required=True)
+    p.add_argument("--scale-from", nargs="*", default=[])
+    p.add_argument("--out", required=True)
+    p.add_argument("--bundle", default="models/indoor")
+    p.add_argument("--hypotheses", type=int, default=12)
+    p.add_argument("--refine-top", type=int, default=2)
+    p.add_argument("--accept", type=float, default=0.9)
+    p.set_defaults(func=fit)
+    p = sub.add_parser("install")
+    p.add_argument("--bundle", default="models/indoor")
+    p.set_defaults(func=install)
+    args = parser.parse_args()
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,175 @@
+"""Several priors, one chain each, chosen by verification.
+
+Most failures at low overlap are gross: the base's prior lands on a symmetric wall or corner,
+60-180 degrees off, and the steps refine it faithfully. The backbone is not rotation invariant,
+so encoding the source again in a turned frame gives the base a genuinely different view of it.
+The search:
+
+1. runs today's chain (the caller's prior, or the base's) and verifies it; a result the
+   calibration is confident in is returned at once, so easy pairs cost what they cost before;
+2. otherwise encodes the source under each further rotation of a well-spread set (only the
+   backbone runs again; the target is encoded once, the structure codes are shared), and
+   screens each with the base head alone, ranked by its LGR inliers;
+3. refines the best `refine_top` of them with the K-step chain, verifies each, and stops as soon
+   as one is confidently right;
+4. returns the candidate with the highest confidence (without a calibration: the most inliers).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from service.geometry.frames import transform_to_model_units
+
+from .chain import ChainConfig, ChainResult, EncodedCloud, StepNetworks, rotate_encoded_cloud, run_chain
+from .verification import Calibration, last_network_step, verification_features
+
+MAX_HYPOTHESES = 24
+
+
+def _greedy_order(rotations: Rotation, start: Sequence[int] = ()) -> list[int]:
+    """Indices of rotations in farthest-first order (each next one as far as possible, in
+    geodesic angle, from all taken so far), beginning with `start` (or the identity)."""
+    matrices = rotations.as_matrix()
+    taken = list(start) or [int(np.argmin(rotations.magnitude()))]
+    while len(taken) < len(matrices):
+        gaps = np.full(len(matrices), np.inf)
+        for index in taken:
+            gaps = np.minimum(gaps, (Rotation.from_matrix(matrices[index]).inv() * rotations).magnitude())
+        gaps[taken] = -1.0
+        taken.append(int(np.argmax(gaps)))
+    return taken
+
+
+def rotation_hypotheses(count: int) -> np.ndarray:
+    """(count, 3, 3) well-spread rotations, the identity first: the tetrahedral group (12) in
+    farthest-first order, then the rest of the octahedral group (24). count in 1..24."""
+    if not 1 <= count <= MAX_HYPOTHESES:
+        raise ValueError(f"hypotheses must be in 1..{MAX_HYPOTHESES}, got {count}")
+    tetrahedral = Rotation.create_group("T").as_matrix()
+    octahedral = Rotation.create_group("O").as_matrix()
+    in_tetrahedral = [any(np.allclose(o, t, atol=1e-9) for t in tetrahedral) for o in octahedral]
+    ordered_t = [tetrahedral[i] for i in _greedy_order(Rotation.from_matrix(tetrahedral))]
+    rest = octahedral[~np.array(in_tetrahedral)]
+    combined = Rotation.from_matrix(np.concatenate([ordered_t, rest]))
+    order = _greedy_order(combined, start=list(range(len(ordered_t))))
+    return combined.as_matrix()[order][:count]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One hypothesis. rotation_index: the source's frame turn (0: none); screen_inliers: the
+    base head's LGR inliers in that frame (None for the first candidate, which is not screened);
+    chain: the refined chain (None when screened only); features, confidence: its verification."""
+
+    rotation_index: int
+    screen_inliers: int | None
+    screen_transform: np.ndarray | None
+    chain: ChainResult | None
+    features: dict[str, float] | None
+    confidence: float | None
+
+    @property
+    def num_inliers(self) -> int:
+        if self.chain is None:
+            return int(self.screen_inliers or 0)
+        return int(last_network_step(self.chain).num_inliers or 0)
+
+    def to_dict(self) -> dict:
+        return {
+            "rotation_index": self.rotation_index, "screen_inliers": self.screen_inliers,
+            "refined": self.chain is not None, "num_inliers": self.num_inliers,
+            "confidence": self.confidence, "features": self.features,
+            "transform": None if self.chain is None else self.chain.transform.tolist(),
+            "screen_transform": None if self.screen_transform is None else self.screen_transform.tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class HypothesisSearch:
+    """candidates in the order they were made; chosen: the index of the one returned."""
+
+    candidates: tuple[Candidate, ...]
+    chosen: int
+    stopped_early: bool
+    timings: dict[str, float]
+
+    @property
+    def best(self) -> Candidate:
+        return self.candidates[self.chosen]
+
+    def summary(self) -> dict:
+        refined = sum(c.chain is not None for c in self.candidates)
+        return {"tried": len(self.candidates), "refined": refined, "chosen": self.chosen,
+                "chosen_rotation_index": self.best.rotation_index, "stopped_after_first": self.stopped_early,
+                "candidates": [c.to_dict() for c in self.candidates]}
+
+
+def _verify(src: EncodedCloud, tgt: EncodedCloud, chain: ChainResult, config: ChainConfig,
+            calibration: Calibration | None) -> tuple[dict[str, float], float | None]:
+    transform_model = transform_to_model_units(chain.transform, src.frame, tgt.frame)
+    features = verification_features(src, tgt, transform_model, last_network_step(chain), config.anchor_radius)
+    return features, None if calibration is None else calibration.confidence(features)
+
+
+def _rank_key(candidate: Candidate) -> tuple[float, int]:
+    confidence = -1.0 if candidate.confidence is None else candidate.confidence
+    return confidence, candidate.num_inliers
+
+
+def search_hypotheses(
+    networks: StepNetworks,
+    config: ChainConfig,
+    src: EncodedCloud,
+    tgt: EncodedCloud,
+    schedule: Sequence[int],
+    prior: str | np.ndarray,
+    hypotheses: int,
+    refine_top: int,
+    calibration: Calibration | None,
+    fine_stage: int,
+    exhaustive: bool = False,
+) -> HypothesisSearch:
+    """See the module docstring. hypotheses: rotations tried, the unturned frame included (1:
+    today's single chain); refine_top: screened rotations refined with the chain; exhaustive:
+    never stop early and refine every screened rotation (for measuring the oracle)."""
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    first_chain = run_chain(networks, config, src, tgt, schedule, prior)
+    features, confidence = _verify(src, tgt, first_chain, config, calibration)
+    candidates = [Candidate(0, None, None, first_chain, features, confidence)]
+    timings["first_s"] = time.perf_counter() - start
+
+    accept = None if (calibration is None or exhaustive) else calibration.accept_threshold
+    if hypotheses <= 1 or (accept is not None and confidence >= accept):
+        return HypothesisSearch(tuple(candidates), 0, hypotheses > 1, timings)
+
+    start = time.perf_counter()
+    screened: list[tuple[int, EncodedCloud, ChainResult]] = []
+    for index, rotation in enumerate(rotation_hypotheses(hypotheses)[1:], start=1):
+        turned = rotate_encoded_cloud(networks, src, rotation, fine_stage)
+        screened.append((index, turned, run_chain(networks, config, turned, tgt, (), "base")))
+    screened.sort(key=lambda item: -(item[2].steps[0].num_inliers or 0))
+    timings["screen_s"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    stopped = False
+    for rank, (index, turned, base_chain) in enumerate(screened):
+        screen_inliers = int(base_chain.steps[0].num_inliers or 0)
+        if rank >= (len(screened) if exhaustive else refine_top) or stopped:
+            candidates.append(Candidate(index, screen_inliers, base_chain.transform, None, None, None))
+            continue
+        chain = run_chain(networks, config, turned, tgt, schedule, resume=base_chain)
+        features, confidence = _verify(turned, tgt, chain, config, calibration)
+        candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, confidence))
+        stopped = accept is not None and confidence >= accept
+    timings["refine_s"] = time.perf_counter() - start
+
+    refined = [i for i, c in enumerate(candidates) if c.chain is not None]
+    chosen = max(refined, key=lambda i: _rank_key(candidates[i]))
+    return HypothesisSearch(tuple(candidates), chosen, False, timings)

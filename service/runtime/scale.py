@@ -1,0 +1,149 @@
+"""The scale a pair is registered at: the data's equivalent of the model's 2.5 cm voxel.
+
+The networks were trained on room-sized fragments in metres, where a cloud has a few hundred
+superpoints. A cloud's superpoint count at a given voxel says whether that voxel suits it, so
+automatic scale ("auto", the default) works from the counts:
+
+1. Units first. If one power of ten of the metric voxel (0.025 * 10**k: metres, decimetres,
+   centimetres, millimetres, ...) puts both clouds' counts inside the range the model was
+   trained on, that voxel is used. So room scans in metres keep exactly today's 2.5 cm, the same
+   scans in millimetres get exactly 25 mm (the same transform, scaled), and no rounding of a
+   continuous estimate moves a metric scan off its trained scale.
+2. Otherwise (objects, very large scans) the voxel is fitted: the one at which the larger
+   cloud's count equals the trained median.
+3. A cloud that cannot reach the trained range's lower end at any scale (too few points, or
+   points too sparse to form surfaces) is refused with a clear error.
+
+A given voxel_size or unit_scale is used as it is, unless a cloud then has more superpoints
+than the bundle admits; the voxel is then coarsened until both fit ("coarsened"), instead of
+refusing the pair. The choice and its reason are reported with every result.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.geometry import PreprocessConfig
+from service.geometry.frames import REFERENCE_VOXEL
+from service.geometry.subsampling import grid_subsample
+from service.io.errors import InvalidPointCloudError
+
+from .verification import ScaleRange
+
+# Counting runs on at most this many points a cloud: the coarse grid's cells are far larger than
+# the point spacing, so a seeded random subset counts them to within a few percent.
+COUNT_SAMPLE = 100_000
+UNIT_POWERS = range(-4, 6)
+FIT_ITERATIONS = 30
+
+
+class ScaleError(InvalidPointCloudError):
+    """No scale suits the clouds (too small or too sparse for the model)."""
+
+
+@dataclass(frozen=True)
+class ScaleChoice:
+    """voxel_size: the data's voxel, in its units; strategy: "given", "unit_scale", "auto-units",
+    "auto-fitted" or "coarsened"; superpoints: the (source, target) counts at that voxel."""
+
+    voxel_size: float
+    strategy: str
+    superpoints: tuple[int, int]
+
+    def to_dict(self) -> dict:
+        return {"voxel_size": self.voxel_size, "strategy": self.strategy, "superpoints": list(self.superpoints)}
+
+
+def count_sample(points: np.ndarray) -> np.ndarray:
+    """(≤ COUNT_SAMPLE, 3) float64 points, centred, to count superpoints on."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) > COUNT_SAMPLE:
+        points = points[np.random.default_rng(0).choice(len(points), COUNT_SAMPLE, replace=False)]
+    return points - points.mean(axis=0)
+
+
+def superpoint_count(sample: np.ndarray, voxel_size: float, preprocess: PreprocessConfig) -> int:
+    """Superpoints of a cloud (a `count_sample`) at the data voxel voxel_size: its coarsest
+    pyramid stage, by the same successive grid subsampling as the pyramid."""
+    points = (sample * (REFERENCE_VOXEL / voxel_size)).astype(np.float32)
+    points = grid_subsample(points, preprocess.voxel_size)
+    for stage in range(1, preprocess.num_stages):
+        points = grid_subsample(points, preprocess.voxel_size * 2**stage)
+    return len(points)
+
+
+def _fit_voxel(samples: tuple[np.ndarray, np.ndarray], target: float, preprocess: PreprocessConfig,
+               low: float, high: float) -> float:
+    """The voxel in [low, high] at which the larger count is closest to target, by bisection in
+    log voxel (the count falls as the voxel grows)."""
+    lo, hi = math.log(low), math.log(high)
+    for _ in range(FIT_ITERATIONS):
+        middle = 0.5 * (lo + hi)
+        count = max(superpoint_count(s, math.exp(middle), preprocess) for s in samples)
+        if count > target:
+            lo = middle
+        else:
+            hi = middle
+    return math.exp(hi)
+
+
+def _extent(sample: np.ndarray) -> float:
+    return float(np.ptp(sample, axis=0).max()) or 1.0
+
+
+def choose_voxel(src_points: np.ndarray, tgt_points: np.ndarray, preprocess: PreprocessConfig,
+                 max_superpoints: int, scale_range: ScaleRange | None, voxel_size: float | None = None,
+                 unit_scale: float | None = None) -> ScaleChoice:
+    """The voxel to register source (N, 3) and target (M, 3) at (see the module docstring).
+    Without a scale_range (a bundle with no calibration) "auto" means metres, as before."""
+    if voxel_size is not None and unit_scale is not None:
+        raise ValueError("give voxel_size or unit_scale, not both")
+    samples = (count_sample(src_points), count_sample(tgt_points))
+
+    def counts(voxel: float) -> tuple[int, int]:
+        return tuple(superpoint_count(s, voxel, preprocess) for s in samples)  # type: ignore[return-value]
+
+    given = None
+    if voxel_size is not None:
+        if not math.isfinite(voxel_size) or voxel_size <= 0:
+            raise ValueError(f"voxel_size must be a positive number, got {voxel_size}")
+        given, strategy = float(voxel_size), "given"
+    elif unit_scale is not None:
+        if not math.isfinite(unit_scale) or unit_scale <= 0:
+            raise ValueError(f"unit_scale must be a positive number, got {unit_scale}")
+        given, strategy = REFERENCE_VOXEL / float(unit_scale), "unit_scale"
+    elif scale_range is None:
+        given, strategy = REFERENCE_VOXEL, "given"
+    if given is not None:
+        at_given = counts(given)
+        if max(at_given) <= max_superpoints:
+            return ScaleChoice(given, strategy, at_given)
+        extent = max(_extent(s) for s in samples)
+        voxel = _fit_voxel(samples, 0.95 * max_superpoints, preprocess, given, max(extent, given * 2))
+        return ScaleChoice(voxel, "coarsened", counts(voxel))
+
+    fitting = []
+    for power in UNIT_POWERS:
+        voxel = REFERENCE_VOXEL * 10.0**power
+        at_voxel = counts(voxel)
+        if scale_range.low <= min(at_voxel) and max(at_voxel) <= min(scale_range.high, max_superpoints):
+            fitting.append((abs(math.log(math.sqrt(at_voxel[0] * at_voxel[1]) / scale_range.median)), voxel,
+                            at_voxel))
+    if fitting:
+        _, voxel, at_voxel = min(fitting)
+        return ScaleChoice(voxel, "auto-units", at_voxel)
+
+    extent = max(_extent(s) for s in samples)
+    target = min(scale_range.median, 0.95 * max_superpoints)
+    voxel = _fit_voxel(samples, target, preprocess, extent * 1e-5, extent)
+    at_voxel = counts(voxel)
+    if min(at_voxel) < scale_range.low:
+        raise ScaleError(
+            f"no scale suits these clouds: at the voxel {voxel:.4g} that gives the larger cloud "
+            f"{max(at_voxel)} superpoints, the smaller has {min(at_voxel)}, below the {scale_range.low:.0f} "
+            "the model needs; the clouds are too small, too sparse or too unequal in size to register"
+        )
+    return ScaleChoice(voxel, "auto-fitted", at_voxel)
