@@ -34,7 +34,7 @@ from service.io.pairsets import load_pair_set  # noqa: E402
 from service.runtime.bundle import load_manifest, sha256_of, write_manifest  # noqa: E402
 from service.runtime.runtime import RegistrationOptions, Runtime  # noqa: E402
 from service.runtime.scale import count_sample, superpoint_count  # noqa: E402
-from service.runtime.verification import FEATURE_NAMES, Calibration, ScaleRange  # noqa: E402
+from service.runtime.verification import FEATURE_NAMES, Calibration, LogisticModel, ScaleRange  # noqa: E402
 
 SUCCESS_RMSE = 0.2
 VOXEL = 0.025
@@ -79,31 +79,62 @@ def _records(paths: list[str]) -> list[dict]:
     return [json.loads(line) for path in paths for line in Path(path).read_text().splitlines() if line.strip()]
 
 
-def simulate(records: list[dict], calibration: Calibration, hypotheses: int, refine_top: int,
-             accept: float | None) -> dict:
-    """Replays the runtime's search policy on exhaustive records: selected successes, chains run."""
+def replay(records: list[dict], calibration: Calibration, hypotheses: int, refine_top: int,
+           accept: float | None) -> tuple[dict, list[tuple[float, bool]]]:
+    """Replays the runtime's search policy on exhaustive records: (summary, [(confidence, right)]
+    of the returned result per pair)."""
     successes = oracle = chains = screens = 0
+    returned = []
     for record in records:
         candidates = record["candidates"]
         first = candidates[0]
-        conf = {id(c): calibration.confidence(c["features"]) for c in candidates if c["features"]}
-        chains += 1
         pool = [first]
-        if hypotheses > 1 and not (accept is not None and conf[id(first)] >= accept):
+        if hypotheses > 1 and not (accept is not None and calibration.confidence(first["features"]) >= accept):
             screened = [c for c in candidates[1:] if c["rotation_index"] < hypotheses]
             screens += len(screened)
-            screened.sort(key=lambda c: -(c["screen_inliers"] or 0))
+            screen = calibration.screen
+            screened.sort(key=lambda c: (-(screen.probability(c["screen_features"]) if screen else
+                                           c["screen_inliers"] or 0), c["rotation_index"]))
             for candidate in screened[:refine_top]:
-                chains += 1
                 pool.append(candidate)
-                if accept is not None and conf[id(candidate)] >= accept:
+                if accept is not None and calibration.confidence(candidate["features"]) >= accept:
                     break
-        chosen = max(pool, key=lambda c: (conf[id(c)], c["num_inliers"]))
+        chains += len(pool)
+        chosen = max(pool, key=lambda c: (calibration.confidence(c["features"]), c["num_inliers"]))
         successes += chosen["label"]
-        oracle += any(c["label"] for c in candidates if c["rotation_index"] < hypotheses and c["features"])
+        returned.append((calibration.confidence(chosen["features"]), bool(chosen["label"])))
+        oracle += any(c["label"] for c in candidates if c["rotation_index"] < hypotheses)
     n = len(records)
-    return {"hypotheses": hypotheses, "refine_top": refine_top, "accept": accept, "selected_rr": successes / n,
-            "oracle_rr": oracle / n, "chains_per_pair": chains / n, "screens_per_pair": screens / n, "pairs": n}
+    return ({"hypotheses": hypotheses, "refine_top": refine_top, "accept": accept, "selected_rr": successes / n,
+             "oracle_rr": oracle / n, "chains_per_pair": chains / n, "screens_per_pair": screens / n, "pairs": n},
+            returned)
+
+
+def _logistic(rows: list[dict], key: str) -> LogisticModel:
+    from sklearn.linear_model import LogisticRegression
+
+    features = np.array([[c[key][name] for name in FEATURE_NAMES] for c in rows])
+    labels = np.array([c["label"] for c in rows], dtype=int)
+    mean, scale = features.mean(axis=0), features.std(axis=0)
+    scale[scale < 1e-9] = 1.0
+    model = LogisticRegression(C=1.0, max_iter=1000).fit((features - mean) / scale, labels)
+    print(f"{key}: {len(rows)} candidates, {labels.mean():.1%} right; weights "
+          + ", ".join(f"{n} {w:+.2f}" for n, w in zip(FEATURE_NAMES, model.coef_[0], strict=True)))
+    return LogisticModel(FEATURE_NAMES, tuple(mean), tuple(scale), tuple(model.coef_[0]), float(model.intercept_[0]))
+
+
+def registered_threshold(returned: list[tuple[float, bool]]) -> float:
+    """The lowest confidence threshold at which the returned results called registered are right
+    at least TARGET_PRECISION of the time, and stay so at every higher threshold."""
+    confidences = np.array([c for c, _ in returned])
+    right = np.array([r for _, r in returned])
+    threshold = 1.0
+    for t in np.sort(np.unique(confidences))[::-1]:
+        kept = confidences >= t
+        if right[kept].mean() < TARGET_PRECISION:
+            break
+        threshold = float(t)
+    return threshold
 
 
 def scale_range(folders: list[str], manifest) -> ScaleRange:
@@ -123,53 +154,33 @@ def scale_range(folders: list[str], manifest) -> ScaleRange:
 
 
 def fit(args) -> None:
-    from sklearn.linear_model import LogisticRegression
-
     manifest = load_manifest(args.bundle)
     records = _records(args.records)
-    rows = [c for r in records for c in r["candidates"] if c["features"]]
-    features = np.array([[c["features"][name] for name in FEATURE_NAMES] for c in rows])
-    labels = np.array([c["label"] for c in rows], dtype=int)
-    mean, scale = features.mean(axis=0), features.std(axis=0)
-    scale[scale < 1e-9] = 1.0
-    model = LogisticRegression(C=1.0, max_iter=1000).fit((features - mean) / scale, labels)
-    print(f"{len(rows)} refined candidates from {len(records)} pairs, {labels.mean():.1%} right; weights "
-          + ", ".join(f"{n} {w:+.2f}" for n, w in zip(FEATURE_NAMES, model.coef_[0], strict=True)))
-
-    def calibration(registered: float, accept: float, search: dict) -> Calibration:
-        return Calibration(FEATURE_NAMES, tuple(mean), tuple(scale), tuple(model.coef_[0]),
-                           float(model.intercept_[0]), registered, accept, scale_range(args.scale_from, manifest)
-                           if args.scale_from else None, search, provenance)
-
-    provenance = {"fitted_on": [r for r in sorted({r["set"] for r in records})], "pairs": len(records),
-                  "candidates": len(rows), "label": f"RMSE < {SUCCESS_RMSE} m under the ground truth",
-                  "target_precision": TARGET_PRECISION, "date": time.strftime("%Y-%m-%d")}
-    probe = calibration(0.5, 0.5, {})
-    # registered: the lowest threshold whose precision over the selected results stays at the target
-    policies = [simulate(records, probe, n, m, a) for n in (1, 4, 8, 12) for m in (1, 2, 3)
-                for a in (0.8, 0.9, 0.95, None) if n >= 1 and not (n == 1 and (m > 1 or a is not None))]
-    for policy in policies:
-        print(json.dumps(policy))
-    chosen = dict(hypotheses=args.hypotheses, refine_top=args.refine_top)
-    accept = args.accept
-    final_confidences, final_labels = [], []
-    for record in records:
-        candidates = [c for c in record["candidates"] if c["features"]]
-        best = max(candidates, key=lambda c: (probe.confidence(c["features"]), c["num_inliers"]))
-        final_confidences.append(probe.confidence(best["features"]))
-        final_labels.append(best["label"])
-    final_confidences, final_labels = np.array(final_confidences), np.array(final_labels)
-    threshold = 1.0
-    for t in np.sort(np.unique(final_confidences)):
-        kept = final_confidences >= t
-        if kept.sum() and final_labels[kept].mean() >= TARGET_PRECISION:
-            threshold = float(t)
-            break
-    kept = final_confidences >= threshold
-    print(f"registered threshold {threshold:.3f}: precision {final_labels[kept].mean():.3f}, recall "
-          f"{kept[final_labels == 1].mean():.3f} over {len(records)} validation pairs")
-    provenance.update(search_replay=simulate(records, probe, chosen["hypotheses"], chosen["refine_top"], accept))
-    result = calibration(threshold, accept, chosen)
+    verdict = _logistic([c for r in records for c in r["candidates"] if c["features"]], "features")
+    screen = _logistic([c for r in records for c in r["candidates"] if c.get("screen_features")], "screen_features")
+    provenance = {"fitted_on": sorted({r["set"] for r in records}), "pairs": len(records),
+                  "label": f"RMSE < {SUCCESS_RMSE} m under the ground truth", "target_precision": TARGET_PRECISION,
+                  "date": time.strftime("%Y-%m-%d")}
+    probe = Calibration(verdict, 0.5, 0.5, screen)
+    for n in (1, 4, 8, 12):
+        for m in (1, 2, 3, 4):
+            for a in (0.8, 0.9, 0.95, None):
+                if n == 1 and (m > 1 or a is not None):
+                    continue
+                print(json.dumps(replay(records, probe, n, m, a)[0]))
+    summary, returned = replay(records, probe, args.hypotheses, args.refine_top, args.accept)
+    threshold = registered_threshold(returned)
+    confidences = np.array([c for c, _ in returned])
+    right = np.array([r for _, r in returned])
+    kept = confidences >= threshold
+    print(f"policy {json.dumps(summary)}")
+    print(f"registered threshold {threshold:.3f}: precision {right[kept].mean():.3f}, recall "
+          f"{kept[right].mean():.3f} over {len(records)} validation pairs")
+    provenance.update(search_replay=summary, registered_precision=float(right[kept].mean()),
+                      registered_recall=float(kept[right].mean()))
+    result = Calibration(verdict, threshold, args.accept, screen,
+                         scale_range(args.scale_from, manifest) if args.scale_from else None,
+                         {"hypotheses": args.hypotheses, "refine_top": args.refine_top}, provenance)
     write_atomically(Path(args.out), (json.dumps(result.to_dict(), indent=1) + "\n").encode())
     print(f"wrote {args.out}")
 

@@ -34,6 +34,9 @@ def _add_eval(subparsers) -> None:
     p.add_argument("--primary", help="threshold family of the summary line (default: kitti for KITTI "
                                      "folders, else 3dmatch_rmse)")
     p.add_argument("--limit", type=int, help="only the first N pairs")
+    p.add_argument("--part", metavar="K/N", help="only every N-th pair from the K-th (0-based), to split one "
+                                                 "evaluation over N processes; the seeds stay those of the "
+                                                 "whole set, so the parts add up to the whole run")
     p.add_argument("--random-rotation", type=float, metavar="DEG",
                    help="rotate each source by a seeded random rotation of up to DEG degrees first "
                         "(for pair sets whose scans start nearly aligned)")
@@ -71,6 +74,9 @@ def _run_eval(args) -> int:
     families = [family.scaled(args.threshold_scale) for family in DEFAULT_FAMILIES]
     primary = args.primary or ("kitti_rre5_rte2" if pair_set.kind == "kitti" else "3dmatch_rmse")
     pairs_to_run = pair_set.pairs[: args.limit]
+    part = _parse_part(args.part) if args.part else None
+    if part is not None:
+        pairs_to_run = pairs_to_run[part[0]::part[1]]
 
     thresholds = {f.name: _describe(f) for f in families}
     family_names = [f.name for f in families]
@@ -83,7 +89,7 @@ def _run_eval(args) -> int:
             "pairs": str(args.pairs),
             "complete": complete,
             "options": {"voxel_size": args.voxel_size, "seed": args.seed, "threshold_scale": args.threshold_scale,
-                        "random_rotation_deg": args.random_rotation, "extra": options.extra},
+                        "random_rotation_deg": args.random_rotation, "extra": options.extra, "part": args.part},
             "thresholds": thresholds,
             "summary": summary.to_json(),
             "rows": [row.to_json() for row in rows],
@@ -102,7 +108,7 @@ def _run_eval(args) -> int:
               file=sys.stderr, flush=True)
 
     rows = evaluate_pair_set(pair_set, method, options, families, args.limit, on_result=progress,
-                             random_rotation_deg=args.random_rotation)
+                             random_rotation_deg=args.random_rotation, part=part)
     summary = summarise(rows, family_names, primary)
     title = (f"method {args.method} on {pair_set.name} ({pair_set.kind}, {len(rows)} pairs), "
              f"voxel {options.sampling_voxel:g}{'' if args.voxel_size else ' (default)'}, threshold scale {args.threshold_scale:g}"
@@ -111,6 +117,13 @@ def _run_eval(args) -> int:
         write_report(rows, summary, complete=True)
     print(format_table(summary, title, thresholds))
     return 0
+
+
+def _parse_part(text: str) -> tuple[int, int]:
+    k, sep, n = text.partition("/")
+    if not (sep and k.isdigit() and n.isdigit() and 0 <= int(k) < int(n)):
+        raise ValueError(f"--part takes K/N with 0 <= K < N, got {text!r}")
+    return int(k), int(n)
 
 
 def _describe(family) -> str:

@@ -10,10 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from service.geometry import relative_rotation_error, relative_translation_error
+from service.geometry import make_transform, relative_rotation_error, relative_translation_error
+from service.io.errors import InvalidPointCloudError
 from service.runtime.bundle import DEFAULT_BUNDLE, load_manifest
 from service.runtime.runtime import RegistrationOptions, Runtime
+from service.runtime.scale import ScaleError
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -53,3 +56,101 @@ def test_shipped_bundle_registers_the_real_bunny_pair_at_its_scale(runtime):
     refined = runtime.register(src, tgt, RegistrationOptions(voxel_size=0.002, refine="icp"))
     assert relative_rotation_error(refined.transform, truth) < 1.0
     assert relative_translation_error(refined.transform, truth) < 0.002
+
+
+# --- issue 16: hypotheses, verification, calibrated flag, automatic scale, large clouds ---
+
+def test_the_shipped_bundle_carries_a_checksummed_calibration(runtime):
+    manifest = load_manifest(DEFAULT_BUNDLE)
+    assert manifest.calibration == "calibration.json" and "calibration.json" in manifest.files
+    calibration = runtime.calibration
+    assert calibration is not None and calibration.scale_range is not None
+    assert 0.0 < calibration.registered_threshold < 1.0
+    assert calibration.search["hypotheses"] >= 2
+
+
+def test_metres_and_millimetres_give_the_same_transform_with_no_options(runtime):
+    src, tgt, truth = load_example("synth_room")
+    metres = runtime.register(src, tgt)
+    millimetres = runtime.register(src * 1000.0, tgt * 1000.0)
+    assert metres.scale.strategy == "auto-units" and metres.scale.voxel_size == pytest.approx(0.025)
+    assert millimetres.scale.voxel_size == pytest.approx(25.0)
+    assert relative_rotation_error(metres.transform, millimetres.transform) < 1e-3
+    assert np.allclose(metres.transform[:3, 3] * 1000.0, millimetres.transform[:3, 3], atol=1e-3)
+    assert relative_rotation_error(metres.transform, truth) < 3.0
+    assert metres.registered and metres.confidence >= runtime.calibration.registered_threshold
+
+
+def test_the_bunny_registers_without_any_option(runtime):
+    src, tgt, truth = load_example("bunny")
+    result = runtime.register(src, tgt)
+    assert result.scale.strategy.startswith("auto") and result.scale.voxel_size < 0.01
+    assert relative_rotation_error(result.transform, truth) < 5.0
+    assert relative_translation_error(result.transform, truth) < 0.005  # 5 mm on a 15 cm object
+    assert result.registered
+
+
+def test_a_cloud_too_small_for_the_model_gets_a_clear_error(runtime):
+    src, tgt, _ = load_example("synth_room")
+    with pytest.raises(InvalidPointCloudError, match="at least 100"):
+        runtime.register(src[:50], tgt)
+    # enough points to pass validation, but far too few for any scale to give superpoints like the
+    # model's: refused, never answered
+    sparse = np.random.default_rng(0).uniform(-1, 1, size=(150, 3))
+    with pytest.raises(ScaleError, match="no scale suits"):
+        runtime.register(sparse, tgt)
+
+
+def test_a_wrong_first_hypothesis_is_overturned_by_verification(runtime):
+    src, tgt, truth = load_example("synth_room")
+    flipped = truth @ make_transform(Rotation.from_euler("z", 180, degrees=True).as_matrix(), np.zeros(3))
+    # the caller's init is 180 degrees off: the chain refines it faithfully into a wrong answer,
+    # which verification must reject and a rotation hypothesis must replace
+    result = runtime.register(src, tgt, RegistrationOptions(init=flipped))
+    first = result.search.candidates[0]
+    assert relative_rotation_error(first.chain.transform, truth) > 30.0
+    assert first.confidence < runtime.calibration.accept_threshold
+    assert result.search.chosen != 0
+    assert relative_rotation_error(result.transform, truth) < 5.0
+    assert result.registered
+    single = runtime.register(src, tgt, RegistrationOptions(init=flipped, hypotheses=1))
+    assert relative_rotation_error(single.transform, truth) > 30.0 and not single.registered
+
+
+def test_a_cloud_above_the_superpoint_cap_is_registered_within_the_memory_bound(tmp_path):
+    # The room pair blown up 7x (a 20 m space in metres, about 500k points a cloud): at 2.5 cm it
+    # has several times the bundle's 1200 superpoints. Run in a fresh process, so its peak memory
+    # is the registration's own.
+    script = tmp_path / "large.py"
+    script.write_text(
+        "import json, resource, sys\n"
+        "import numpy as np\n"
+        "from service.runtime.runtime import Runtime\n"
+        "from service.geometry import relative_rotation_error\n"
+        f"folder = {str(EXAMPLES / 'synth_room')!r}\n"
+        "src, tgt = np.load(folder + '/source.npy'), np.load(folder + '/target.npy')\n"
+        "truth = np.loadtxt(folder + '/T_target_source.txt')\n"
+        "rng = np.random.default_rng(0)\n"
+        "def big(points):\n"
+        "    dense = np.repeat(points, 36, axis=0) + rng.normal(scale=0.004, size=(len(points) * 36, 3))\n"
+        "    return dense * 7.0\n"
+        "src, tgt = big(src), big(tgt)\n"
+        "truth[:3, 3] *= 7.0\n"
+        "runtime = Runtime.load()\n"
+        "result = runtime.register(src, tgt)\n"
+        "print(json.dumps({'points': len(src), 'strategy': result.scale.strategy, 'superpoints': "
+        "list(result.scale.superpoints), 'rre': relative_rotation_error(result.transform, truth), "
+        "'peak_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))\n"
+    )
+    import json
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["points"] > 400_000
+    assert report["strategy"] in ("auto-fitted", "auto-units") and max(report["superpoints"]) <= 1200
+    assert report["rre"] < 5.0
+    assert report["peak_mb"] < 2048

@@ -124,15 +124,20 @@ def evaluate_pair_set(
     limit: int | None = None,
     on_result: Callable[[PairResult], None] | None = None,
     random_rotation_deg: float | None = None,
+    part: tuple[int, int] | None = None,
 ) -> list[PairResult]:
     """Evaluates the first `limit` pairs (all by default), calling on_result after each.
 
     random_rotation_deg: rotate each source by a random rotation of up to this
     angle, drawn from options.seed and the pair's position, so runs repeat.
+    part: (k, n) evaluates every n-th of those pairs from the k-th; the rotations
+    stay those of the whole run.
     """
     families = tuple(families)
     rows = []
     for index, pair in enumerate(pair_set.pairs[:limit]):
+        if part is not None and index % part[1] != part[0]:
+            continue
         rotation = None
         if random_rotation_deg:
             rotation = random_rotation(np.random.default_rng([options.seed, index]), random_rotation_deg)

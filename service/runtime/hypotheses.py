@@ -8,8 +8,9 @@ The search:
 1. runs today's chain (the caller's prior, or the base's) and verifies it; a result the
    calibration is confident in is returned at once, so easy pairs cost what they cost before;
 2. otherwise encodes the source under each further rotation of a well-spread set (only the
-   backbone runs again; the target is encoded once, the structure codes are shared), and
-   screens each with the base head alone, ranked by its LGR inliers;
+   backbone runs again; the target is encoded once, the structure codes are shared), screens
+   each with the base head alone and verifies its estimate; the calibration's screening model
+   ranks them (without one: by the base head's LGR inliers);
 3. refines the best `refine_top` of them with the K-step chain, verifies each, and stops as soon
    as one is confidently right;
 4. returns the candidate with the highest confidence (without a calibration: the most inliers).
@@ -26,7 +27,14 @@ from scipy.spatial.transform import Rotation
 
 from service.geometry.frames import transform_to_model_units
 
-from .chain import ChainConfig, ChainResult, EncodedCloud, StepNetworks, rotate_encoded_cloud, run_chain
+from .chain import (
+    ChainConfig,
+    ChainResult,
+    EncodedCloud,
+    StepNetworks,
+    rotate_encoded_cloud,
+    run_chain,
+)
 from .verification import Calibration, last_network_step, verification_features
 
 MAX_HYPOTHESES = 24
@@ -63,9 +71,10 @@ def rotation_hypotheses(count: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Candidate:
-    """One hypothesis. rotation_index: the source's frame turn (0: none); screen_inliers: the
-    base head's LGR inliers in that frame (None for the first candidate, which is not screened);
-    chain: the refined chain (None when screened only); features, confidence: its verification."""
+    """One hypothesis. rotation_index: the source's frame turn (0: none); screen_inliers,
+    screen_transform, screen_features, screen_score: the base head's estimate in that frame and its
+    verification (None for the first candidate, which is not screened); chain: the refined chain
+    (None when screened only); features, confidence: its verification."""
 
     rotation_index: int
     screen_inliers: int | None
@@ -73,6 +82,8 @@ class Candidate:
     chain: ChainResult | None
     features: dict[str, float] | None
     confidence: float | None
+    screen_features: dict[str, float] | None = None
+    screen_score: float | None = None
 
     @property
     def num_inliers(self) -> int:
@@ -87,6 +98,7 @@ class Candidate:
             "confidence": self.confidence, "features": self.features,
             "transform": None if self.chain is None else self.chain.transform.tolist(),
             "screen_transform": None if self.screen_transform is None else self.screen_transform.tolist(),
+            "screen_features": self.screen_features, "screen_score": self.screen_score,
         }
 
 
@@ -150,23 +162,30 @@ def search_hypotheses(
         return HypothesisSearch(tuple(candidates), 0, hypotheses > 1, timings)
 
     start = time.perf_counter()
-    screened: list[tuple[int, EncodedCloud, ChainResult]] = []
+    screen = None if calibration is None else calibration.screen
+    screened = []
     for index, rotation in enumerate(rotation_hypotheses(hypotheses)[1:], start=1):
         turned = rotate_encoded_cloud(networks, src, rotation, fine_stage)
-        screened.append((index, turned, run_chain(networks, config, turned, tgt, (), "base")))
-    screened.sort(key=lambda item: -(item[2].steps[0].num_inliers or 0))
+        base_chain = run_chain(networks, config, turned, tgt, (), "base")
+        screen_features, _ = _verify(turned, tgt, base_chain, config, None)
+        inliers = int(base_chain.steps[0].num_inliers or 0)
+        score = float(inliers) if screen is None else screen.probability(screen_features)
+        screened.append((score, index, turned, base_chain, screen_features))
+    screened.sort(key=lambda item: (-item[0], item[1]))
     timings["screen_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
     stopped = False
-    for rank, (index, turned, base_chain) in enumerate(screened):
+    for rank, (score, index, turned, base_chain, screen_features) in enumerate(screened):
         screen_inliers = int(base_chain.steps[0].num_inliers or 0)
         if rank >= (len(screened) if exhaustive else refine_top) or stopped:
-            candidates.append(Candidate(index, screen_inliers, base_chain.transform, None, None, None))
+            candidates.append(Candidate(index, screen_inliers, base_chain.transform, None, None, None,
+                                        screen_features, score))
             continue
         chain = run_chain(networks, config, turned, tgt, schedule, resume=base_chain)
         features, confidence = _verify(turned, tgt, chain, config, calibration)
-        candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, confidence))
+        candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, confidence,
+                                    screen_features, score))
         stopped = accept is not None and confidence >= accept
     timings["refine_s"] = time.perf_counter() - start
 

@@ -27,7 +27,8 @@ import numpy as np
 from .chain import ChainResult, EncodedCloud, StepResult
 
 CALIBRATION_FORMAT = 1
-FEATURE_NAMES = ("log_inliers", "inlier_ratio", "overlap_src", "overlap_tgt", "residual", "normal_agreement")
+FEATURE_NAMES = ("log_inliers", "inlier_ratio", "overlap_src", "overlap_tgt", "residual", "normal_agreement",
+                 "feature_agreement")
 NORMAL_NEIGHBOURS = 10
 
 
@@ -51,26 +52,42 @@ def cloud_normals(cloud: EncodedCloud) -> np.ndarray:
     return cloud.cache[key]
 
 
-def _one_way(moved: np.ndarray, moved_normals: np.ndarray, other: EncodedCloud, radius: float):
+def unit_features(cloud: EncodedCloud) -> np.ndarray:
+    """(N, C_f) the fine-point backbone features scaled to unit length; kept in the cloud's cache."""
+    key = ("unit_features",)
+    if key not in cloud.cache:
+        feats = np.asarray(cloud.feats_f, dtype=np.float32)
+        cloud.cache[key] = feats / np.maximum(np.linalg.norm(feats, axis=1, keepdims=True), 1e-9)
+    return cloud.cache[key]
+
+
+def _one_way(moved: np.ndarray, moved_normals: np.ndarray, cloud: EncodedCloud, other: EncodedCloud,
+             radius: float):
     distances, indices = other.tree.query(moved, distance_upper_bound=radius)
     found = np.isfinite(distances)
     if not np.any(found):
-        return 0.0, 1.0, 0.0
-    agreement = np.abs(np.einsum("ni,ni->n", moved_normals[found], cloud_normals(other)[indices[found]]))
-    return float(found.mean()), float(distances[found].mean() / radius), float(agreement.mean())
+        return 0.0, 1.0, 0.0, 0.0
+    mine, theirs = np.nonzero(found)[0], indices[found]
+    normals = np.abs(np.einsum("ni,ni->n", moved_normals[mine], cloud_normals(other)[theirs]))
+    descriptors = np.einsum("ni,ni->n", unit_features(cloud)[mine], unit_features(other)[theirs])
+    return (float(found.mean()), float(distances[found].mean() / radius), float(normals.mean()),
+            float(descriptors.mean()))
 
 
 def geometric_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
                      radius: float) -> dict[str, float]:
-    """Overlap in both directions, mean neighbour distance (in radii) and normal agreement
-    (mean |cos| between matched points' normals) under transform_model (4, 4, model units)."""
+    """Under transform_model (4, 4, model units): the overlap in both directions, the mean neighbour
+    distance (in radii), the normal agreement (mean |cos| between neighbours' normals) and the
+    feature agreement (mean cosine between neighbours' backbone descriptors: right alignments pair
+    points the network describes alike, a symmetric wrong one pairs look-alike surfaces less so)."""
     rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
     moved_src = src.points_f @ rotation.T + translation
-    overlap_src, residual_src, normals_src = _one_way(moved_src, cloud_normals(src) @ rotation.T, tgt, radius)
+    forward = _one_way(moved_src, cloud_normals(src) @ rotation.T, src, tgt, radius)
     moved_tgt = (tgt.points_f - translation) @ rotation
-    overlap_tgt, residual_tgt, normals_tgt = _one_way(moved_tgt, cloud_normals(tgt) @ rotation, src, radius)
-    return {"overlap_src": overlap_src, "overlap_tgt": overlap_tgt,
-            "residual": 0.5 * (residual_src + residual_tgt), "normal_agreement": 0.5 * (normals_src + normals_tgt)}
+    backward = _one_way(moved_tgt, cloud_normals(tgt) @ rotation, tgt, src, radius)
+    return {"overlap_src": forward[0], "overlap_tgt": backward[0], "residual": 0.5 * (forward[1] + backward[1]),
+            "normal_agreement": 0.5 * (forward[2] + backward[2]),
+            "feature_agreement": 0.5 * (forward[3] + backward[3])}
 
 
 def verification_features(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
@@ -100,8 +117,45 @@ class ScaleRange:
 
 
 @dataclass(frozen=True)
+class LogisticModel:
+    """P = sigmoid(bias + weights . (features - mean) / scale), over named features."""
+
+    features: tuple[str, ...]
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    weights: tuple[float, ...]
+    bias: float
+
+    def __post_init__(self) -> None:
+        unknown = set(self.features) - set(FEATURE_NAMES)
+        if unknown:
+            raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {FEATURE_NAMES}")
+        if len({len(self.features), len(self.mean), len(self.scale), len(self.weights)}) != 1:
+            raise CalibrationError("features, mean, scale and weights must have one length")
+        if not all(math.isfinite(v) for v in (*self.mean, *self.scale, *self.weights, self.bias)):
+            raise CalibrationError("calibration parameters must be finite")
+        if any(v <= 0 for v in self.scale):
+            raise CalibrationError("calibration scales must be positive")
+
+    def probability(self, features: dict[str, float]) -> float:
+        z = self.bias + sum(w * (features[name] - m) / s for name, m, s, w in
+                            zip(self.features, self.mean, self.scale, self.weights, strict=True))
+        return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
+
+    def to_dict(self) -> dict:
+        return {"features": list(self.features), "mean": list(self.mean), "scale": list(self.scale),
+                "weights": list(self.weights), "bias": self.bias}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> LogisticModel:
+        return cls(tuple(data["features"]), tuple(map(float, data["mean"])), tuple(map(float, data["scale"])),
+                   tuple(map(float, data["weights"])), float(data["bias"]))
+
+
+@dataclass(frozen=True)
 class Calibration:
-    """P(registered) = sigmoid(bias + weights . (features - mean) / scale).
+    """verdict: P(registered) of a refined candidate; screen: P(a screened prior refines to a right
+    answer), which orders the rotations to refine (None: by the base head's inliers).
 
     registered_threshold: the confidence at or above which a result is called registered
     (chosen on validation pairs for the precision it states in provenance); accept_threshold:
@@ -110,39 +164,24 @@ class Calibration:
     scale aims for.
     """
 
-    features: tuple[str, ...]
-    mean: tuple[float, ...]
-    scale: tuple[float, ...]
-    weights: tuple[float, ...]
-    bias: float
+    verdict: LogisticModel
     registered_threshold: float
     accept_threshold: float
+    screen: LogisticModel | None = None
     scale_range: ScaleRange | None = None
     search: dict[str, int] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     format: int = CALIBRATION_FORMAT
 
-    def __post_init__(self) -> None:
-        unknown = set(self.features) - set(FEATURE_NAMES)
-        if unknown:
-            raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {FEATURE_NAMES}")
-        sizes = {len(self.features), len(self.mean), len(self.scale), len(self.weights)}
-        if len(sizes) != 1:
-            raise CalibrationError("features, mean, scale and weights must have one length")
-        if not all(math.isfinite(v) for v in (*self.mean, *self.scale, *self.weights, self.bias)):
-            raise CalibrationError("calibration parameters must be finite")
-        if any(v <= 0 for v in self.scale):
-            raise CalibrationError("calibration scales must be positive")
-
     def confidence(self, features: dict[str, float]) -> float:
-        z = self.bias + sum(w * (features[name] - m) / s for name, m, s, w in
-                            zip(self.features, self.mean, self.scale, self.weights, strict=True))
-        return float(1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0))))
+        return self.verdict.probability(features)
 
     def to_dict(self) -> dict:
-        data = asdict(self)
-        data["features"] = list(self.features)
-        return data
+        return {"format": self.format, "verdict": self.verdict.to_dict(),
+                "screen": None if self.screen is None else self.screen.to_dict(),
+                "registered_threshold": self.registered_threshold, "accept_threshold": self.accept_threshold,
+                "scale_range": None if self.scale_range is None else asdict(self.scale_range),
+                "search": dict(self.search), "provenance": self.provenance}
 
     @classmethod
     def from_dict(cls, data: dict) -> Calibration:
@@ -152,15 +191,17 @@ class Calibration:
         try:
             scale_range = data.get("scale_range")
             return cls(
-                features=tuple(data["features"]), mean=tuple(map(float, data["mean"])),
-                scale=tuple(map(float, data["scale"])), weights=tuple(map(float, data["weights"])),
-                bias=float(data["bias"]), registered_threshold=float(data["registered_threshold"]),
+                verdict=LogisticModel.from_dict(data["verdict"]),
+                registered_threshold=float(data["registered_threshold"]),
                 accept_threshold=float(data["accept_threshold"]),
+                screen=LogisticModel.from_dict(data["screen"]) if data.get("screen") else None,
                 scale_range=ScaleRange(**scale_range) if scale_range else None,
                 search={k: int(v) for k, v in data.get("search", {}).items()},
                 provenance=dict(data.get("provenance", {})),
             )
-        except (KeyError, TypeError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, CalibrationError):
+                raise
             raise CalibrationError(f"the calibration is malformed ({type(exc).__name__}: {exc})") from exc
 
     @classmethod

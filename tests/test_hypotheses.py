@@ -1,0 +1,182 @@
+"""Rotation hypotheses, verification, calibration files and automatic scale, on the real code of a
+tiny bundle (the shipped bundle's accuracy is tested in test_shipped_bundle.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from service.geometry import apply
+from service.geometry.frames import ScaledFrame, transform_to_data_units, transform_to_model_units
+from service.geometry.transforms import make_transform
+from service.runtime.bundle import BundleError, load_manifest, sha256_of, write_manifest
+from service.runtime.chain import rotate_encoded_cloud, run_chain
+from service.runtime.hypotheses import rotation_hypotheses
+from service.runtime.runtime import RegistrationOptions, Runtime
+from service.runtime.scale import ScaleError, choose_voxel
+from service.runtime.verification import (
+    FEATURE_NAMES,
+    Calibration,
+    CalibrationError,
+    LogisticModel,
+    ScaleRange,
+    geometric_checks,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny(shared_tiny_bundle):
+    return shared_tiny_bundle
+
+
+@pytest.fixture(scope="module")
+def runtime(tiny):
+    return Runtime.load(tiny.dir)
+
+
+def test_a_turned_model_frame_maps_transforms_back_to_the_callers_frame(rng):
+    turn = Rotation.random(random_state=3).as_matrix()
+    src_frame, tgt_frame = ScaledFrame(rng.normal(size=3), 4.0, turn), ScaledFrame(rng.normal(size=3), 4.0)
+    truth = make_transform(Rotation.random(random_state=4).as_matrix(), rng.normal(size=3))
+    points = rng.normal(size=(20, 3))
+    model = transform_to_model_units(truth, src_frame, tgt_frame)
+    assert np.allclose(apply(model, src_frame.to_model(points)), tgt_frame.to_model(apply(truth, points)))
+    assert np.allclose(transform_to_data_units(model, src_frame, tgt_frame), truth)
+
+
+def test_rotation_hypotheses_start_unturned_and_are_the_tetrahedral_group_at_twelve():
+    rotations = rotation_hypotheses(12)
+    assert np.allclose(rotations[0], np.eye(3))
+    group = Rotation.create_group("T").as_matrix()
+    assert all(any(np.allclose(r, g, atol=1e-9) for g in group) for r in rotations)
+    # well spread: the first four are pairwise at least 90 degrees apart
+    first = Rotation.from_matrix(rotations[:4])
+    gaps = [(first[i].inv() * first[j]).magnitude() for i in range(4) for j in range(i + 1, 4)]
+    assert np.degrees(min(gaps)) >= 90.0
+    assert len(rotation_hypotheses(24)) == 24
+    with pytest.raises(ValueError, match="1..24"):
+        rotation_hypotheses(25)
+
+
+def test_a_chain_on_a_turned_encoding_reports_the_callers_frame(runtime, tiny):
+    pair = tiny.pair_set.pairs[0]
+    src = runtime.encode(pair.load_source(), 0.025)
+    tgt = runtime.encode(pair.load_target(), 0.025)
+    turn = Rotation.from_euler("xyz", [30, -50, 120], degrees=True).as_matrix()
+    turned = rotate_encoded_cloud(runtime.networks, src, turn, runtime.manifest.preprocess.fine_stage)
+    assert np.allclose(turned.points_f, src.points_f @ turn.T, atol=1e-5)
+    assert not np.allclose(turned.feats_f, src.feats_f)  # the backbone ran again, in the turned frame
+    chain = run_chain(runtime.networks, runtime.manifest.chain, turned, tgt, (), pair.T_target_source)
+    assert np.allclose(chain.transform, pair.T_target_source, atol=1e-9)
+    # under the truth, the checks see the same overlap from the turned encoding as from the plain one
+    plain = geometric_checks(src, tgt, transform_to_model_units(pair.T_target_source, src.frame, tgt.frame), 0.0375)
+    turned_checks = geometric_checks(turned, tgt, transform_to_model_units(pair.T_target_source, turned.frame,
+                                                                           tgt.frame), 0.0375)
+    assert turned_checks["overlap_src"] == pytest.approx(plain["overlap_src"], abs=1e-6)
+    assert plain["overlap_src"] > 0.3 and plain["normal_agreement"] > 0.8
+
+
+def test_the_checks_tell_the_truth_from_a_flip(runtime, tiny):
+    pair = tiny.pair_set.pairs[0]
+    src = runtime.encode(pair.load_source(), 0.025)
+    tgt = runtime.encode(pair.load_target(), 0.025)
+    right = transform_to_model_units(pair.T_target_source, src.frame, tgt.frame)
+    flipped = right @ make_transform(Rotation.from_euler("z", 180, degrees=True).as_matrix(), np.zeros(3))
+    good, bad = geometric_checks(src, tgt, right, 0.0375), geometric_checks(src, tgt, flipped, 0.0375)
+    assert good["overlap_src"] > 2 * bad["overlap_src"]
+    assert good["residual"] < bad["residual"] or bad["overlap_src"] == 0.0
+
+
+def test_exhaustive_search_refines_every_hypothesis_and_the_default_refines_few(runtime, tiny):
+    pair = tiny.pair_set.pairs[0]
+    src, tgt = pair.load_source(), pair.load_target()
+    every = runtime.register(src, tgt, RegistrationOptions(hypotheses=4, voxel_size=0.025), exhaustive=True)
+    assert [c.rotation_index for c in every.search.candidates][0] == 0
+    assert sorted(c.rotation_index for c in every.search.candidates) == [0, 1, 2, 3]
+    assert all(c.chain is not None for c in every.search.candidates)
+    few = runtime.register(src, tgt, RegistrationOptions(hypotheses=4, voxel_size=0.025))
+    assert sum(c.chain is not None for c in few.search.candidates) == 3  # the first + refine_top (2)
+    # without a calibration the most inliers win, and nothing claims to be registered
+    chosen = few.search.best
+    assert chosen.num_inliers == max(c.num_inliers for c in few.search.candidates if c.chain is not None)
+    assert few.registered is None and few.confidence is None
+    one = runtime.register(src, tgt, RegistrationOptions(hypotheses=1, voxel_size=0.025))
+    assert len(one.search.candidates) == 1
+
+
+def _calibration(**changes) -> Calibration:
+    model = LogisticModel(FEATURE_NAMES, (0.0,) * len(FEATURE_NAMES), (1.0,) * len(FEATURE_NAMES),
+                          (0.0,) * (len(FEATURE_NAMES) - 1) + (1.0,), 0.0)
+    calibration = Calibration(model, 0.6, 0.9, model, ScaleRange(60.0, 300.0, 800.0), {"hypotheses": 4,
+                                                                                     "refine_top": 1})
+    return dataclasses.replace(calibration, **changes)
+
+
+def test_calibration_round_trips_and_refuses_bad_files(tmp_path):
+    calibration = _calibration()
+    assert Calibration.from_dict(json.loads(json.dumps(calibration.to_dict()))) == calibration
+    features = dict.fromkeys(FEATURE_NAMES, 0.0)
+    assert calibration.confidence({**features, "feature_agreement": 3.0}) > calibration.confidence(features)
+    with pytest.raises(CalibrationError, match="unknown verification features"):
+        LogisticModel(("magic",), (0.0,), (1.0,), (1.0,), 0.0)
+    broken = calibration.to_dict()
+    broken["verdict"]["scale"][0] = 0.0
+    with pytest.raises(CalibrationError, match="positive"):
+        Calibration.from_dict(broken)
+    with pytest.raises(CalibrationError, match="format"):
+        Calibration.from_dict({**calibration.to_dict(), "format": 99})
+
+
+def test_a_bundle_with_a_calibration_verifies_it_and_gives_a_verdict(tiny, tmp_path):
+    import shutil
+
+    bundle = tmp_path / "calibrated"
+    shutil.copytree(tiny.dir, bundle)
+    (bundle / "calibration.json").write_text(json.dumps(_calibration().to_dict()))
+    manifest = load_manifest(bundle)
+    files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
+    write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
+    runtime = Runtime.load(bundle)
+    pair = tiny.pair_set.pairs[0]
+    result = runtime.register(pair.load_source(), pair.load_target())
+    assert result.confidence is not None and isinstance(result.registered, bool)
+    assert result.registered == (result.confidence >= 0.6)
+    assert len(result.search.candidates) <= 4  # the calibration's default hypotheses
+    payload = result.to_dict()
+    assert payload["registered"] == result.registered and payload["scale"]["strategy"].startswith("auto")
+    # an edited calibration is caught like an edited graph
+    (bundle / "calibration.json").write_text(json.dumps(_calibration(registered_threshold=0.0).to_dict()))
+    with pytest.raises(BundleError, match="calibration.json is corrupt"):
+        Runtime.load(bundle)
+
+
+def test_automatic_scale_keeps_units_exact_fits_objects_and_refuses_what_no_scale_suits(runtime, scene):
+    preprocess, cap = runtime.manifest.preprocess, 1200
+    scale_range = ScaleRange(low=40.0, median=200.0, high=900.0)
+    metres = choose_voxel(scene, scene[::2], preprocess, cap, scale_range)
+    millimetres = choose_voxel(scene * 1000, scene[::2] * 1000, preprocess, cap, scale_range)
+    assert metres.strategy == "auto-units" and metres.voxel_size == pytest.approx(0.025)
+    assert millimetres.voxel_size == pytest.approx(25.0)
+    # a 60 cm object: no power of ten of 2.5 cm gives the trained counts, so the voxel is fitted
+    small = choose_voxel(scene * 0.2, scene[::2] * 0.2, preprocess, cap, scale_range)
+    assert small.strategy == "auto-fitted" and 0.0025 < small.voxel_size < 0.025
+    assert max(small.superpoints) == pytest.approx(200, rel=0.25)
+    # a given voxel too fine for the cap is coarsened until both clouds fit
+    fine = choose_voxel(scene, scene, preprocess, 100, scale_range, voxel_size=0.002)
+    assert fine.strategy == "coarsened" and max(fine.superpoints) <= 100 and fine.voxel_size > 0.002
+    sparse = np.random.default_rng(0).uniform(-1, 1, size=(30, 3))
+    with pytest.raises(ScaleError, match="no scale suits"):
+        choose_voxel(sparse, scene, preprocess, cap, scale_range)
+    with pytest.raises(ValueError, match="not both"):
+        choose_voxel(scene, scene, preprocess, cap, scale_range, voxel_size=0.02, unit_scale=1.0)
+
+
+def test_hypotheses_option_is_checked():
+    with pytest.raises(ValueError, match="1..24"):
+        RegistrationOptions(hypotheses=0)
+    with pytest.raises(ValueError, match="not both"):
+        RegistrationOptions(voxel_size=0.01, unit_scale=1.0)
