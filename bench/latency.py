@@ -11,8 +11,10 @@ poses) and sampled at 2.5 cm, which gives about 20k points. Every method runs on
 pair, so a change in machine load hits all of them alike; the table gives medians and the ratio
 to the first method, and for chains the mean number of steps run (they stop early once a step no
 longer moves the estimate). Methods whose models are missing are skipped with the reason; `amr-onnx-K@T` runs the bundle
-with T onnxruntime threads (both cores: T = 2), and `amr-onnx-K[@T]=DIR` runs the bundle in DIR instead of
---bundle (an older bundle beside the new one, in the same run).
+with T onnxruntime threads (both cores: T = 2), `amr-onnx-K[@T]=DIR` runs the bundle in DIR instead of
+--bundle (an older bundle beside the new one, in the same run), and `amr-onnx-K:hN` tries at most N
+hypotheses (`amr-onnx-5:h1` is the single chain of before the hypothesis search).
+--offset skips that many pairs first (to time pairs other than the first ones).
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", type=Path, help="torch base checkpoint (default: the export default)")
     parser.add_argument("--steps-dir", type=Path, help="torch step models (default: the export default)")
     parser.add_argument("--num-pairs", type=int, default=5)
+    parser.add_argument("--offset", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--methods", default="amr-onnx-5,amr-onnx-1,amr-onnx-0,amr-5,amr-base,fpfh-ransac-icp")
     args = parser.parse_args()
@@ -69,12 +72,17 @@ def main() -> None:
         # NAME@T runs an onnx method with T intra-op threads (its sessions' own setting; torch's
         # thread count is process-wide, so torch methods all use --threads)
         head, _, bundle = spec.partition("=")
+        head, _, hypotheses = head.partition(":h")
         name, _, threads = head.partition("@")
         if (threads or bundle) and not name.startswith("amr-onnx"):
             raise SystemExit(f"{spec}: only amr-onnx-K methods take a per-method thread count or bundle")
         threads = int(threads) if threads else args.threads
         extra = {"bundle": bundle or str(args.bundle), "threads": threads} if name.startswith("amr-onnx") else (
             dict(torch_extra) if name.startswith(("amr-", "peal-")) else {})
+        if hypotheses:
+            if not name.startswith("amr-onnx"):
+                raise SystemExit(f"{spec}: only amr-onnx-K methods take a number of hypotheses")
+            extra["hypotheses"] = int(hypotheses)
         try:
             methods[spec] = build_method(name, MethodOptions(voxel_size=0.025, extra=extra))
         except Exception as exc:  # a missing bundle or checkpoint skips the method, with the reason
@@ -83,7 +91,7 @@ def main() -> None:
     rmse: dict[str, list[float]] = {name: [] for name in methods}
     steps: dict[str, list[int]] = {name: [] for name in methods}
     sizes = []
-    for pair in pair_set.pairs[: args.num_pairs]:
+    for pair in pair_set.pairs[args.offset: args.offset + args.num_pairs]:
         src = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
         tgt = merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025)
         sizes += [len(src), len(tgt)]
@@ -100,14 +108,16 @@ def main() -> None:
         return
     first = next(iter(times))
     width = max(18, *(len(name) for name in times))
-    print(f"{'method':<{width}} {'median s':>9} {'min s':>7} {'max s':>7} {'x ' + first:>16} {'RR (RMSE<0.2)':>14} {'steps':>6}")
+    print(f"{'method':<{width}} {'median s':>9} {'mean s':>7} {'min s':>7} {'max s':>7} {'x ' + first:>16} "
+          f"{'mean x':>7} {'RR (RMSE<0.2)':>14} {'steps':>6}")
     reference = statistics.median(times[first])
+    reference_mean = statistics.mean(times[first])
     for name, values in times.items():
-        median = statistics.median(values)
+        median, mean = statistics.median(values), statistics.mean(values)
         success = np.mean(np.array(rmse[name]) < 0.2)
         mean_steps = f"{np.mean(steps[name]):.1f}" if steps[name] else "-"
-        print(f"{name:<{width}} {median:>9.2f} {min(values):>7.2f} {max(values):>7.2f} {median / reference:>16.2f} "
-              f"{success:>14.0%} {mean_steps:>6}")
+        print(f"{name:<{width}} {median:>9.2f} {mean:>7.2f} {min(values):>7.2f} {max(values):>7.2f} "
+              f"{median / reference:>16.2f} {mean / reference_mean:>7.2f} {success:>14.0%} {mean_steps:>6}")
 
 
 if __name__ == "__main__":

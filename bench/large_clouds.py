@@ -1,0 +1,113 @@
+"""Large scans through the shipped runtime with default options: RR, time, scale strategy and
+peak memory, one fresh process per pair.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/large_clouds.py --pairs data/benchmarks/synth-match/test \
+        [--scenes 8] [--points 500000] [--bundle models/indoor]
+
+Each pair is one synthetic scene of several rooms: the source is the union of the first ~60% of
+its fragments, the target the union of the last ~60% (so they share the middle), each in the
+scene frame and densified with jittered copies (2 mm) to --points points; the source is then
+moved by a seeded random rigid transform. At 2.5 cm such clouds have several times the bundle's
+superpoint limit, which the runtime used to refuse.
+Success: RMSE < 0.2 m under the truth (the 3DMatch criterion); the peak is the process's VmHWM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def peak_rss_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmHWM in /proc/self/status")
+
+
+def scene_pair(root: Path, scene: str, fragments: dict, points: int, seed: int):
+    from service.geometry import apply, grid_subsample, invert, random_transform
+
+    frames = sorted((m["fragment"], k) for k, m in fragments.items() if m["scene"] == scene)
+    count = len(frames)
+    cut = max(2, int(round(0.6 * count)))
+
+    def union(selected) -> np.ndarray:
+        clouds = [apply(np.array(fragments[k]["pose_in_scene"]), np.load(root / k)) for _, k in selected]
+        merged = grid_subsample(np.concatenate(clouds), 0.01)
+        rng = np.random.default_rng(seed)
+        copies = int(np.ceil(points / len(merged)))
+        dense = np.repeat(merged, copies, axis=0)[:points]
+        return dense + rng.normal(scale=0.002, size=dense.shape)
+
+    src_world, tgt = union(frames[:cut]), union(frames[count - cut:])
+    truth = random_transform(np.random.default_rng(seed), 180.0, 2.0)
+    return apply(invert(truth), src_world), tgt, truth
+
+
+def run_child(args) -> dict:
+    from service.geometry import registration_rmse, relative_rotation_error
+    from service.io.pairsets import load_pair_set
+    from service.runtime.runtime import Runtime
+
+    pair_set = load_pair_set(args.pairs)
+    fragments = json.loads((pair_set.root / "fragments.json").read_text())
+    fragments = fragments.get("fragments", fragments)
+    src, tgt, truth = scene_pair(pair_set.root, args.child, fragments, args.points, args.seed)
+    runtime = Runtime.load(args.bundle)
+    start = time.perf_counter()
+    result = runtime.register(src, tgt)
+    seconds = time.perf_counter() - start
+    sample = src[np.random.default_rng(0).choice(len(src), 20000, replace=False)]
+    rmse = registration_rmse(sample, result.transform, truth)
+    return {"scene": args.child, "points": [len(src), len(tgt)], "strategy": result.scale.strategy,
+            "voxel": result.scale.voxel_size, "superpoints": list(result.scale.superpoints),
+            "rre_deg": float(relative_rotation_error(result.transform, truth)), "rmse": float(rmse),
+            "success": bool(rmse < 0.2), "registered": result.registered, "seconds": seconds,
+            "peak_mib": peak_rss_mib()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pairs", type=Path, required=True, help="a synthetic pair set with fragments.json")
+    parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
+    parser.add_argument("--scenes", type=int, default=8)
+    parser.add_argument("--points", type=int, default=500_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(run_child(args)))
+        return
+    fragments = json.loads((args.pairs / "fragments.json").read_text())
+    fragments = fragments.get("fragments", fragments)
+    scenes = sorted({m["scene"] for m in fragments.values()})[: args.scenes]
+    rows = []
+    for index, scene in enumerate(scenes):
+        out = subprocess.run([sys.executable, __file__, "--pairs", str(args.pairs), "--bundle", str(args.bundle),
+                              "--points", str(args.points), "--seed", str(args.seed + index), "--child", scene],
+                             capture_output=True, text=True)
+        if out.returncode != 0:
+            print(f"{scene}: failed (exit {out.returncode}): {out.stderr.strip()[-400:]}", flush=True)
+            continue
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if rows:
+        print(f"RR={np.mean([r['success'] for r in rows]):.3f} n={len(rows)} "
+              f"median_s={np.median([r['seconds'] for r in rows]):.2f} "
+              f"max_peak_mib={max(r['peak_mib'] for r in rows):.0f} "
+              f"registered={sum(bool(r['registered']) for r in rows)} "
+              f"registered_wrong={sum(bool(r['registered']) and not r['success'] for r in rows)}")
+
+
+if __name__ == "__main__":
+    main()
