@@ -190,7 +190,7 @@ def install(args) -> None:
     import dataclasses
 
     bundle = Path(args.bundle)
-    manifest = load_manifest(bundle)
+    manifest = load_manifest(bundle, verify=False)  # the calibration is the file being replaced
     Calibration.load(bundle / "calibration.json")  # refuse to install a file the runtime cannot read
     files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
     write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))

@@ -3,7 +3,8 @@ amr-onnx-K (one or more parts of the same runs, merged):
 
     python bench/hypotheses_report.py --runs runs/s8/eval/lomatch_*.json [--plot docs/img/reliability.png]
 
-Per run group: RR of the returned result (the primary family), the oracle over the candidates
+Per run group: RR of the returned result (the primary family), of the first candidate alone
+(the single chain of before the search: the caller's prior or the base's, refined), the oracle over the candidates
 that were refined (any of them right, RMSE < 0.2 m scaled by the run's threshold scale) and over
 the screened priors, the chains and seconds per pair, and `registered`'s precision and recall
 (and how many pairs came back registered while more than 15 degrees off). --plot draws the
@@ -41,7 +42,7 @@ def report(group: dict) -> dict:
     scale = run["options"]["threshold_scale"]
     pairs = {p.id: p for p in load_pair_set(run["pairs"]).pairs}
     voxel = run["options"]["voxel_size"] or DEFAULT_VOXEL
-    stats = {"pairs": len(rows), "rr": 0, "oracle_refined": 0, "oracle_screened": 0, "chains": 0, "seconds": [],
+    stats = {"pairs": len(rows), "rr": 0, "first_rr": 0, "oracle_refined": 0, "oracle_screened": 0, "chains": 0, "seconds": [],
              "registered": 0, "registered_right": 0, "right": 0, "registered_over_15deg": 0}
     for row in rows:
         right = bool(row["success"][primary])
@@ -61,6 +62,7 @@ def report(group: dict) -> dict:
         if not candidates:
             stats["oracle_refined"] += right
             stats["oracle_screened"] += right
+            stats["first_rr"] += right
             continue
         # the eval's rotated source folds into the truth: recover it from the row's own error
         truth = np.array(row["_truth"])
@@ -68,6 +70,7 @@ def report(group: dict) -> dict:
         limit = 0.2 * scale
         refined = [c["transform"] for c in candidates if c["refined"]]
         screened = [c["transform"] if c["screen_transform"] is None else c["screen_transform"] for c in candidates]
+        stats["first_rr"] += _right(sampled, candidates[0]["transform"], truth, limit)
         stats["oracle_refined"] += any(_right(sampled, t, truth, limit) for t in refined)
         stats["oracle_screened"] += any(_right(sampled, t, truth, limit) for t in screened)
     seconds = np.array(stats.pop("seconds"))
@@ -75,7 +78,7 @@ def report(group: dict) -> dict:
     precision = stats["registered_right"] / stats["registered"] if stats["registered"] else float("nan")
     recall = stats["registered_right"] / stats["right"] if stats["right"] else float("nan")
     return {"method": run["method"], "pairs_set": run["pairs"], "rotation": run["options"]["random_rotation_deg"],
-            "extra": run["options"]["extra"], "n": n, "rr": stats["rr"] / n,
+            "extra": run["options"]["extra"], "n": n, "rr": stats["rr"] / n, "first_rr": stats["first_rr"] / n,
             "oracle_refined": stats["oracle_refined"] / n, "oracle_screened": stats["oracle_screened"] / n,
             "chains_per_pair": stats["chains"] / n, "mean_s": float(seconds.mean()),
             "median_s": float(np.median(seconds)), "p90_s": float(np.percentile(seconds, 90)),

@@ -10,9 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from service.geometry import make_transform, relative_rotation_error, relative_translation_error
+from service.geometry import relative_rotation_error, relative_translation_error
 from service.io.errors import InvalidPointCloudError
 from service.runtime.bundle import DEFAULT_BUNDLE, load_manifest
 from service.runtime.runtime import RegistrationOptions, Runtime
@@ -94,27 +93,25 @@ def test_a_cloud_too_small_for_the_model_gets_a_clear_error(runtime):
     src, tgt, _ = load_example("synth_room")
     with pytest.raises(InvalidPointCloudError, match="at least 100"):
         runtime.register(src[:50], tgt)
-    # enough points to pass validation, but far too few for any scale to give superpoints like the
-    # model's: refused, never answered
-    sparse = np.random.default_rng(0).uniform(-1, 1, size=(150, 3))
+    # enough points to pass validation, but a 5 cm blob against a room: at the scale that suits
+    # the room it is a handful of superpoints, at any scale that suits it the room overflows
+    blob = np.random.default_rng(0).normal(scale=0.02, size=(200, 3))
     with pytest.raises(ScaleError, match="no scale suits"):
-        runtime.register(sparse, tgt)
+        runtime.register(blob, tgt)
 
 
 def test_a_wrong_first_hypothesis_is_overturned_by_verification(runtime):
-    src, tgt, truth = load_example("synth_room")
-    flipped = truth @ make_transform(Rotation.from_euler("z", 180, degrees=True).as_matrix(), np.zeros(3))
-    # the caller's init is 180 degrees off: the chain refines it faithfully into a wrong answer,
-    # which verification must reject and a rotation hypothesis must replace
-    result = runtime.register(src, tgt, RegistrationOptions(init=flipped))
+    # a real bunny pair on which the single chain returns an answer upside down
+    src, tgt, truth = load_example("bunny_flip")
+    single = runtime.register(src, tgt, RegistrationOptions(hypotheses=1))
+    assert relative_rotation_error(single.transform, truth) > 90.0
+    assert not single.registered and single.confidence < 0.1
+    result = runtime.register(src, tgt)
     first = result.search.candidates[0]
-    assert relative_rotation_error(first.chain.transform, truth) > 30.0
-    assert first.confidence < runtime.calibration.accept_threshold
-    assert result.search.chosen != 0
+    assert np.allclose(first.chain.transform, single.transform)  # the same chain comes first
+    assert result.search.chosen != 0 and result.search.best.rotation_index != 0
     assert relative_rotation_error(result.transform, truth) < 5.0
-    assert result.registered
-    single = runtime.register(src, tgt, RegistrationOptions(init=flipped, hypotheses=1))
-    assert relative_rotation_error(single.transform, truth) > 30.0 and not single.registered
+    assert result.registered and result.confidence > first.confidence
 
 
 def test_a_cloud_above_the_superpoint_cap_is_registered_within_the_memory_bound(tmp_path):
