@@ -198,7 +198,7 @@ def rewrite_model_card(directory: Path, results: Path) -> int:
     sha256 in the manifest; the graphs and the rest of the manifest are left as they are."""
     directory = Path(directory)
     manifest = load_manifest(directory)
-    (directory / CARD_NAME).write_text(render_model_card(manifest, Path(results)))
+    (directory / CARD_NAME).write_text(render_model_card(manifest, Path(results), directory))
     manifest.files[CARD_NAME] = sha256_of(directory / CARD_NAME)
     write_manifest(directory, manifest)
     load_manifest(directory)
@@ -206,8 +206,43 @@ def rewrite_model_card(directory: Path, results: Path) -> int:
     return 0
 
 
-def render_model_card(manifest: Manifest, results: Path | None) -> str:
-    """MODEL_CARD.md from the manifest's provenance and an optional measured-results section."""
+def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
+    """The card's section on the bundle's calibration (see service.runtime.verification)."""
+    lines = ["", "## Verification, `registered` and scale", ""]
+    if manifest.calibration is None or directory is None:
+        return lines + ["No calibration: `registered` and `confidence` are null, scale is metres unless given,"
+                        " and one chain runs per pair. Fit one on validation pairs with"
+                        " `bench/fit_verification.py` (collect, fit, install); it must be refitted after every"
+                        " re-export, since its features come from this model."]
+    from service.runtime.verification import Calibration
+
+    c = Calibration.load(Path(directory) / manifest.calibration)
+    p = c.provenance
+    replay = p.get("search_replay", {})
+    lines += [
+        f"- `{manifest.calibration}` (sha256 in the manifest), fitted {p.get('date', '?')} on"
+        f" {', '.join(p.get('fitted_on', []))} ({p.get('pairs', '?')} validation pairs, never test pairs):"
+        f" logistic models over {', '.join(c.verdict.features)}; label: {p.get('label', '?')}.",
+        f"- `registered` = confidence >= {c.registered_threshold:.3f}, chosen for"
+        f" {p.get('target_precision', 0):.0%} precision on those pairs (there: precision"
+        f" {p.get('registered_precision', float('nan')):.3f}, recall {p.get('registered_recall', float('nan')):.3f}).",
+        f"- Hypothesis search: up to {c.search.get('hypotheses')} source rotations (the tetrahedral group),"
+        f" screened by the base head and the screening model; the best {c.search.get('refine_top')} refined by"
+        f" the chain; a result at confidence >= {c.accept_threshold:g} ends the search. On the validation pairs:"
+        f" {replay.get('selected_rr', float('nan')):.1%} selected against"
+        f" {replay.get('oracle_rr', float('nan')):.1%} for the best of all hypotheses,"
+        f" {replay.get('chains_per_pair', float('nan')):.2f} chains a pair.",
+    ]
+    if c.scale_range is not None:
+        r = c.scale_range
+        lines.append(f"- Automatic scale aims for {r.low:.0f}-{r.high:.0f} superpoints a cloud (median {r.median:.0f}),"
+                     " the spread of the synthetic validation fragments at 2.5 cm, widened by half at each end.")
+    return lines
+
+
+def render_model_card(manifest: Manifest, results: Path | None, directory: Path | None = None) -> str:
+    """MODEL_CARD.md from the manifest's provenance, an optional measured-results section and, when
+    the bundle in `directory` has one, its calibration."""
     p = manifest.provenance
     base = p["base"]
     method = ("AMR (adaptive multi-step refinement: step model k refines at step k)" if manifest.mode == "amr" else
@@ -251,15 +286,18 @@ def render_model_card(manifest: Manifest, results: Path | None) -> str:
     lines += ["", "## Export parity (torch vs onnxruntime)", ""]
     for key, value in p.get("parity", {}).items():
         lines.append(f"- {key}: {value:.3g}" if isinstance(value, float) else f"- {key}: {value}")
+    lines += _calibration_lines(manifest, directory)
     lines += ["", "## Measured results", ""]
     lines += [results.read_text().strip()] if results else ["See docs/RESULTS.md for the measured tables."]
     lines += ["", "## Limits", "",
               "- Trained only on synthetic indoor scans; transfer to real sensors is measured in docs/RESULTS.md,"
               " not assumed.",
-              f"- Clouds above {manifest.limits.max_points} points or {manifest.limits.max_superpoints} superpoints"
-              " are refused (the transformer's pairwise embedding grows with the square of the superpoints).",
-              "- The returned quality figures (inlier ratio, estimated overlap) are the way to detect a failed"
-              " registration; there is no calibrated confidence.", ""]
+              f"- Clouds above {manifest.limits.max_points} points are refused. Above"
+              f" {manifest.limits.max_superpoints} superpoints (the transformer's pairwise embedding grows with their"
+              " square) the scale is coarsened until both clouds fit, which loses detail on very large scans.",
+              "- `registered` is calibrated on synthetic pairs; its precision on real scans is measured in"
+              " docs/RESULTS.md, not guaranteed. The step models were trained on pairs in their native relative"
+              " poses only.", ""]
     return "\n".join(lines)
 
 

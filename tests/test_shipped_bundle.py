@@ -151,3 +151,37 @@ def test_a_cloud_above_the_superpoint_cap_is_registered_within_the_memory_bound(
     assert report["strategy"] in ("auto-fitted", "auto-units") and max(report["superpoints"]) <= 1200
     assert report["rre"] < 5.0
     assert report["peak_mb"] < 2048
+
+
+def test_the_verdict_reaches_the_cli_json_and_the_batch_summary(tmp_path):
+    import json
+    import shutil
+
+    from service.cli import main
+    from service.runtime.batch import run_batch
+
+    folder = EXAMPLES / "bunny_flip"
+    out = tmp_path / "result.json"
+    assert main(["register", str(folder / "source.npy"), str(folder / "target.npy"), "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    truth = np.loadtxt(folder / "T_target_source.txt")
+    assert result["registered"] is True and result["confidence"] > 0.5
+    assert result["hypotheses"]["chosen"] != 0 and result["scale"]["strategy"].startswith("auto")
+    assert relative_rotation_error(np.array(result["transform"]), truth) < 5.0
+    single = tmp_path / "single.json"
+    assert main(["register", str(folder / "source.npy"), str(folder / "target.npy"), "--hypotheses", "1",
+                 "--out", str(single)]) == 0
+    assert json.loads(single.read_text())["registered"] is False
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(folder / "source.npy", scans / "a_top3.npy")
+    shutil.copy(folder / "target.npy", scans / "b_bun090.npy")
+    summary = run_batch(scans, tmp_path / "batch.jsonl", options=RegistrationOptions(hypotheses=1))
+    assert summary.done == 1 and summary.registered == 0 and summary.not_registered_pairs == ["a_top3.npy->b_bun090.npy"]
+    assert summary.scale["strategy"].startswith("auto")
+    again = run_batch(scans, tmp_path / "batch2.jsonl")
+    assert again.registered == 1 and again.not_registered == 0
+    record = json.loads((tmp_path / "batch2.jsonl").read_text().splitlines()[0])
+    assert record["registered"] is True
+    assert relative_rotation_error(np.array(record["transform"]), truth) < 5.0
