@@ -215,8 +215,10 @@ def test_a_peal_bundle_applies_its_one_step_model_every_step_like_torch(tiny_bun
     assert manifest.schedule(3) == (1, 1, 1)
     card = (tmp_path / "peal" / "MODEL_CARD.md").read_text()
     assert "PEAL-style" in card and "`step_1.onnx` (the step model, run at each of the K = 3 steps" in card
-    with pytest.raises(ValueError, match="steps must be >= 0"):
+    with pytest.raises(ValueError, match=r"steps must be in 0\.\.32"):
         manifest.schedule(-1)
+    with pytest.raises(ValueError, match=r"steps must be in 0\.\.32"):
+        manifest.schedule(400_000_000)  # refused before a schedule of that length is built
 
     base, _ = load_base(tiny_bundle.base_path)
     heads, _ = load_step_heads(tmp_path / "steps", "peal")

@@ -18,6 +18,7 @@ from pydantic import (
 )
 
 from service.io.pairsets import check_transform
+from service.runtime.bundle import MAX_STEPS
 from service.runtime.hypotheses import MAX_HYPOTHESES
 from service.runtime.runtime import RegistrationOptions
 
@@ -58,7 +59,7 @@ class RegistrationParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    steps: int | None = Field(None, ge=0, description="refinement steps K; default the model's (see "
+    steps: int | None = Field(None, ge=0, le=MAX_STEPS, description="refinement steps K; default the model's (see "
                               "/v2/models/{name}); 0 gives the base estimate alone")
     voxel_size: float | None = Field(None, gt=0, allow_inf_nan=False,
                                      description="the data's equivalent of the model's 2.5 cm reference "

@@ -34,6 +34,7 @@ from .chain import ChainConfig
 # 4x faster than codes.onnx; the graph is gone.
 FORMAT_VERSION = 3
 MANIFEST_NAME = "manifest.json"
+MAX_STEPS = 32
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "indoor"
 
 
@@ -96,9 +97,10 @@ class Manifest:
         return len(self.steps) - 1  # steps[0] is the base head
 
     def schedule(self, steps: int) -> tuple[int, ...]:
-        """The step models run for `steps` refinement steps."""
-        if steps < 0:
-            raise ValueError(f"steps must be >= 0, got {steps}")
+        """The step models run for `steps` refinement steps (at most MAX_STEPS: a chain converges
+        in a few, and an unbounded count would let one request allocate without limit)."""
+        if not 0 <= steps <= MAX_STEPS:
+            raise ValueError(f"steps must be in 0..{MAX_STEPS}, got {steps}")
         if self.mode == "peal":
             return (1,) * steps if self.num_step_models else ()
         if steps > self.num_step_models:

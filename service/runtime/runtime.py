@@ -8,6 +8,7 @@ classical refinement -> result.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,12 @@ from .scale import ScaleChoice, choose_voxel
 from .verification import Calibration, CalibrationError
 
 REFINE_METHODS = ("icp", "gicp")
+OVERFLOW_RETRIES = 3
+OVERFLOW_COARSENING = 1.15
+
+
+class TooManySuperpointsError(InvalidPointCloudError):
+    """A cloud has more superpoints at the chosen scale than the bundle admits."""
 
 
 @dataclass(frozen=True)
@@ -140,7 +147,7 @@ class Runtime:
         cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size)
         limit = self.manifest.limits.max_superpoints
         if len(cloud.points_c) > limit:
-            raise InvalidPointCloudError(
+            raise TooManySuperpointsError(
                 f"{name}: {len(cloud.points_c)} superpoints at this scale, above the bundle's limit of {limit}; "
                 "the cloud is too large in model units: check voxel_size / unit_scale, or crop it"
             )
@@ -196,8 +203,18 @@ class Runtime:
         src_points = self.check_cloud(src_points, "source")
         tgt_points = self.check_cloud(tgt_points, "target")
         scale = self.choose_scale(src_points, tgt_points, options)
-        src = self.encode(src_points, scale.voxel_size, "source", validated=True)
-        tgt = self.encode(tgt_points, scale.voxel_size, "target", validated=True)
+        for attempt in range(OVERFLOW_RETRIES + 1):
+            try:
+                src = self.encode(src_points, scale.voxel_size, "source", validated=True)
+                tgt = self.encode(tgt_points, scale.voxel_size, "target", validated=True)
+                break
+            except TooManySuperpointsError:
+                # the scale was chosen on a sample of the points; the full cloud has a few more
+                if attempt == OVERFLOW_RETRIES:
+                    raise
+                scale = ScaleChoice(scale.voxel_size * OVERFLOW_COARSENING, "coarsened", scale.superpoints)
+        # report what the network saw (the choice counted on a sample of at most 100k points)
+        scale = dataclasses.replace(scale, superpoints=(len(src.points_c), len(tgt.points_c)))
         timings = {"encode_s": time.perf_counter() - start}
         result = self.register_encoded(src, tgt, options, src_points, tgt_points, timings, scale, exhaustive)
         result.timings["total_s"] = time.perf_counter() - start

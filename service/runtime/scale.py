@@ -36,8 +36,9 @@ from .verification import ScaleRange
 # Counting runs on at most this many points a cloud: the coarse grid's cells are far larger than
 # the point spacing, so a seeded random subset counts them to within a few percent.
 COUNT_SAMPLE = 100_000
-UNIT_POWERS = range(-4, 6)
-FIT_ITERATIONS = 30
+UNIT_POWERS = range(-6, 7)
+# bisection steps in log voxel: 14 halvings of the search range give the voxel to well under 1%
+FIT_ITERATIONS = 14
 
 
 class ScaleError(InvalidPointCloudError):
@@ -90,6 +91,35 @@ def _fit_voxel(samples: tuple[np.ndarray, np.ndarray], target: float, preprocess
     return math.exp(hi)
 
 
+def _unit_voxel(counts, scale_range: ScaleRange, max_superpoints: int) -> tuple[float, tuple[int, int]] | None:
+    """The power of ten of the metric voxel that puts both counts in the trained range (the one
+    nearest the median when two do), walking from metres towards the counts' side: the counts
+    fall as the voxel grows, so a few counts find it. None when none does."""
+    high = min(scale_range.high, max_superpoints)
+    seen: dict[int, tuple[int, int]] = {}
+
+    def at(power: int) -> tuple[int, int]:
+        if power not in seen:
+            seen[power] = counts(REFERENCE_VOXEL * 10.0**power)
+        return seen[power]
+
+    def fits(power: int) -> bool:
+        low_count, high_count = min(at(power)), max(at(power))
+        return scale_range.low <= low_count and high_count <= high
+
+    power, direction = 0, 0
+    while power in UNIT_POWERS and not fits(power):
+        step = 1 if max(at(power)) > high else -1  # too many superpoints: a coarser voxel
+        if direction and step != direction:
+            return None  # the counts jumped over the range: no power of ten fits
+        direction, power = step, power + step
+    if power not in UNIT_POWERS:
+        return None
+    fitting = [p for p in (power - 1, power, power + 1) if p in UNIT_POWERS and fits(p)]
+    best = min(fitting, key=lambda p: abs(math.log(math.sqrt(at(p)[0] * at(p)[1]) / scale_range.median)))
+    return REFERENCE_VOXEL * 10.0**best, at(best)
+
+
 def _extent(sample: np.ndarray) -> float:
     return float(np.ptp(sample, axis=0).max()) or 1.0
 
@@ -125,16 +155,9 @@ def choose_voxel(src_points: np.ndarray, tgt_points: np.ndarray, preprocess: Pre
         voxel = _fit_voxel(samples, 0.95 * max_superpoints, preprocess, given, max(extent, given * 2))
         return ScaleChoice(voxel, "coarsened", counts(voxel))
 
-    fitting = []
-    for power in UNIT_POWERS:
-        voxel = REFERENCE_VOXEL * 10.0**power
-        at_voxel = counts(voxel)
-        if scale_range.low <= min(at_voxel) and max(at_voxel) <= min(scale_range.high, max_superpoints):
-            fitting.append((abs(math.log(math.sqrt(at_voxel[0] * at_voxel[1]) / scale_range.median)), voxel,
-                            at_voxel))
-    if fitting:
-        _, voxel, at_voxel = min(fitting)
-        return ScaleChoice(voxel, "auto-units", at_voxel)
+    units = _unit_voxel(counts, scale_range, max_superpoints)
+    if units is not None:
+        return ScaleChoice(units[0], "auto-units", units[1])
 
     extent = max(_extent(s) for s in samples)
     target = min(scale_range.median, 0.95 * max_superpoints)
