@@ -3,10 +3,11 @@
     # 1. every hypothesis of every validation pair, refined, with its features and its label
     python bench/fit_verification.py collect --pairs data/benchmarks/synth-lomatch/val \
         --out runs/s8/verif_lomatch_val.jsonl [--hypotheses 12] [--part 0/2]
-    # 2. the logistic model, the thresholds, the search defaults and the scale range
-    python bench/fit_verification.py fit --records runs/s8/verif_*_val.jsonl \
+    # 2. the logistic models, the thresholds, the search defaults and the scale range (--returned:
+    #    default-search runs on further validation pairs, for the flag behind `registered`)
+    python bench/fit_verification.py fit --records runs/s8/verif_*_val_*.jsonl \
         --scale-from data/benchmarks/synth-lomatch/val data/benchmarks/synth-match/val \
-        --out models/indoor/calibration.json
+        --returned runs/s8/eval_val_lo_extra.json --out models/indoor/calibration.json
     # 3. the bundle lists it (sha256 in the manifest)
     python bench/fit_verification.py install --bundle models/indoor
 
@@ -80,16 +81,16 @@ def _records(paths: list[str]) -> list[dict]:
 
 
 def replay(records: list[dict], calibration: Calibration, hypotheses: int, refine_top: int,
-           accept: float | None) -> tuple[dict, list[tuple[float, bool]]]:
-    """Replays the runtime's search policy on exhaustive records: (summary, [(confidence, right)]
-    of the returned result per pair)."""
+           accept: float | None) -> tuple[dict, list[dict]]:
+    """Replays the runtime's search policy on exhaustive records: (summary, the returned candidate
+    of each pair)."""
     successes = oracle = chains = screens = 0
     returned = []
     for record in records:
         candidates = record["candidates"]
         first = candidates[0]
         pool = [first]
-        if hypotheses > 1 and not (accept is not None and calibration.confidence(first["features"]) >= accept):
+        if hypotheses > 1 and not (accept is not None and calibration.candidate_score(first["features"]) >= accept):
             screened = [c for c in candidates[1:] if c["rotation_index"] < hypotheses]
             screens += len(screened)
             screen = calibration.screen
@@ -97,12 +98,12 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
                                            c["screen_inliers"] or 0), c["rotation_index"]))
             for candidate in screened[:refine_top]:
                 pool.append(candidate)
-                if accept is not None and calibration.confidence(candidate["features"]) >= accept:
+                if accept is not None and calibration.candidate_score(candidate["features"]) >= accept:
                     break
         chains += len(pool)
-        chosen = max(pool, key=lambda c: (calibration.confidence(c["features"]), c["num_inliers"]))
+        chosen = max(pool, key=lambda c: (calibration.candidate_score(c["features"]), c["num_inliers"]))
         successes += chosen["label"]
-        returned.append((calibration.confidence(chosen["features"]), bool(chosen["label"])))
+        returned.append(chosen)
         oracle += any(c["label"] for c in candidates if c["rotation_index"] < hypotheses)
     n = len(records)
     return ({"hypotheses": hypotheses, "refine_top": refine_top, "accept": accept, "selected_rr": successes / n,
@@ -110,28 +111,49 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
             returned)
 
 
-def _logistic(rows: list[dict], key: str) -> LogisticModel:
+def _logistic(rows: list[dict], key: str, cross_validate: bool = False) -> tuple[LogisticModel, np.ndarray | None]:
+    """A logistic model of rows' labels over their `key` features; with cross_validate, also the
+    10-fold out-of-fold probabilities of the rows (to choose a threshold on unseen rows)."""
     from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import StratifiedKFold, cross_val_predict
 
     features = np.array([[c[key][name] for name in FEATURE_NAMES] for c in rows])
     labels = np.array([c["label"] for c in rows], dtype=int)
     mean, scale = features.mean(axis=0), features.std(axis=0)
     scale[scale < 1e-9] = 1.0
-    model = LogisticRegression(C=1.0, max_iter=1000).fit((features - mean) / scale, labels)
-    print(f"{key}: {len(rows)} candidates, {labels.mean():.1%} right; weights "
+    standardised = (features - mean) / scale
+    model = LogisticRegression(C=1.0, max_iter=1000).fit(standardised, labels)
+    print(f"{key}: {len(rows)} rows, {labels.mean():.1%} right; weights "
           + ", ".join(f"{n} {w:+.2f}" for n, w in zip(FEATURE_NAMES, model.coef_[0], strict=True)))
-    return LogisticModel(FEATURE_NAMES, tuple(mean), tuple(scale), tuple(model.coef_[0]), float(model.intercept_[0]))
+    held_out = None
+    if cross_validate:
+        held_out = cross_val_predict(LogisticRegression(C=1.0, max_iter=1000), standardised, labels,
+                                     cv=StratifiedKFold(10, shuffle=True, random_state=0), method="predict_proba")[:, 1]
+    model = LogisticModel(FEATURE_NAMES, tuple(mean), tuple(scale), tuple(model.coef_[0]), float(model.intercept_[0]))
+    return model, held_out
 
 
-def registered_threshold(returned: list[tuple[float, bool]]) -> float:
-    """The lowest confidence threshold at which the returned results called registered are right
-    at least TARGET_PRECISION of the time, and stay so at every higher threshold."""
-    confidences = np.array([c for c, _ in returned])
-    right = np.array([r for _, r in returned])
+def returned_rows(paths: list[str]) -> list[dict]:
+    """The returned result of each pair of `amr eval --out` runs of amr-onnx-K with the default
+    search (on further validation pairs), as {features, label} rows."""
+    rows = []
+    for path in paths:
+        run = json.loads(Path(path).read_text())
+        primary = run["summary"]["primary"]
+        for row in run["rows"]:
+            search = (row.get("info") or {}).get("hypotheses")
+            if search:
+                chosen = search["candidates"][search["chosen"]]
+                rows.append({"features": chosen["features"], "label": bool(row["success"][primary])})
+    return rows
+
+
+def registered_threshold(confidences: np.ndarray, right: np.ndarray) -> float:
+    """The lowest confidence threshold at which the results called registered are right at least
+    TARGET_PRECISION of the time, and stay so at every higher threshold."""
     threshold = 1.0
     for t in np.sort(np.unique(confidences))[::-1]:
-        kept = confidences >= t
-        if right[kept].mean() < TARGET_PRECISION:
+        if right[confidences >= t].mean() < TARGET_PRECISION:
             break
         threshold = float(t)
     return threshold
@@ -154,14 +176,12 @@ def scale_range(folders: list[str], manifest) -> ScaleRange:
 
 
 def fit(args) -> None:
-    manifest = load_manifest(args.bundle)
+    manifest = load_manifest(args.bundle, verify=False)
     records = _records(args.records)
-    verdict = _logistic([c for r in records for c in r["candidates"] if c["features"]], "features")
-    screen = _logistic([c for r in records for c in r["candidates"] if c.get("screen_features")], "screen_features")
-    provenance = {"fitted_on": sorted({r["set"] for r in records}), "pairs": len(records),
-                  "label": f"RMSE < {SUCCESS_RMSE} m under the ground truth", "target_precision": TARGET_PRECISION,
-                  "date": time.strftime("%Y-%m-%d")}
-    probe = Calibration(verdict, 0.5, 0.5, screen)
+    verdict, _ = _logistic([c for r in records for c in r["candidates"] if c["features"]], "features")
+    screen, _ = _logistic([c for r in records for c in r["candidates"] if c.get("screen_features")],
+                          "screen_features")
+    probe = Calibration(verdict, 0.5, args.accept, screen)
     for n in (1, 4, 8, 12):
         for m in (1, 2, 3, 4):
             for a in (0.8, 0.9, 0.95, None):
@@ -169,16 +189,24 @@ def fit(args) -> None:
                     continue
                 print(json.dumps(replay(records, probe, n, m, a)[0]))
     summary, returned = replay(records, probe, args.hypotheses, args.refine_top, args.accept)
-    threshold = registered_threshold(returned)
-    confidences = np.array([c for c, _ in returned])
-    right = np.array([r for _, r in returned])
-    kept = confidences >= threshold
     print(f"policy {json.dumps(summary)}")
-    print(f"registered threshold {threshold:.3f}: precision {right[kept].mean():.3f}, recall "
-          f"{kept[right].mean():.3f} over {len(records)} validation pairs")
-    provenance.update(search_replay=summary, registered_precision=float(right[kept].mean()),
-                      registered_recall=float(kept[right].mean()))
-    result = Calibration(verdict, threshold, args.accept, screen,
+    # the flag: P(right) of what the search returns, on the replayed pairs and the further
+    # validation runs; its threshold is chosen on out-of-fold probabilities, rows it was not fitted on
+    flag_rows = [{"features": c["features"], "label": bool(c["label"])} for c in returned]
+    flag_rows += returned_rows(args.returned)
+    flag, held_out = _logistic(flag_rows, "features", cross_validate=True)
+    right = np.array([r["label"] for r in flag_rows])
+    threshold = registered_threshold(held_out, right)
+    kept = held_out >= threshold
+    precision, recall = float(right[kept].mean()), float(kept[right].mean())
+    print(f"registered threshold {threshold:.3f}: out-of-fold precision {precision:.3f}, recall {recall:.3f} "
+          f"over {len(flag_rows)} validation results")
+    provenance = {"fitted_on": sorted({r["set"] for r in records}) + [str(p) for p in args.returned],
+                  "pairs": len(records), "flag_rows": len(flag_rows),
+                  "label": f"RMSE < {SUCCESS_RMSE} m under the ground truth", "target_precision": TARGET_PRECISION,
+                  "date": time.strftime("%Y-%m-%d"), "search_replay": summary,
+                  "registered_precision": precision, "registered_recall": recall}
+    result = Calibration(verdict, threshold, args.accept, screen, flag,
                          scale_range(args.scale_from, manifest) if args.scale_from else None,
                          {"hypotheses": args.hypotheses, "refine_top": args.refine_top}, provenance)
     write_atomically(Path(args.out), (json.dumps(result.to_dict(), indent=1) + "\n").encode())
@@ -210,6 +238,8 @@ def main() -> None:
     p = sub.add_parser("fit")
     p.add_argument("--records", nargs="+", required=True)
     p.add_argument("--scale-from", nargs="*", default=[])
+    p.add_argument("--returned", nargs="*", default=[],
+                   help="amr eval --out runs of the default search on further validation pairs, for the flag")
     p.add_argument("--out", required=True)
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--hypotheses", type=int, default=12)

@@ -9,6 +9,12 @@ that were refined (any of them right, RMSE < 0.2 m scaled by the run's threshold
 the screened priors, the chains and seconds per pair, and `registered`'s precision and recall
 (and how many pairs came back registered while more than 15 degrees off). --plot draws the
 reliability diagram of `confidence` over all the runs given.
+
+--calibration FILE recomputes `confidence` and `registered` of each returned result from its
+recorded verification features with that calibration (the shipped one by default), exactly as the
+runtime computes them, so runs made before the flag model was refitted report the shipped flag;
+the transforms do not depend on it as long as the search models (verdict, screen) are unchanged.
+--recorded keeps the flags the runs recorded instead.
 """
 
 from __future__ import annotations
@@ -34,6 +40,17 @@ def _merge(paths: list[Path]) -> dict[tuple, dict]:
         group = groups.setdefault(key, {"run": run, "rows": []})
         group["rows"].extend(run["rows"])
     return groups
+
+
+def _reflag(rows: list[dict], calibration) -> None:
+    for row in rows:
+        info = row.get("info") or {}
+        search = info.get("hypotheses")
+        if calibration is None or not search:
+            continue
+        features = search["candidates"][search["chosen"]]["features"]
+        info["confidence"] = calibration.confidence(features)
+        info["registered"] = info["confidence"] >= calibration.registered_threshold
 
 
 def report(group: dict) -> dict:
@@ -111,8 +128,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", nargs="+", type=Path, required=True)
     parser.add_argument("--plot", type=Path)
+    parser.add_argument("--calibration", type=Path, default=Path("models/indoor/calibration.json"))
+    parser.add_argument("--recorded", action="store_true", help="keep the recorded registered / confidence")
     args = parser.parse_args()
+    from service.runtime.verification import Calibration
+
+    calibration = None if args.recorded else Calibration.load(args.calibration)
     groups = _merge(args.runs)
+    for group in groups.values():
+        _reflag(group["rows"], calibration)
     confidences, outcomes = [], []
     for group in groups.values():
         run = group["run"]

@@ -111,8 +111,8 @@ def test_exhaustive_search_refines_every_hypothesis_and_the_default_refines_few(
 def _calibration(**changes) -> Calibration:
     model = LogisticModel(FEATURE_NAMES, (0.0,) * len(FEATURE_NAMES), (1.0,) * len(FEATURE_NAMES),
                           (0.0,) * (len(FEATURE_NAMES) - 1) + (1.0,), 0.0)
-    calibration = Calibration(model, 0.6, 0.9, model, ScaleRange(60.0, 300.0, 800.0), {"hypotheses": 4,
-                                                                                     "refine_top": 1})
+    calibration = Calibration(model, 0.6, 0.9, screen=model, scale_range=ScaleRange(60.0, 300.0, 800.0),
+                              search={"hypotheses": 4, "refine_top": 1})
     return dataclasses.replace(calibration, **changes)
 
 
@@ -121,6 +121,12 @@ def test_calibration_round_trips_and_refuses_bad_files(tmp_path):
     assert Calibration.from_dict(json.loads(json.dumps(calibration.to_dict()))) == calibration
     features = dict.fromkeys(FEATURE_NAMES, 0.0)
     assert calibration.confidence({**features, "feature_agreement": 3.0}) > calibration.confidence(features)
+    # the flag, when there is one, is what callers see; the verdict still ranks the candidates
+    flag = dataclasses.replace(calibration.verdict, bias=-5.0)
+    flagged = dataclasses.replace(calibration, flag=flag)
+    assert flagged.confidence(features) < calibration.confidence(features)
+    assert flagged.candidate_score(features) == calibration.candidate_score(features)
+    assert Calibration.from_dict(json.loads(json.dumps(flagged.to_dict()))) == flagged
     with pytest.raises(CalibrationError, match="unknown verification features"):
         LogisticModel(("magic",), (0.0,), (1.0,), (1.0,), 0.0)
     broken = calibration.to_dict()

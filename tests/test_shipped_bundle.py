@@ -111,7 +111,7 @@ def test_a_wrong_first_hypothesis_is_overturned_by_verification(runtime):
     assert np.allclose(first.chain.transform, single.transform)  # the same chain comes first
     assert result.search.chosen != 0 and result.search.best.rotation_index != 0
     assert relative_rotation_error(result.transform, truth) < 5.0
-    assert result.registered and result.confidence > first.confidence
+    assert result.registered and result.search.best.score > first.score
 
 
 def test_a_cloud_above_the_superpoint_cap_is_registered_within_the_memory_bound(tmp_path):

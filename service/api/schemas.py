@@ -174,7 +174,8 @@ class CandidateReport(BaseModel):
     screen_inliers: int | None = Field(description="the base head's inliers in that frame (None: not screened)")
     refined: bool
     num_inliers: int
-    confidence: float | None
+    score: float | None = Field(description="the candidate score the search picks by (the calibration's "
+                                            "verdict model; `confidence` is the returned result's)")
     features: dict[str, float] | None
     transform: Matrix4 | None = Field(description="the refined estimate, when refined")
     screen_transform: Matrix4 | None = Field(description="the base head's estimate in that frame")

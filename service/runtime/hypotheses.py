@@ -13,7 +13,7 @@ The search:
    ranks them (without one: by the base head's LGR inliers);
 3. refines the best `refine_top` of them with the K-step chain, verifies each, and stops as soon
    as one is confidently right;
-4. returns the candidate with the highest confidence (without a calibration: the most inliers).
+4. returns the candidate with the highest score (without a calibration: the most inliers).
 """
 
 from __future__ import annotations
@@ -74,14 +74,15 @@ class Candidate:
     """One hypothesis. rotation_index: the source's frame turn (0: none); screen_inliers,
     screen_transform, screen_features, screen_score: the base head's estimate in that frame and its
     verification (None for the first candidate, which is not screened); chain: the refined chain
-    (None when screened only); features, confidence: its verification."""
+    (None when screened only); features, score: its verification and the calibration's candidate
+    score (P(right) by the verdict model), which the search picks by."""
 
     rotation_index: int
     screen_inliers: int | None
     screen_transform: np.ndarray | None
     chain: ChainResult | None
     features: dict[str, float] | None
-    confidence: float | None
+    score: float | None
     screen_features: dict[str, float] | None = None
     screen_score: float | None = None
 
@@ -95,7 +96,7 @@ class Candidate:
         return {
             "rotation_index": self.rotation_index, "screen_inliers": self.screen_inliers,
             "refined": self.chain is not None, "num_inliers": self.num_inliers,
-            "confidence": self.confidence, "features": self.features,
+            "score": self.score, "features": self.features,
             "transform": None if self.chain is None else self.chain.transform.tolist(),
             "screen_transform": None if self.screen_transform is None else self.screen_transform.tolist(),
             "screen_features": self.screen_features, "screen_score": self.screen_score,
@@ -126,12 +127,12 @@ def _verify(src: EncodedCloud, tgt: EncodedCloud, chain: ChainResult, config: Ch
             calibration: Calibration | None) -> tuple[dict[str, float], float | None]:
     transform_model = transform_to_model_units(chain.transform, src.frame, tgt.frame)
     features = verification_features(src, tgt, transform_model, last_network_step(chain), config.anchor_radius)
-    return features, None if calibration is None else calibration.confidence(features)
+    return features, None if calibration is None else calibration.candidate_score(features)
 
 
 def _rank_key(candidate: Candidate) -> tuple[float, int]:
-    confidence = -1.0 if candidate.confidence is None else candidate.confidence
-    return confidence, candidate.num_inliers
+    score = -1.0 if candidate.score is None else candidate.score
+    return score, candidate.num_inliers
 
 
 def search_hypotheses(
@@ -153,12 +154,12 @@ def search_hypotheses(
     timings: dict[str, float] = {}
     start = time.perf_counter()
     first_chain = run_chain(networks, config, src, tgt, schedule, prior)
-    features, confidence = _verify(src, tgt, first_chain, config, calibration)
-    candidates = [Candidate(0, None, None, first_chain, features, confidence)]
+    features, score = _verify(src, tgt, first_chain, config, calibration)
+    candidates = [Candidate(0, None, None, first_chain, features, score)]
     timings["first_s"] = time.perf_counter() - start
 
     accept = None if (calibration is None or exhaustive) else calibration.accept_threshold
-    if hypotheses <= 1 or (accept is not None and confidence >= accept):
+    if hypotheses <= 1 or (accept is not None and score >= accept):
         return HypothesisSearch(tuple(candidates), 0, hypotheses > 1, timings)
 
     start = time.perf_counter()
@@ -169,24 +170,24 @@ def search_hypotheses(
         base_chain = run_chain(networks, config, turned, tgt, (), "base")
         screen_features, _ = _verify(turned, tgt, base_chain, config, None)
         inliers = int(base_chain.steps[0].num_inliers or 0)
-        score = float(inliers) if screen is None else screen.probability(screen_features)
-        screened.append((score, index, turned, base_chain, screen_features))
+        screen_score = float(inliers) if screen is None else screen.probability(screen_features)
+        screened.append((screen_score, index, turned, base_chain, screen_features))
     screened.sort(key=lambda item: (-item[0], item[1]))
     timings["screen_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
     stopped = False
-    for rank, (score, index, turned, base_chain, screen_features) in enumerate(screened):
+    for rank, (screen_score, index, turned, base_chain, screen_features) in enumerate(screened):
         screen_inliers = int(base_chain.steps[0].num_inliers or 0)
         if rank >= (len(screened) if exhaustive else refine_top) or stopped:
             candidates.append(Candidate(index, screen_inliers, base_chain.transform, None, None, None,
-                                        screen_features, score))
+                                        screen_features, screen_score))
             continue
         chain = run_chain(networks, config, turned, tgt, schedule, resume=base_chain)
-        features, confidence = _verify(turned, tgt, chain, config, calibration)
-        candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, confidence,
-                                    screen_features, score))
-        stopped = accept is not None and confidence >= accept
+        features, score = _verify(turned, tgt, chain, config, calibration)
+        candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, score,
+                                    screen_features, screen_score))
+        stopped = accept is not None and score >= accept
     timings["refine_s"] = time.perf_counter() - start
 
     refined = [i for i, c in enumerate(candidates) if c.chain is not None]

@@ -187,9 +187,9 @@ class Runtime:
             voxel = scale.voxel_size if scale is not None else REFERENCE_VOXEL / src.frame.scale
             transform, refinement = refine_transform(src_points, tgt_points, transform, options.refine, voxel)
             timings["refine_s"] = time.perf_counter() - start
-        confidence = search.best.confidence
-        registered = None
-        if confidence is not None:
+        confidence = registered = None
+        if self.calibration is not None and search.best.features is not None:
+            confidence = self.calibration.confidence(search.best.features)
             registered = bool(confidence >= self.calibration.registered_threshold)
         quality = {"inlier_ratio": chain.inlier_ratio, "estimated_overlap": chain.estimated_overlap,
                    "num_inliers": chain.steps[-1].num_inliers, **(search.best.features or {})}

@@ -154,8 +154,11 @@ class LogisticModel:
 
 @dataclass(frozen=True)
 class Calibration:
-    """verdict: P(registered) of a refined candidate; screen: P(a screened prior refines to a right
-    answer), which orders the rotations to refine (None: by the base head's inliers).
+    """verdict: P(right) of a refined candidate, which picks among candidates and ends the search;
+    screen: P(a screened prior refines to a right answer), which orders the rotations to refine
+    (None: by the base head's inliers); flag: P(right) of the result the search returns, the
+    `confidence` callers see (fitted on returned results only, so it is calibrated for them; None:
+    the verdict's).
 
     registered_threshold: the confidence at or above which a result is called registered
     (chosen on validation pairs for the precision it states in provenance); accept_threshold:
@@ -168,17 +171,23 @@ class Calibration:
     registered_threshold: float
     accept_threshold: float
     screen: LogisticModel | None = None
+    flag: LogisticModel | None = None
     scale_range: ScaleRange | None = None
     search: dict[str, int] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     format: int = CALIBRATION_FORMAT
 
-    def confidence(self, features: dict[str, float]) -> float:
+    def candidate_score(self, features: dict[str, float]) -> float:
         return self.verdict.probability(features)
+
+    def confidence(self, features: dict[str, float]) -> float:
+        """The calibrated probability that a returned result is right."""
+        return (self.flag or self.verdict).probability(features)
 
     def to_dict(self) -> dict:
         return {"format": self.format, "verdict": self.verdict.to_dict(),
                 "screen": None if self.screen is None else self.screen.to_dict(),
+                "flag": None if self.flag is None else self.flag.to_dict(),
                 "registered_threshold": self.registered_threshold, "accept_threshold": self.accept_threshold,
                 "scale_range": None if self.scale_range is None else asdict(self.scale_range),
                 "search": dict(self.search), "provenance": self.provenance}
@@ -195,6 +204,7 @@ class Calibration:
                 registered_threshold=float(data["registered_threshold"]),
                 accept_threshold=float(data["accept_threshold"]),
                 screen=LogisticModel.from_dict(data["screen"]) if data.get("screen") else None,
+                flag=LogisticModel.from_dict(data["flag"]) if data.get("flag") else None,
                 scale_range=ScaleRange(**scale_range) if scale_range else None,
                 search={k: int(v) for k, v in data.get("search", {}).items()},
                 provenance=dict(data.get("provenance", {})),
