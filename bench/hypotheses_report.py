@@ -4,7 +4,9 @@ amr-onnx-K (one or more parts of the same runs, merged):
     python bench/hypotheses_report.py --runs runs/s8/eval/lomatch_*.json [--plot docs/img/reliability.png]
 
 Per run group: RR of the returned result (the primary family), of the first candidate alone
-(the single chain of before the search: the caller's prior or the base's, refined), the oracle over the candidates
+(the single chain of before the search: the caller's prior or the base's, refined), the time
+ratio of the whole search to that first chain with its encoding (both timed in the same run, on
+the same pairs), the oracle over the candidates
 that were refined (any of them right, RMSE < 0.2 m scaled by the run's threshold scale) and over
 the screened priors, the chains and seconds per pair, and `registered`'s precision and recall
 (and how many pairs came back registered while more than 15 degrees off). --plot draws the
@@ -60,12 +62,14 @@ def report(group: dict) -> dict:
     pairs = {p.id: p for p in load_pair_set(run["pairs"]).pairs}
     voxel = run["options"]["voxel_size"] or DEFAULT_VOXEL
     stats = {"pairs": len(rows), "rr": 0, "first_rr": 0, "oracle_refined": 0, "oracle_screened": 0, "chains": 0, "seconds": [],
-             "registered": 0, "registered_right": 0, "right": 0, "registered_over_15deg": 0}
+             "first_seconds": [], "registered": 0, "registered_right": 0, "right": 0, "registered_over_15deg": 0}
     for row in rows:
         right = bool(row["success"][primary])
         stats["rr"] += right
         stats["seconds"].append(row["time_s"])
         info = row.get("info") or {}
+        # what the single chain of before costs on this pair: scale, encoding and the first chain
+        stats["first_seconds"].append(info.get("time_encode_s", 0.0) + info.get("time_hypotheses_first_s", 0.0))
         registered = info.get("registered")
         stats["right"] += right
         if registered:
@@ -91,6 +95,7 @@ def report(group: dict) -> dict:
         stats["oracle_refined"] += any(_right(sampled, t, truth, limit) for t in refined)
         stats["oracle_screened"] += any(_right(sampled, t, truth, limit) for t in screened)
     seconds = np.array(stats.pop("seconds"))
+    first_seconds = np.array(stats.pop("first_seconds"))
     n = stats["pairs"]
     precision = stats["registered_right"] / stats["registered"] if stats["registered"] else float("nan")
     recall = stats["registered_right"] / stats["right"] if stats["right"] else float("nan")
@@ -99,6 +104,7 @@ def report(group: dict) -> dict:
             "oracle_refined": stats["oracle_refined"] / n, "oracle_screened": stats["oracle_screened"] / n,
             "chains_per_pair": stats["chains"] / n, "mean_s": float(seconds.mean()),
             "median_s": float(np.median(seconds)), "p90_s": float(np.percentile(seconds, 90)),
+            "first_chain_mean_s": float(first_seconds.mean()), "time_ratio": float(seconds.mean() / first_seconds.mean()),
             "registered": stats["registered"], "precision": precision, "recall": recall,
             "registered_over_15deg": stats["registered_over_15deg"]}
 

@@ -4,11 +4,11 @@ peak memory, one fresh process per pair.
     OMP_NUM_THREADS=1 .venv/bin/python bench/large_clouds.py --pairs data/benchmarks/synth-match/test \
         [--scenes 8] [--points 500000] [--bundle models/indoor]
 
-Each pair is one synthetic scene of several rooms: the source is the union of the first ~60% of
-its fragments, the target the union of the last ~60% (so they share the middle), each in the
-scene frame and densified with jittered copies (2 mm) to --points points; the source is then
-moved by a seeded random rigid transform. At 2.5 cm such clouds have several times the bundle's
-superpoint limit, which the runtime used to refuse.
+Each pair is a floor of --blocks synthetic scenes (each several rooms) set side by side, 1 m
+apart: the source is the union of the first ~60% of every scene's fragments, the target the union
+of the last ~60% (so they share the middles), densified with jittered copies (2 mm) to --points
+points a cloud; the source is then moved by a seeded random rigid transform. At 2.5 cm three
+scenes have about twice the bundle's 1200 superpoints, which the runtime used to refuse.
 Success: RMSE < 0.2 m under the truth (the 3DMatch criterion); the peak is the process's VmHWM.
 """
 
@@ -33,22 +33,28 @@ def peak_rss_mib() -> float:
     raise RuntimeError("no VmHWM in /proc/self/status")
 
 
-def scene_pair(root: Path, scene: str, fragments: dict, points: int, seed: int):
+def floor_pair(root: Path, scenes: list[str], fragments: dict, points: int, seed: int):
     from service.geometry import apply, grid_subsample, invert, random_transform
 
-    frames = sorted((m["fragment"], k) for k, m in fragments.items() if m["scene"] == scene)
-    count = len(frames)
-    cut = max(2, int(round(0.6 * count)))
+    src_parts, tgt_parts, offset = [], [], 0.0
+    for scene in scenes:
+        frames = sorted((m["fragment"], k) for k, m in fragments.items() if m["scene"] == scene)
+        cut = max(2, int(round(0.6 * len(frames))))
+        clouds = {k: apply(np.array(fragments[k]["pose_in_scene"]), np.load(root / k)) for _, k in frames}
+        low = min(c[:, 0].min() for c in clouds.values())
+        shift = np.array([offset - low, 0.0, 0.0])
+        src_parts += [clouds[k] + shift for _, k in frames[:cut]]
+        tgt_parts += [clouds[k] + shift for _, k in frames[len(frames) - cut:]]
+        offset += max(c[:, 0].max() for c in clouds.values()) - low + 1.0
 
-    def union(selected) -> np.ndarray:
-        clouds = [apply(np.array(fragments[k]["pose_in_scene"]), np.load(root / k)) for _, k in selected]
-        merged = grid_subsample(np.concatenate(clouds), 0.01)
+    def dense(parts) -> np.ndarray:
+        merged = grid_subsample(np.concatenate(parts), 0.01)
         rng = np.random.default_rng(seed)
         copies = int(np.ceil(points / len(merged)))
-        dense = np.repeat(merged, copies, axis=0)[:points]
-        return dense + rng.normal(scale=0.002, size=dense.shape)
+        cloud = np.repeat(merged, copies, axis=0)[:points]
+        return cloud + rng.normal(scale=0.002, size=cloud.shape)
 
-    src_world, tgt = union(frames[:cut]), union(frames[count - cut:])
+    src_world, tgt = dense(src_parts), dense(tgt_parts)
     truth = random_transform(np.random.default_rng(seed), 180.0, 2.0)
     return apply(invert(truth), src_world), tgt, truth
 
@@ -61,14 +67,14 @@ def run_child(args) -> dict:
     pair_set = load_pair_set(args.pairs)
     fragments = json.loads((pair_set.root / "fragments.json").read_text())
     fragments = fragments.get("fragments", fragments)
-    src, tgt, truth = scene_pair(pair_set.root, args.child, fragments, args.points, args.seed)
+    src, tgt, truth = floor_pair(pair_set.root, args.child.split(","), fragments, args.points, args.seed)
     runtime = Runtime.load(args.bundle)
     start = time.perf_counter()
     result = runtime.register(src, tgt)
     seconds = time.perf_counter() - start
     sample = src[np.random.default_rng(0).choice(len(src), 20000, replace=False)]
     rmse = registration_rmse(sample, result.transform, truth)
-    return {"scene": args.child, "points": [len(src), len(tgt)], "strategy": result.scale.strategy,
+    return {"scenes": args.child, "points": [len(src), len(tgt)], "strategy": result.scale.strategy,
             "voxel": result.scale.voxel_size, "superpoints": list(result.scale.superpoints),
             "rre_deg": float(relative_rotation_error(result.transform, truth)), "rmse": float(rmse),
             "success": bool(rmse < 0.2), "registered": result.registered, "seconds": seconds,
@@ -79,7 +85,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pairs", type=Path, required=True, help="a synthetic pair set with fragments.json")
     parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
-    parser.add_argument("--scenes", type=int, default=8)
+    parser.add_argument("--scenes", type=int, default=8, help="pairs (floors) to register")
+    parser.add_argument("--blocks", type=int, default=3, help="scenes side by side in one floor")
     parser.add_argument("--points", type=int, default=500_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--child", help=argparse.SUPPRESS)
@@ -89,9 +96,11 @@ def main() -> None:
         return
     fragments = json.loads((args.pairs / "fragments.json").read_text())
     fragments = fragments.get("fragments", fragments)
-    scenes = sorted({m["scene"] for m in fragments.values()})[: args.scenes]
+    names = sorted({m["scene"] for m in fragments.values()})
+    floors = [",".join(names[(i * args.blocks + j) % len(names)] for j in range(args.blocks))
+              for i in range(args.scenes)]
     rows = []
-    for index, scene in enumerate(scenes):
+    for index, scene in enumerate(floors):
         out = subprocess.run([sys.executable, __file__, "--pairs", str(args.pairs), "--bundle", str(args.bundle),
                               "--points", str(args.points), "--seed", str(args.seed + index), "--child", scene],
                              capture_output=True, text=True)

@@ -9,6 +9,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data" / "real"
+# The project's real scans live beside the checkout (CI has them); a user's clone does not.
+requires_shared = pytest.mark.skipif(
+    not SHARED_DATA.is_dir(), reason=f"needs the project's real scans in {SHARED_DATA}, absent beside this clone")
 
 
 @pytest.fixture

@@ -51,6 +51,8 @@ def pair():
     from service.geometry import grid_subsample
     from service.io.pairsets import load_pair_set
 
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"needs the project's real scans in {SHARED_DATA}, absent beside this clone")
     first = load_pair_set(SHARED_DATA / "7scenes_redkitchen_kinect_frames").pairs[0]
     # thinned to 4 cm (a few thousand points) so the JSON bodies stay under the test server's 1 MB
     return types.SimpleNamespace(source=grid_subsample(first.load_source().astype(np.float32), 0.04),

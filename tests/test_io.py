@@ -6,7 +6,7 @@ import io
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from conftest import SHARED_DATA, requires_shared
 
 from service.io import (
     SUPPORTED_FORMATS,
@@ -184,6 +184,7 @@ def test_binary_ply_list_element_before_vertex_is_unsupported(points):
         decode_point_cloud(data, "ply", name="mesh.ply")
 
 
+@requires_shared
 def test_real_bunny_scan_matches_its_npy_copy():
     # bun000.ply is ASCII with a range_grid list element after the 40256 vertices.
     cloud = read_point_cloud(BUNNY / "scans" / "bun000.ply")
@@ -192,6 +193,7 @@ def test_real_bunny_scan_matches_its_npy_copy():
     np.testing.assert_array_equal(cloud, reference)
 
 
+@requires_shared
 def test_real_lidar_pcd_matches_the_same_scan_as_ply():
     # Provenance: small_gicp's target.ply is fast_gicp's 251370668.pcd point for point.
     pcd = read_point_cloud(LIDAR / "fast_gicp_251370668.pcd")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from conftest import SHARED_DATA, requires_shared
 from scipy.spatial import cKDTree
 
 from service.io import (
@@ -185,6 +185,7 @@ def test_kitti_distance_rule_moves_on_when_no_frame_is_far_enough():
 # ---------------------------------------------------------------- pairs.json
 
 
+@requires_shared
 def test_real_seven_scenes_pairs_json():
     pair_set = load_pair_set(SEVEN_SCENES)
     assert pair_set.kind == "pairs_json" and len(pair_set) == 4
