@@ -523,3 +523,26 @@ def test_past_the_queue_503_with_retry_after_and_past_the_timeout_504(tiny, pair
             time.sleep(0.05)
         assert_error(client.post("/v1/register", json=body), 504, "timeout")
         assert client.get("/v2/health/live").status_code == 200
+
+
+def test_the_shipped_bundle_over_http_says_registered_and_how(tmp_path):
+    """The verdict, the hypotheses and the scale reach an HTTP client: the real bundle, real HTTP,
+    a committed real bunny pair the single chain gets upside down, with no options."""
+    from service.geometry import relative_rotation_error
+
+    folder = REPO_ROOT / "examples" / "bunny_flip"
+    truth = np.loadtxt(folder / "T_target_source.txt")
+    files = {"source": ("top3.npy", (folder / "source.npy").read_bytes()),
+             "target": ("bun090.npy", (folder / "target.npy").read_bytes())}
+    with serving(ApiSettings(bundle=REPO_ROOT / "models" / "indoor")) as client:
+        deadline = time.monotonic() + 60
+        while client.get("/v2/health/ready").status_code != 200:
+            assert time.monotonic() < deadline, "the shipped bundle did not load"
+            time.sleep(0.2)
+        body = client.post("/v1/register/files", files=files).json()
+        single = client.post("/v1/register/files", files=files, data={"hypotheses": "1"}).json()
+    assert body["registered"] is True and 0.5 < body["confidence"] <= 1.0
+    assert body["hypotheses"]["chosen"] != 0 and body["hypotheses"]["tried"] > 1
+    assert body["scale"]["strategy"].startswith("auto") and body["scale"]["voxel_size"] < 0.01
+    assert relative_rotation_error(np.array(body["transform"]), truth) < 5.0
+    assert single["registered"] is False and single["hypotheses"]["tried"] == 1
