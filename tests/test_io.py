@@ -489,3 +489,21 @@ def test_georeferenced_float64_scans_are_not_called_lines_but_float32_noise_is_t
         validate_points(line)
     with pytest.raises(InvalidPointCloudError, match="one line"):
         validate_points(line.astype(np.float32))
+
+
+def test_a_header_that_declares_too_much_is_refused_before_the_body_is_read():
+    import resource
+
+    # a 6 KB binary_compressed PCD declaring 50M points (600 MB raw): refused by its header
+    header = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+              "WIDTH 50000000\nHEIGHT 1\nPOINTS 50000000\nDATA binary_compressed\n").encode()
+    bomb = header + np.array([6000, 600_000_000], dtype="<u4").tobytes() + bytes(6000)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(InvalidPointCloudError, match="50000000 points exceed the limit of 2000000"):
+        decode_point_cloud(bomb, "pcd", max_points=2_000_000)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # KB: nothing big allocated
+    # an ASCII PLY declaring 1e20 vertices: a decode error, not an overflow deep in the reader
+    lie = b"ply\nformat ascii 1.0\nelement vertex 100000000000000000000\nproperty float x\n" \
+          b"property float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n"
+    with pytest.raises(PointCloudDecodeError, match="more than the 12 bytes after it can hold"):
+        decode_point_cloud(lie, "ply")

@@ -74,8 +74,10 @@ def decode_point_cloud(
     Raises:
         UnsupportedFormatError, PointCloudDecodeError, InvalidPointCloudError.
     """
-    decoder = _DECODERS[normalize_format(fmt)]
-    points = decoder(bytes(data), name)
+    key = normalize_format(fmt)
+    decoder = _DECODERS[key]
+    # the readers whose headers declare a count refuse an oversized one before reading the body
+    points = decoder(bytes(data), name, max_points) if key in ("ply", "pcd") else decoder(bytes(data), name)
     return validate_points(
         points, name=name, min_points=min_points, max_points=max_points,
         check_degenerate=check_degenerate,

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import PointCloudDecodeError, UnsupportedFormatError
+from .errors import InvalidPointCloudError, PointCloudDecodeError, UnsupportedFormatError
 from .text import format_rows
 
 MAX_HEADER_BYTES = 1 << 16
@@ -51,8 +51,10 @@ class PcdHeader:
         return sum(self.counts[:index])
 
 
-def decode_pcd(data: bytes, name: str = "<upload>") -> np.ndarray:
-    """Decodes PCD bytes into (N, 3) float64 points, NaN ("no return") rows dropped.
+def decode_pcd(data: bytes, name: str = "<upload>", max_points: int | None = None) -> np.ndarray:
+    """Decodes PCD bytes into (N, 3) float64 points, NaN ("no return") rows dropped. A header that
+    declares more than max_points points is refused before anything is decompressed or allocated
+    (a small binary_compressed file can declare gigabytes).
 
     N may be less than the header's POINTS because of the dropped NaN rows.
 
@@ -61,6 +63,9 @@ def decode_pcd(data: bytes, name: str = "<upload>") -> np.ndarray:
         UnsupportedFormatError: an unknown DATA encoding.
     """
     header = parse_pcd_header(data, name)
+    if max_points is not None and header.points > max_points:
+        raise InvalidPointCloudError(
+            f"{name}: {header.points} points exceed the limit of {max_points} (declared in the header)")
     if header.data == "ascii":
         xyz = _decode_ascii(data, header, name)
     elif header.data == "binary":

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import PointCloudDecodeError, UnsupportedFormatError
+from .errors import InvalidPointCloudError, PointCloudDecodeError, UnsupportedFormatError
 from .text import format_rows
 
 # A real header is a few KB; refusing to look further keeps a garbage upload
@@ -63,8 +63,9 @@ class PlyHeader:
     body_offset: int  # byte offset of the first byte after "end_header\n"
 
 
-def decode_ply(data: bytes, name: str = "<upload>") -> np.ndarray:
-    """Decodes PLY bytes into the vertex positions, (N, 3) float64, in file units.
+def decode_ply(data: bytes, name: str = "<upload>", max_points: int | None = None) -> np.ndarray:
+    """Decodes PLY bytes into the vertex positions, (N, 3) float64, in file units; a header that
+    declares more than max_points vertices is refused before its body is read.
 
     Raises:
         PointCloudDecodeError: not a PLY file, bad header, truncated body.
@@ -73,6 +74,16 @@ def decode_ply(data: bytes, name: str = "<upload>") -> np.ndarray:
     """
     header = parse_ply_header(data, name)
     vertex_index, vertex = _find_vertex_element(header, name)
+    # every record takes at least one byte, so a count above the body's size is a lie: refuse it
+    # before any allocation or split is sized from it
+    body = len(data) - header.body_offset
+    if vertex.count > body:
+        raise PointCloudDecodeError(
+            f"{name}: the header declares {vertex.count} vertices, more than the {body} bytes after it can hold"
+        )
+    if max_points is not None and vertex.count > max_points:
+        raise InvalidPointCloudError(
+            f"{name}: {vertex.count} points exceed the limit of {max_points} (declared in the header)")
     if vertex.has_list:
         raise UnsupportedFormatError(
             f"{name}: the vertex element has list properties, which this reader does not support"
