@@ -495,8 +495,8 @@ def test_a_header_that_declares_too_much_is_refused_before_the_body_is_read():
     import resource
 
     # a 6 KB binary_compressed PCD declaring 50M points (600 MB raw): refused by its header
-    header = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
-              "WIDTH 50000000\nHEIGHT 1\nPOINTS 50000000\nDATA binary_compressed\n").encode()
+    header = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+              b"WIDTH 50000000\nHEIGHT 1\nPOINTS 50000000\nDATA binary_compressed\n")
     bomb = header + np.array([6000, 600_000_000], dtype="<u4").tobytes() + bytes(6000)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with pytest.raises(InvalidPointCloudError, match="50000000 points exceed the limit of 2000000"):
