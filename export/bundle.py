@@ -221,14 +221,15 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
     replay = p.get("search_replay", {})
     lines += [
         f"- `{manifest.calibration}` (sha256 in the manifest), fitted {p.get('date', '?')} on"
-        f" {', '.join(p.get('fitted_on', []))} ({p.get('pairs', '?')} validation pairs, never test pairs):"
+        f" {', '.join(p.get('fitted_on', []))} ({p.get('pairs', '?')} validation pairs with every hypothesis"
+        f" refined, {p.get('flag_rows', '?')} returned results for the flag; never test pairs):"
         f" logistic models over {', '.join(c.verdict.features)}; label: {p.get('label', '?')}.",
         f"- `registered` = confidence >= {c.registered_threshold:.3f}, chosen for"
-        f" {p.get('target_precision', 0):.0%} precision on those pairs (there: precision"
+        f" {p.get('target_precision', 0):.0%} precision on those results out of fold (there: precision"
         f" {p.get('registered_precision', float('nan')):.3f}, recall {p.get('registered_recall', float('nan')):.3f}).",
         f"- Hypothesis search: up to {c.search.get('hypotheses')} source rotations (the tetrahedral group),"
         f" screened by the base head and the screening model; the best {c.search.get('refine_top')} refined by"
-        f" the chain; a result at confidence >= {c.accept_threshold:g} ends the search. On the validation pairs:"
+        f" the chain; a candidate scoring >= {c.accept_threshold:g} ends the search. On the validation pairs:"
         f" {replay.get('selected_rr', float('nan')):.1%} selected against"
         f" {replay.get('oracle_rr', float('nan')):.1%} for the best of all hypotheses,"
         f" {replay.get('chains_per_pair', float('nan')):.2f} chains a pair.",
