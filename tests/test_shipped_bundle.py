@@ -190,6 +190,7 @@ def test_the_verdict_reaches_the_cli_json_and_the_batch_summary(tmp_path):
     records = {json.loads(line)["id"]: json.loads(line) for line in (tmp_path / "batch.jsonl").read_text().splitlines()}
     assert records["a_bun045.npy->b_bun000.npy"]["registered"] is True
     again = run_batch(scans, tmp_path / "batch2.jsonl", pairs=pairs)
+    assert again.done == 2 and again.registered + again.not_registered == 2
     record = [json.loads(line) for line in (tmp_path / "batch2.jsonl").read_text().splitlines()
               if json.loads(line)["id"] == "c_top3.npy->d_bun090.npy"][0]
     assert record["hypotheses"]["chosen"] != 0
