@@ -326,6 +326,10 @@ def main(argv: list[str] | None = None) -> int:
     except (PointCloudError, BundleError, FileNotFoundError, KeyError, ValueError) as exc:
         print(f"amr {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # what finished is on disk (eval reports, batch results lines); a rerun picks up from there
+        print(f"amr {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -228,3 +228,33 @@ def test_the_command_line(tiny_bundle, scan_dir, tmp_path, capsys):
     assert main(["batch", str(scan_dir), "--out", str(out), "--bundle", str(tiny_bundle.dir), "--pairs", "all",
                  "--merged", str(tmp_path / "m.ply"), "--quiet"]) == 2
     assert "consecutive" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM", "SIGINT"])
+def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_dir, tmp_path, how):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    out = tmp_path / "killed.jsonl"
+    batch = subprocess.Popen([sys.executable, "-m", "service.cli", "batch", str(scan_dir), "--out", str(out),
+                              "--pairs", "all", "--bundle", str(tiny_bundle.dir), "--workers", "2", "--quiet"],
+                             stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    parent = psutil.Process(batch.pid)
+    deadline = time.monotonic() + 60
+    workers = []
+    while len(workers) < 2:  # the pool's two workers, loaded and at work
+        assert time.monotonic() < deadline, "the workers did not start"
+        workers = [p for p in parent.children(recursive=True) if "spawn_main" in " ".join(p.cmdline())]
+        time.sleep(0.2)
+    time.sleep(1.0)
+    batch.send_signal(getattr(signal, how))
+    _, stderr = batch.communicate(timeout=60)
+    gone, alive = psutil.wait_procs(workers, timeout=10)
+    assert not alive, f"{len(alive)} workers outlived the batch after {how}"
+    if how == "SIGINT":
+        assert batch.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr

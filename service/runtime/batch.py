@@ -24,8 +24,11 @@ import concurrent.futures
 import hashlib
 import json
 import multiprocessing
+import os
 import pickle
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -140,18 +143,37 @@ class SerialExecutor:
         pass
 
 
+def _worker_start(parent_pid: int, initializer: Callable[..., None] | None, initargs: tuple) -> None:
+    """Runs first in every worker: Ctrl-C is the parent's to handle (it stops the pool), and a
+    worker whose parent is gone (killed, even with SIGKILL, which runs no cleanup) exits within
+    a second instead of living on with its runtime's memory."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WORKER_WATCH_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    if initializer is not None:
+        initializer(*initargs)
+
+
+WORKER_WATCH_S = 0.5
+
+
 class ProcessExecutor:
     """A pool of worker processes; `initializer(*initargs)` runs once in each (load the runtime).
 
     Spawned, not forked: the parent holds onnxruntime sessions and their threads, which a fork
-    would copy in an undefined state.
+    would copy in an undefined state. Workers exit by themselves when the parent dies.
     """
 
     def __init__(self, workers: int, initializer: Callable[..., None] | None = None,
                  initargs: tuple = ()) -> None:
         self.pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-            initializer=initializer, initargs=initargs)
+            initializer=_worker_start, initargs=(os.getpid(), initializer, initargs))
 
     def map_unordered(self, fn: Callable[[Item], Result], items: Iterable[Item]) -> Iterator[Result]:
         futures = [self.pool.submit(fn, item) for item in items]
