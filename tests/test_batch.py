@@ -258,3 +258,7 @@ def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_
     assert not alive, f"{len(alive)} workers outlived the batch after {how}"
     if how == "SIGINT":
         assert batch.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+    # the rerun finishes the folder: every planned pair exactly once, whatever the kill left
+    summary = run_batch(scan_dir, out, "all", tiny_bundle.dir, OPTIONS, workers=1)
+    ids = [record["id"] for record in read_lines(out)]
+    assert len(ids) == len(set(ids)) == summary.pairs == NUM_SCANS * (NUM_SCANS - 1) // 2
