@@ -331,6 +331,10 @@ def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
          "invalid_point_cloud", "numeric"),
         ("text coordinates", "POST", R, {"json": {"source": [["a", "b", "c"]], "target": ok["target"]}}, 422,
          "invalid_request", "number"),
+        ("boolean coordinates", "POST", R, {"json": {"source": [[True, False, True]] * 200, "target": ok["target"]}},
+         422, "invalid_request", "number"),
+        ("numbers as strings", "POST", R, {"json": {"source": [["1.5", "2", "3"]] * 200, "target": ok["target"]}},
+         422, "invalid_request", "number"),
         ("NaN", "POST", R, _json(raw_nan), 422, "invalid_point_cloud", "NaN or infinite"),
         ("Infinity", "POST", R, _json(raw_inf), 422, "invalid_point_cloud", "NaN or infinite"),
         ("too few points", "POST", R, {"json": {"source": src[:10].tolist(), "target": ok["target"]}}, 422,
@@ -498,6 +502,12 @@ def test_api_key_guards_every_route_but_health(tiny, pair):
         schema = client.get("/openapi.json", headers={"X-API-Key": "s3cret"}).json()
         assert schema["paths"]["/v1/register"]["post"]["security"]
         assert "security" not in schema["paths"]["/v2/health/ready"]["get"]
+    # a key with non-ASCII characters matches when a client sends it as UTF-8 bytes
+    key = "clé-ß-🔑"
+    with serving(ApiSettings(bundle=tiny.dir, api_key=key)) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        assert client.get("/v2", headers={"X-API-Key": key.encode("utf-8")}).status_code == 200
+        assert client.get("/v2", headers={"X-API-Key": "cle"}).status_code == 401
 
 
 def test_past_the_queue_503_with_retry_after_and_past_the_timeout_504(tiny, pair):

@@ -112,8 +112,10 @@ class ApiGuard:
         if offered is None:
             scheme, _, token = (_header(scope, b"authorization") or "").partition(" ")
             offered = token.strip() if scheme.lower() == "bearer" else None
-        # compare_digest: the time taken must not tell how much of the key was right.
-        return offered is not None and hmac.compare_digest(offered.encode(), self.api_key.encode())
+        # compare_digest: the time taken must not tell how much of the key was right. Header values
+        # arrive as bytes (decoded latin-1 above, which undoes exactly); a key is compared as its
+        # UTF-8 bytes, so a non-ASCII key sent as UTF-8 matches.
+        return offered is not None and hmac.compare_digest(offered.encode("latin-1"), self.api_key.encode("utf-8"))
 
     async def _send_error(self, send: Send, request_id: str, status: int, code: str, message: str,
                           headers: dict[str, str] | None = None) -> None:

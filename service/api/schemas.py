@@ -12,6 +12,7 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    Strict,
     Tag,
     field_validator,
     model_validator,
@@ -27,7 +28,8 @@ CONVENTION = ("row-major 4x4 that maps source points into the target frame: p_ta
 
 Matrix4 = Annotated[list[list[float]], Field(min_length=4, max_length=4,
                                              description="4x4, row-major (rows of the matrix)")]
-PointRows = Annotated[list[list[float]], Field(
+# Strict: a coordinate is a JSON number (integers included), never true/false or "1.5".
+PointRows = Annotated[list[list[Annotated[float, Strict()]]], Field(
     description="(N, 3) rows of x, y, z in the data's units; N within the model's min/max points",
     examples=[[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]]])]
 
