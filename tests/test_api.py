@@ -216,6 +216,7 @@ def test_model_and_server_metadata(server, tiny):
     contract = model["input_contract"]
     assert contract["max_points"] == MAX_POINTS and contract["min_points"] == manifest.limits.min_points
     assert contract["max_body_bytes"] == BODY_LIMIT and "ply" in contract["formats"]
+    assert model["verified"] is True
     assert server.client.get("/v2/models/tiny/versions/test").json() == model
     assert server.client.get("/v2/models/tiny/ready").json() == {"name": "tiny", "ready": True}
     assert server.client.get("/v2").json()["name"] == "amr-registration"
@@ -502,6 +503,10 @@ def test_api_key_guards_every_route_but_health(tiny, pair):
         schema = client.get("/openapi.json", headers={"X-API-Key": "s3cret"}).json()
         assert schema["paths"]["/v1/register"]["post"]["security"]
         assert "security" not in schema["paths"]["/v2/health/ready"]["get"]
+    # an unverified bundle says so
+    with serving(ApiSettings(bundle=tiny.dir, verify_bundle=False)) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        assert client.get("/v2/models/tiny").json()["verified"] is False
     # a key with non-ASCII characters matches when a client sends it as UTF-8 bytes
     key = "clé-ß-🔑"
     with serving(ApiSettings(bundle=tiny.dir, api_key=key)) as client:

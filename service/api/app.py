@@ -171,10 +171,10 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
 
     def metadata(runtime: Runtime) -> dict:
         manifest, limits = runtime.manifest, state.limits
-        cloud = "(N, 3) x, y, z in the data's units (metres unless voxel_size or unit_scale says)"
+        cloud = "(N, 3) x, y, z in the data's units (scale chosen from the clouds unless voxel_size or unit_scale says)"
         contract = InputContract(
             formats=list(SUPPORTED_FORMATS), encodings=["rows", "base64 float32", "base64 float64"],
-            units="metres unless a request gives voxel_size or unit_scale",
+            units="any: the scale is chosen from the clouds unless a request gives voxel_size or unit_scale",
             reference_voxel=manifest.reference_voxel, min_points=limits.min_points,
             max_points=limits.max_points, max_superpoints=manifest.limits.max_superpoints,
             max_body_bytes=settings.max_body_bytes)
@@ -186,6 +186,7 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
                                 description="row-major, maps source points into the target frame")],
             mode=manifest.mode, default_steps=manifest.default_steps, num_step_models=manifest.num_step_models,
             model_voxel_size=manifest.preprocess.voxel_size, files=dict(manifest.files),
+            verified=settings.verify_bundle,
             opset=manifest.provenance.get("opset"), input_contract=contract,
         ).model_dump()
 
@@ -198,7 +199,8 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
         "mode": "amr", "default_steps": 2, "num_step_models": 2, "model_voxel_size": 0.025,
         "files": {"backbone.onnx": "9f2c...e1", "step_0.onnx": "51aa...07", "step_1.onnx": "c0de...42"}, "opset": None,
         "input_contract": {"formats": list(SUPPORTED_FORMATS), "encodings": ["rows", "base64 float32"],
-                           "units": "metres unless a request gives voxel_size or unit_scale",
+                           "units": "any: the scale is chosen from the clouds unless a request gives voxel_size "
+                                    "or unit_scale",
                            "reference_voxel": 0.025, "min_points": 100, "max_points": 2000000,
                            "max_superpoints": 1200, "max_body_bytes": 67108864},
     }

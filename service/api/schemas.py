@@ -298,6 +298,9 @@ class ModelMetadata(BaseModel):
     default_steps: int = Field(description="K when a request does not say")
     num_step_models: int = Field(description="the largest K a request may ask for (amr mode)")
     model_voxel_size: float = Field(description="the first voxel grid, in model units (metres)")
-    files: dict[str, str] = Field(description="sha256 of every bundle file (the ONNX graphs among them)")
+    files: dict[str, str] = Field(description="sha256 of every bundle file (the ONNX graphs among them), as "
+                                              "the manifest lists them")
+    verified: bool = Field(True, description="whether the server checked every file against these sha256 at "
+                                             "load (false only with AMR_VERIFY_BUNDLE=false)")
     opset: int | None = Field(None, description="ONNX opset, when the bundle records it")
     input_contract: InputContract

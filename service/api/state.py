@@ -72,6 +72,9 @@ class ModelState:
             start = time.perf_counter()
             runtime = self.loader(self.settings.bundle, threads=self.settings.threads,
                                   verify=self.settings.verify_bundle)
+            if not self.settings.verify_bundle:
+                log.warning("AMR_VERIFY_BUNDLE=false: the bundle's files were NOT checked against their sha256; "
+                            "a corrupt or edited graph would be served (/v2/models says verified: false)")
             if self.settings.warmup:
                 self.phase = "warming"
                 try:
