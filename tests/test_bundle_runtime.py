@@ -130,7 +130,18 @@ def test_a_corrupt_or_incomplete_bundle_is_refused_clearly(tiny_bundle, tmp_path
     (broken / "step_1.onnx").unlink()
     with pytest.raises(BundleError, match="step_1.onnx is missing"):
         Runtime.load(broken)
+    shutil.copy(tiny_bundle.dir / "step_1.onnx", broken / "step_1.onnx")
+    Runtime.load(broken)  # whole again
+    # an edited manifest (a raised limit, valid JSON, the right format) is refused like an edited graph
     manifest = json.loads((broken / "manifest.json").read_text())
+    manifest["limits"]["max_points"] *= 100
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="manifest.json is corrupt.*bundle.sha256"):
+        Runtime.load(broken)
+    (broken / "bundle.sha256").unlink()
+    with pytest.raises(BundleError, match="not sealed"):
+        Runtime.load(broken)
+    assert Runtime.load(broken, verify=False).manifest.limits.max_points == manifest["limits"]["max_points"]
     manifest["format_version"] = 99
     (broken / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BundleError, match="format version 99"):

@@ -9,10 +9,12 @@ Layout (one folder per bundle under models/):
     step_k.onnx     the step heads f_1..f_K
     calibration.json  optional: the verification model behind `registered` and `confidence`,
                     the hypothesis-search defaults and the automatic-scale range
+    bundle.sha256   sha256 of every other file, manifest.json included (rewritten with the
+                    manifest); checked at load with the manifest's own list
     MODEL_CARD.md   training data and budget, measured results, limits
 
-A bundle whose format version is not this runtime's, or whose files are missing or do not
-match their sha256, is refused with a `BundleError` that says which file and what to do.
+A bundle whose format version is not this runtime's, whose files are missing or do not
+match their sha256, or whose manifest does not match bundle.sha256, is refused with a `BundleError` that says which file and what to do.
 """
 
 from __future__ import annotations
@@ -34,6 +36,9 @@ from .chain import ChainConfig
 # 4x faster than codes.onnx; the graph is gone.
 FORMAT_VERSION = 3
 MANIFEST_NAME = "manifest.json"
+# sha256 of every file of the bundle, the manifest included (sha256sum's format), rewritten with
+# the manifest: an edited manifest (limits, chain settings) is refused like an edited graph
+CHECKSUMS_NAME = "bundle.sha256"
 MAX_STEPS = 32
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "indoor"
 
@@ -149,9 +154,50 @@ class Manifest:
 
 
 def write_manifest(directory: Path, manifest: Manifest) -> Path:
+    """Writes manifest.json and seals the bundle (bundle.sha256 over every file, the new manifest
+    included)."""
     path = Path(directory) / MANIFEST_NAME
     path.write_text(json.dumps(manifest.to_dict(), indent=2) + "\n")
+    seal_bundle(directory)
     return path
+
+
+def seal_bundle(directory: Path) -> Path:
+    """(Re)writes bundle.sha256: `sha256  name` for every file of the bundle folder but itself."""
+    directory = Path(directory)
+    names = sorted(p.name for p in directory.iterdir() if p.is_file() and p.name != CHECKSUMS_NAME)
+    path = directory / CHECKSUMS_NAME
+    path.write_text("".join(f"{sha256_of(directory / name)}  {name}\n" for name in names))
+    return path
+
+
+def _check_file(directory: Path, name: str, expected: str, source: str) -> None:
+    file = directory / name
+    if not file.is_file():
+        raise BundleError(f"bundle file {name} is missing from {directory}")
+    actual = sha256_of(file)
+    if actual != expected:
+        raise BundleError(f"bundle file {name} is corrupt: sha256 {actual[:12]}... where {source} says "
+                          f"{expected[:12]}...; re-fetch or re-export the bundle")
+
+
+def verify_seal(directory: Path) -> None:
+    """Checks every file bundle.sha256 lists, manifest.json among them."""
+    path = Path(directory) / CHECKSUMS_NAME
+    if not path.is_file():
+        raise BundleError(f"no {CHECKSUMS_NAME} in {directory}: the bundle is not sealed; re-export it, or seal it "
+                          "with `python -c \"from service.runtime.bundle import seal_bundle; seal_bundle('DIR')\"` "
+                          "if its files are known good")
+    entries = {}
+    for line in path.read_text().splitlines():
+        expected, sep, name = line.partition("  ")
+        if not sep or len(expected) != 64:
+            raise BundleError(f"{path} is malformed at {line!r}")
+        entries[name] = expected
+    if MANIFEST_NAME not in entries:
+        raise BundleError(f"{path} does not cover {MANIFEST_NAME}")
+    for name, expected in entries.items():
+        _check_file(Path(directory), name, expected, CHECKSUMS_NAME)
 
 
 def load_manifest(directory: Path, verify: bool = True) -> Manifest:
@@ -173,11 +219,6 @@ def load_manifest(directory: Path, verify: bool = True) -> Manifest:
         raise BundleError(f"the manifest lists no sha256 for {sorted(unlisted)}")
     if verify:
         for name, expected in manifest.files.items():
-            file = directory / name
-            if not file.is_file():
-                raise BundleError(f"bundle file {name} is missing from {directory}")
-            actual = sha256_of(file)
-            if actual != expected:
-                raise BundleError(f"bundle file {name} is corrupt: sha256 {actual[:12]}... "
-                                  f"where the manifest says {expected[:12]}...; re-fetch or re-export the bundle")
+            _check_file(directory, name, expected, "the manifest")
+        verify_seal(directory)
     return manifest
