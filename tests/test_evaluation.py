@@ -127,8 +127,9 @@ def test_amr_eval_out_keeps_the_rows_of_a_run_that_stops(tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "EVAL_REPORT_EVERY", 1)
     monkeypatch.setattr(runner, "evaluate_pair", stop_at_the_last_pair)
     out = tmp_path / "partial.json"
-    with pytest.raises(KeyboardInterrupt):
-        main(["eval", "--method", "identity", "--pairs", str(FIXTURES / "threedmatch_tiny"), "--out", str(out), "--quiet"])
+    # an interrupt ends the command with 130 and one line, and what finished is on disk
+    assert main(["eval", "--method", "identity", "--pairs", str(FIXTURES / "threedmatch_tiny"), "--out", str(out),
+                 "--quiet"]) == 130
     partial = json.loads(out.read_text())
     assert partial["complete"] is False
     assert [row["id"] for row in partial["rows"]] == calls[:-1]
