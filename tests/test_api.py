@@ -474,12 +474,13 @@ def test_a_missing_bundle_leaves_the_server_up_and_not_ready(tmp_path, pair, cap
         while client.get("/v2/health/ready").json()["error"]["code"] != "model_unavailable":
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        error = assert_error(client.get("/v2/health/ready"), 503, "model_unavailable", "no manifest.json")
-        assert str(missing) in error["message"]
+        error = assert_error(client.get("/v2/health/ready"), 503, "model_unavailable", "cannot be used")
+        assert str(missing) not in error["message"] and "log" in error["message"]  # no paths to strangers
         assert_error(client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target)}),
                      503, "model_unavailable", "cannot be used")
         assert client.get("/v2/health/live").status_code == 200
-    assert any("no manifest.json" in record.getMessage() for record in caplog.records if record.levelname == "ERROR")
+    assert any("no manifest.json" in record.getMessage() and str(missing) in record.getMessage()
+               for record in caplog.records if record.levelname == "ERROR")
 
 
 def test_api_key_guards_every_route_but_health(tiny, pair):

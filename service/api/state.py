@@ -85,12 +85,15 @@ class ModelState:
             self.metrics.ready.set(1)
             log.info("model %s %s ready in %.1f s", runtime.manifest.name, runtime.manifest.version,
                      time.perf_counter() - start)
+        # The details (paths, onnxruntime's text) go to the log only: the readiness route is open
+        # to anyone, so it says what kind of failure and where to look.
         except BundleError as exc:
-            self.phase, self.error = "failed", f"the model bundle cannot be used: {exc}"
-            log.error("%s; the server stays up and reports not ready", self.error)
+            self.phase, self.error = "failed", "the model bundle cannot be used; the server's log says why"
+            log.error("the model bundle cannot be used: %s; the server stays up and reports not ready", exc)
         except Exception as exc:  # any other failure must also leave a server that says why
-            self.phase, self.error = "failed", f"loading the model failed: {type(exc).__name__}: {exc}"
-            log.exception("%s; the server stays up and reports not ready", self.error)
+            self.phase, self.error = "failed", "loading the model failed; the server's log says why"
+            log.exception("loading the model failed: %s: %s; the server stays up and reports not ready",
+                          type(exc).__name__, exc)
 
     @property
     def ready(self) -> bool:
