@@ -507,3 +507,14 @@ def test_a_header_that_declares_too_much_is_refused_before_the_body_is_read():
           b"property float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n"
     with pytest.raises(PointCloudDecodeError, match="more than the 12 bytes after it can hold"):
         decode_point_cloud(lie, "ply")
+
+
+def test_an_npy_whose_shape_overflows_is_a_decode_error():
+    import io as stdio
+
+    header = stdio.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False,
+                                                  "shape": (2**62, 3)})
+    forged = header.getvalue() + bytes(48)
+    with pytest.raises(PointCloudDecodeError, match="truncated .npy"):
+        decode_point_cloud(forged, "npy")

@@ -8,6 +8,7 @@ stricter than np.load(allow_pickle=False) and is what makes .npy uploads safe.
 from __future__ import annotations
 
 import io
+import math
 
 import numpy as np
 from numpy.lib import format as npy_format
@@ -36,7 +37,7 @@ def decode_npy(data: bytes, name: str = "<upload>") -> np.ndarray:
         raise PointCloudDecodeError(f"{name}: not an .npy file (no \\x93NUMPY magic)")
     shape, fortran_order, dtype, offset = _read_header(data, name)
     _check_array_kind(shape, dtype, name)
-    count = int(np.prod(shape))
+    count = math.prod(shape)  # Python integers: np.prod wraps around on a forged shape
     needed = count * dtype.itemsize
     if len(data) - offset < needed:
         raise PointCloudDecodeError(
