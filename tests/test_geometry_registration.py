@@ -197,3 +197,17 @@ def test_node_correspondences_match_a_brute_force_count(rng, scene):
     # under a wrong transform the count collapses
     wrong = node_correspondences(src, tgt, src_patches, tgt_patches, np.eye(4), radius=0.06)
     assert len(wrong) < len(corr) / 3
+
+
+def test_anchors_take_points_within_the_radius_and_not_beyond():
+    from service.geometry import compute_anchors, point_to_node_partition
+
+    radius = 0.0375
+    src = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    # target points 0.9 r from the first source point, 1.1 r from the second, none near the third
+    tgt = np.array([[0.0, 0.9 * radius, 0.0], [1.0, 1.1 * radius, 0.0], [5.0, 5.0, 5.0]])
+    src_patches = point_to_node_partition(src, src, 1)
+    tgt_patches = point_to_node_partition(tgt, tgt, 1)
+    src_mask, tgt_mask = compute_anchors(src, tgt, src_patches, tgt_patches, np.eye(4), radius)
+    assert src_mask.tolist() == [True, False, False]
+    assert tgt_mask.tolist() == [True, False, False]

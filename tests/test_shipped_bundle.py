@@ -195,3 +195,30 @@ def test_the_verdict_reaches_the_cli_json_and_the_batch_summary(tmp_path):
               if json.loads(line)["id"] == "c_top3.npy->d_bun090.npy"][0]
     assert record["hypotheses"]["chosen"] != 0
     assert relative_rotation_error(np.array(record["transform"]), truth) < 5.0
+
+
+def test_the_shipped_pairs_overlap_and_early_stop_are_pinned(runtime):
+    """Pinned on the committed pairs, so a change to the anchors, the overlap radius or the stopping
+    rule shows: the steps move 0.63 and then 0.05 deg, and the 0.25 deg tolerance stops after two."""
+    import dataclasses
+
+    from service.runtime.chain import run_chain
+
+    src, tgt, _ = load_example("synth_room")
+    result = runtime.register(src, tgt, RegistrationOptions(hypotheses=1))
+    assert result.quality["estimated_overlap"] == pytest.approx(0.626, abs=0.015)
+    assert len(result.chain.steps) - 1 == 2 and result.chain.stopped_early
+    moves = [step.moved_rotation_deg for step in result.chain.steps[1:]]
+    assert moves[0] > 0.25 > moves[1]
+    bunny = runtime.register(*load_example("bunny")[:2], RegistrationOptions(hypotheses=1))
+    assert bunny.quality["estimated_overlap"] == pytest.approx(0.900, abs=0.015)
+    # a tolerance between the two measured movements stops at the same step; one below both runs on
+    encoded = [runtime.encode(points, result.scale.voxel_size) for points in (src, tgt)]
+    schedule = runtime.manifest.schedule(5)
+    for tolerance, steps in ((0.5 * (moves[0] + moves[1]), 2), (0.5 * moves[1], None)):
+        config = dataclasses.replace(runtime.manifest.chain, stop_rotation_deg=tolerance)
+        chain = run_chain(runtime.networks, config, *encoded, schedule)
+        if steps is not None:
+            assert len(chain.steps) - 1 == steps
+        else:
+            assert len(chain.steps) - 1 > 2
