@@ -504,6 +504,11 @@ def test_api_key_guards_every_route_but_health(tiny, pair):
         schema = client.get("/openapi.json", headers={"X-API-Key": "s3cret"}).json()
         assert schema["paths"]["/v1/register"]["post"]["security"]
         assert "security" not in schema["paths"]["/v2/health/ready"]["get"]
+    # AMR_MAX_POINTS above the bundle's own limit is capped at it, never raised past it
+    with serving(ApiSettings(bundle=tiny.dir, max_points=10**9)) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        contract = client.get("/v2/models/tiny").json()["input_contract"]
+        assert contract["max_points"] == load_manifest(tiny.dir).limits.max_points
     # an unverified bundle says so
     with serving(ApiSettings(bundle=tiny.dir, verify_bundle=False)) as client:
         _wait_ready(str(client.base_url).rstrip("/"))

@@ -70,8 +70,7 @@ def test_inference_needs_no_ground_truth_and_returns_a_rigid_transform(tiny_pair
                            schedule=())
     assert result.transform.shape == (4, 4) and np.isclose(np.linalg.det(result.transform[:3, :3]), 1.0)
     assert result.steps[0].num_correspondences > 0
-    record = trainer.validate() if trainer.val_set else None
-    assert record is None
+    assert trainer.val_set is None and trainer.validate() == {}  # no validation set: nothing to log
     trainer.val_set = tiny_pair_set
     record = trainer.validate()
     assert record["val_pairs"] == 1 and 0.0 <= record["val_pir"] <= 1.0 and "val_rr_prior" not in record
