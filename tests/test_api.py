@@ -567,3 +567,22 @@ def test_the_shipped_bundle_over_http_says_registered_and_how(tmp_path):
     assert body["scale"]["strategy"].startswith("auto") and body["scale"]["voxel_size"] < 0.01
     assert relative_rotation_error(np.array(body["transform"]), truth) < 5.0
     assert single["registered"] is False and single["hypotheses"]["tried"] == 1
+
+
+def test_a_body_that_stops_arriving_gets_408_and_the_connection_is_closed(tiny):
+    with serving(ApiSettings(bundle=tiny.dir, body_timeout_s=1.0)) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        host, port = client.base_url.host, client.base_url.port
+        with socket.create_connection((host, port), timeout=10) as raw:
+            raw.sendall(b"POST /v1/register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                        b"Content-Length: 1000\r\n\r\n{\"source\": [[0, 0, 0]")
+            started = time.monotonic()
+            answer = b""
+            while chunk := raw.recv(65536):  # the server answers, then closes
+                answer += chunk
+            waited = time.monotonic() - started
+        head, _, payload = answer.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 408"), head
+        assert json.loads(payload)["error"]["code"] == "body_timeout"
+        assert 0.9 < waited < 8.0
+        assert client.get("/v2/health/live").status_code == 200

@@ -27,7 +27,7 @@ MAX_DETAILS = 10
 
 CODES_BY_STATUS = {
     400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
-    413: "payload_too_large", 415: "unsupported_media_type", 422: "invalid_request",
+    408: "body_timeout", 413: "payload_too_large", 415: "unsupported_media_type", 422: "invalid_request",
     503: "unavailable", 504: "timeout",
 }
 
@@ -46,6 +46,14 @@ class PayloadTooLarge(HTTPException):
 
     def __init__(self, limit: int) -> None:
         super().__init__(413, f"the request body exceeds the limit of {limit} bytes (AMR_MAX_BODY_BYTES)")
+
+
+class BodyTimeout(HTTPException):
+    """Raised from inside the body reader when a client stops sending in the middle of a body;
+    an HTTPException for the same reason as PayloadTooLarge."""
+
+    def __init__(self, seconds: float) -> None:
+        super().__init__(408, f"no part of the request body arrived for {seconds:g} s (AMR_BODY_TIMEOUT_S)")
 
 
 def request_id_of(scope_or_request: Any) -> str | None:

@@ -7,6 +7,8 @@ while the body is read, and the API key checked before a byte of it is read.
 
 from __future__ import annotations
 
+import asyncio
+
 import hmac
 import json
 import logging
@@ -16,7 +18,7 @@ import uuid
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .errors import REQUEST_ID_KEY, PayloadTooLarge, error_content
+from .errors import REQUEST_ID_KEY, BodyTimeout, PayloadTooLarge, error_content
 from .metrics import ApiMetrics
 from .settings import ApiSettings
 
@@ -61,9 +63,19 @@ class ApiGuard:
                                                   (b"x-request-id", request_id.encode())]}
             await send(message)
 
+        body = {"done": False}
+
         async def counting_receive() -> Message:
             nonlocal body_bytes
-            message = await receive()
+            if body["done"]:  # later reads wait for a disconnect, which may take as long as it takes
+                return await receive()
+            # a client that stops sending mid-body must not hold a connection (and its buffers) forever
+            try:
+                message = await asyncio.wait_for(receive(), self.settings.body_timeout_s)
+            except TimeoutError:
+                raise BodyTimeout(self.settings.body_timeout_s) from None
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                body["done"] = True
             if message["type"] == "http.request":
                 body_bytes += len(message.get("body", b""))
                 if body_bytes > limit:

@@ -34,6 +34,9 @@ class ApiSettings(BaseSettings):
     request_timeout_s: float = Field(
         120.0, gt=0, description="per-request limit on decoding, queueing and computing, in seconds; "
                                  "past it the request gets 504 (AMR_REQUEST_TIMEOUT_S)")
+    body_timeout_s: float = Field(
+        30.0, gt=0, description="longest wait for the next part of a request body, in seconds; past it the "
+                                "request gets 408 and the connection is closed (AMR_BODY_TIMEOUT_S)")
     max_body_bytes: int = Field(
         64 * MIB, ge=1024, description="largest request body, counted while it is read; larger gets 413 "
                                        "(AMR_MAX_BODY_BYTES)")
