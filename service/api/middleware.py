@@ -8,7 +8,6 @@ while the body is read, and the API key checked before a byte of it is read.
 from __future__ import annotations
 
 import asyncio
-
 import hmac
 import json
 import logging
