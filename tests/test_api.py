@@ -586,3 +586,27 @@ def test_a_body_that_stops_arriving_gets_408_and_the_connection_is_closed(tiny):
         assert json.loads(payload)["error"]["code"] == "body_timeout"
         assert 0.9 < waited < 8.0
         assert client.get("/v2/health/live").status_code == 200
+
+
+def test_a_full_server_refuses_a_registration_before_reading_its_body(tiny, pair):
+    body = {"source": b64(pair.source), "target": b64(pair.target), "options": {"hypotheses": 24}}
+    settings = ApiSettings(bundle=tiny.dir, max_concurrency=1, max_queue=0, retry_after_s=5, body_timeout_s=20)
+    with serving(settings) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        with ThreadPoolExecutor(1) as pool:
+            busy = pool.submit(client.post, "/v1/register", json=body)  # 24 hypotheses hold the one slot
+            deadline = time.monotonic() + 30
+            while scrape(client)[("amr_registrations_pending", frozenset())] < 1:
+                assert time.monotonic() < deadline and not busy.done()
+                time.sleep(0.02)
+            with socket.create_connection((client.base_url.host, client.base_url.port), timeout=10) as raw:
+                # a body that would take its time to arrive: the answer must not wait for it
+                raw.sendall(b"POST /v1/register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                            b"Content-Length: 50000000\r\n\r\n{\"source\": ")
+                started = time.monotonic()
+                answer = raw.recv(65536)
+                waited = time.monotonic() - started
+            assert busy.result().status_code == 200
+        assert answer.startswith(b"HTTP/1.1 503"), answer[:200]
+        assert b"overloaded" in answer and b"retry-after: 5" in answer.lower()
+        assert waited < 5.0

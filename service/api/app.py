@@ -135,7 +135,7 @@ def create_app(settings: ApiSettings | None = None, runtime_loader: RuntimeLoade
                   openapi_tags=TAGS, lifespan=lifespan)
     app.state.settings, app.state.metrics, app.state.model = settings, metrics, state
     install_error_handlers(app)
-    app.add_middleware(ApiGuard, settings=settings, metrics=metrics)
+    app.add_middleware(ApiGuard, settings=settings, metrics=metrics, state=state)
     _add_health_routes(app, state)
     _add_metadata_routes(app, state, settings)
     _add_registration_routes(app, state, metrics)

@@ -15,6 +15,8 @@ import re
 import time
 import uuid
 
+from typing import Any
+
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .errors import REQUEST_ID_KEY, BodyTimeout, PayloadTooLarge, error_content
@@ -38,9 +40,13 @@ def _header(scope: Scope, name: bytes) -> str | None:
     return None
 
 
+REGISTER_PREFIX = "/v1/register"
+
+
 class ApiGuard:
-    def __init__(self, app: ASGIApp, settings: ApiSettings, metrics: ApiMetrics) -> None:
-        self.app, self.settings, self.metrics = app, settings, metrics
+    def __init__(self, app: ASGIApp, settings: ApiSettings, metrics: ApiMetrics, state: Any = None) -> None:
+        # state: the app's ModelState, asked whether a registration would be refused as overloaded
+        self.app, self.settings, self.metrics, self.state = app, settings, metrics, state
         self.api_key = settings.api_key_value()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -107,6 +113,11 @@ class ApiGuard:
             if not self._authorised(scope):
                 return (401, "unauthorized", "this server needs an API key: send `X-API-Key: KEY` or "
                         "`Authorization: Bearer KEY`", {"WWW-Authenticate": "Bearer"})
+        if (self.state is not None and scope.get("method") == "POST"
+                and scope.get("path", "").startswith(REGISTER_PREFIX)):
+            overloaded = self.state.overloaded_error()
+            if overloaded is not None:
+                return overloaded.status, overloaded.code, overloaded.message, overloaded.headers
         declared = _header(scope, b"content-length")
         if declared is not None:
             try:

@@ -130,6 +130,19 @@ class ModelState:
 
     # registration slots
 
+    def overloaded_error(self) -> ApiError | None:
+        """The 503 a registration gets now, or None while a slot or a queue place is free. The
+        middleware asks this before reading a body, so a full server does not read and parse
+        what it will refuse (a client ignoring Retry-After then costs a header, not a body)."""
+        with self._lock:
+            if self._pending < self.settings.max_concurrency + self.settings.max_queue:
+                return None
+            pending = self._pending
+        self.metrics.rejected.inc()
+        return ApiError(503, "overloaded", f"{pending} registrations are running or queued, the most this server "
+                                           "takes; retry after the Retry-After seconds",
+                        {"Retry-After": str(self.settings.retry_after_s)})
+
     def _admit(self) -> None:
         with self._lock:
             if self._pending >= self.settings.max_concurrency + self.settings.max_queue:
