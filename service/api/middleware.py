@@ -14,7 +14,6 @@ import logging
 import re
 import time
 import uuid
-
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
