@@ -122,13 +122,26 @@ class RegisterFilesForm(RegistrationParams):
     def _rigid_init(cls, value: str | None) -> str | None:
         # Replaces RegistrationParams' check: a form field carries the matrix as JSON text.
         if value is not None:
-            check_transform(json.loads(value), "init")
+            check_transform(_matrix_json(value), "init")
         return value
 
     def to_options(self) -> RegistrationOptions:
         fields = self.model_dump(include=set(RegistrationParams.model_fields) - {"init"})
-        init = None if self.init is None else json.loads(self.init)
+        init = None if self.init is None else _matrix_json(self.init)
         return RegistrationParams(**fields, init=init).to_options()
+
+
+def _matrix_json(text: str) -> object:
+    """A form field's JSON; nesting too deep for the parser (RecursionError) is bad input too."""
+    if len(text) > MAX_INIT_CHARS:
+        raise ValueError(f"init is {len(text)} characters; a 4x4 matrix as JSON needs far fewer")
+    try:
+        return json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"init is not JSON of a 4x4 matrix ({type(exc).__name__})") from None
+
+
+MAX_INIT_CHARS = 4096
 
 
 class StepReport(BaseModel):
