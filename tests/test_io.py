@@ -445,6 +445,13 @@ def test_degenerate_clouds():
     plane = np.hstack([np.random.default_rng(1).random((30, 2)), np.zeros((30, 1))])
     assert validate_points(plane).shape == (30, 3)  # a wall is a fine scan
     assert validate_points(line, check_degenerate=False).shape == (50, 3)
+    # one far outlier in float32 data: its magnitude widens the quantisation allowance past the
+    # wall's spread, but the wall is still a wall; a line with a far point on it stays a line
+    wall = np.hstack([np.random.default_rng(2).random((2000, 2)), np.zeros((2000, 1))])
+    assert validate_points(np.vstack([wall, [[1e7, 0.0, 0.0]]]).astype(np.float32)).shape == (2001, 3)
+    far_on_the_line = np.array([1.0, 2.0, 3.0]) + 1e5 * np.array([0.3, -0.2, 0.9])
+    with pytest.raises(InvalidPointCloudError, match="lie on one line"):
+        validate_points(np.vstack([line, far_on_the_line]).astype(np.float32))
     # Below 3 points the caller explicitly asked for tiny clouds.
     assert validate_points(np.zeros((1, 3)), min_points=1).shape == (1, 3)
 

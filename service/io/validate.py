@@ -92,13 +92,30 @@ def principal_spreads(points: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(eigenvalues, 0.0, None))
 
 
+def _on_a_line(spreads: np.ndarray, magnitude: float, resolution: float) -> bool:
+    return bool(spreads[1] <= LINE_RTOL * spreads[0] + QUANTISATION_ULPS * resolution * magnitude)
+
+
+def _core_on_a_line(points: np.ndarray, resolution: float) -> bool:
+    """The line test again on the cloud's core (the CORE_SHARE of points nearest its median): a
+    few far outliers stretch the first spread until a real surface looks like a line."""
+    distances = np.linalg.norm(points - np.median(points, axis=0), axis=1)
+    core = points[distances <= np.quantile(distances, CORE_SHARE)]
+    if len(core) < 3:
+        return True
+    return _on_a_line(principal_spreads(core), float(np.abs(core).max()), resolution)
+
+
+CORE_SHARE = 0.98
+
+
 def _check_not_degenerate(points: np.ndarray, name: str, resolution: float) -> None:
     """points (N, 3); resolution: relative precision of the type they came in (0 for integers)."""
     spreads = principal_spreads(points)
     magnitude = float(np.abs(points).max())
     if spreads[0] <= IDENTICAL_RTOL * max(magnitude, 1e-300):
         raise InvalidPointCloudError(f"{name}: degenerate, all {len(points)} points are identical")
-    if spreads[1] <= LINE_RTOL * spreads[0] + QUANTISATION_ULPS * resolution * magnitude:
+    if _on_a_line(spreads, magnitude, resolution) and _core_on_a_line(points, resolution):
         raise InvalidPointCloudError(
             f"{name}: degenerate, all {len(points)} points lie on one line "
             f"(principal spreads {spreads[0]:.3g}, {spreads[1]:.3g}, {spreads[2]:.3g})"
