@@ -157,8 +157,11 @@ def test_preprocess_shapes(synthetic_pair, features, config):
     np.testing.assert_allclose(np.linalg.norm(src_f.normals, axis=1), 1.0, atol=1e-6)
     assert np.all(np.isfinite(src_f.fpfh)) and src_f.fpfh.sum(axis=1).min() > 0
     assert src_f.voxel_size == config.voxel_size and src_f.num_input_points == len(src)
-    # No two sampled points share a voxel cell's worth of space.
-    assert np.min(np.linalg.norm(np.diff(src_f.points[:200], axis=0), axis=1)) > 0
+    # One point per occupied cell of the voxel grid (the barycentres lie inside their cells, and the
+    # grid is anchored at multiples of the voxel), and as many points as the input occupies cells.
+    cells = np.floor(src_f.points / config.voxel_size).astype(np.int64)
+    assert len(np.unique(cells, axis=0)) == m
+    assert len(np.unique(np.floor(src / config.voxel_size).astype(np.int64), axis=0)) == m
 
 
 def test_ransac_then_icp_recovers_the_transform(synthetic_pair, features, config):
