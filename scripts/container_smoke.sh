@@ -23,6 +23,23 @@ SUITE=${SUITE:-bookworm}
 
 say() { printf '\n== %s\n' "$*"; }
 
+# What the script needs: with podman (the default) also runc, the OCI runtime it configures below,
+# and debootstrap for the offline base image. As root with apt-get they are installed; otherwise
+# the script says what is missing and stops.
+need=()
+command -v "$ENGINE" >/dev/null || need+=("$ENGINE")
+[ "$ENGINE" = podman ] && { command -v runc >/dev/null || need+=(runc); }
+command -v debootstrap >/dev/null || need+=(debootstrap)
+if [ ${#need[@]} -gt 0 ]; then
+    if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null; then
+        say "installing ${need[*]} with apt-get"
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
+    else
+        echo "container_smoke: needs ${need[*]}; install them (as root: apt-get install ${need[*]}) and rerun" >&2
+        exit 2
+    fi
+fi
+
 # podman in a sandbox without CAP_SYS_RESOURCE and with hybrid cgroups needs these (see
 # ../shared/design/SERVICE_NOTES.md); only written where no configuration exists yet.
 if [ "$ENGINE" = podman ] && [ "$(id -u)" -eq 0 ] && [ ! -e /etc/containers/containers.conf ]; then
