@@ -116,8 +116,8 @@ class Runtime:
     def load(cls, directory: Path | str | None = None, threads: int = 1, verify: bool = True) -> Runtime:
         directory = Path(directory) if directory is not None else DEFAULT_BUNDLE
         manifest = load_manifest(directory, verify=verify)
-        return cls(directory, manifest, OnnxStepNetworks(directory, manifest, threads), load_calibration(directory,
-                                                                                                         manifest))
+        networks = OnnxStepNetworks(directory, manifest, threads)
+        return cls(directory, manifest, networks, load_calibration(directory, manifest))
 
     def default_hypotheses(self) -> int:
         return 1 if self.calibration is None else int(self.calibration.search.get("hypotheses", 1))
