@@ -614,3 +614,43 @@ def test_a_full_server_refuses_a_registration_before_reading_its_body(tiny, pair
         assert answer.startswith(b"HTTP/1.1 503"), answer[:200]
         assert b"overloaded" in answer and b"retry-after: 5" in answer.lower()
         assert waited < 5.0
+
+
+def test_schemathesis_finds_no_server_error_and_no_schema_violation(tiny):
+    """A bounded, seeded schemathesis run against the live server over HTTP: schema-valid and
+    schema-invalid requests for every operation (25 of each), and every answer must be no 5xx,
+    a documented status and content type, and a body that matches the documented schema."""
+    schemathesis = pytest.importorskip("schemathesis")
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis.errors import Unsatisfiable
+    from schemathesis import checks
+
+    validations = [checks.not_a_server_error, checks.status_code_conformance, checks.content_type_conformance,
+                   checks.response_schema_conformance]
+    failures, calls = [], 0
+    with serving(ApiSettings(bundle=tiny.dir)) as client:
+        url = str(client.base_url).rstrip("/")
+        _wait_ready(url)
+        schema = schemathesis.openapi.from_url(f"{url}/openapi.json")
+        for result in schema.get_all_operations():
+            operation = result.ok()
+            for mode in schemathesis.GenerationMode:
+                @settings(max_examples=25, derandomize=True, deadline=None, database=None,
+                          suppress_health_check=list(HealthCheck))
+                @given(operation.as_strategy(generation_mode=mode))
+                def check(case):
+                    nonlocal calls
+                    calls += 1
+                    try:
+                        case.call_and_validate(base_url=url, checks=validations)
+                    except Exception as exc:  # collected, so one run reports every operation's failures
+                        failures.append(f"{operation.method.upper()} {operation.path} ({mode.value}): "
+                                        f"{type(exc).__name__}: {str(exc)[:300]}")
+
+                try:
+                    check()
+                except Unsatisfiable:  # no invalid request exists for an operation without inputs
+                    assert mode is schemathesis.GenerationMode.NEGATIVE
+        assert client.get("/v2/health/live").status_code == 200
+    assert calls >= 150  # operations with few inputs have fewer distinct cases than max_examples
+    assert not failures, "\n".join(failures[:10])

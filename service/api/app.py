@@ -232,7 +232,8 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
 
 
 def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetrics) -> None:
-    responses = {200: _example(REGISTER_RESPONSE_EXAMPLE), **error_responses(401, 413, 415, 422, 503, 504)}
+    responses = {200: _example(REGISTER_RESPONSE_EXAMPLE),
+                 **error_responses(400, 401, 408, 413, 415, 422, 503, 504)}
 
     async def registered(request: Request, decode: Callable[[], tuple[np.ndarray, np.ndarray]],
                          options: RegistrationOptions) -> dict:

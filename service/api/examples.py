@@ -85,6 +85,10 @@ def error_responses(*statuses: int) -> dict:
     from .schemas import ErrorResponse
 
     catalogue = {
+        400: ("a body that cannot be parsed at all (not UTF-8, nested past the parser)", error_example(
+            "bad_request", "There was an error parsing the body")),
+        408: ("a body that stopped arriving", error_example(
+            "body_timeout", "no part of the request body arrived for 30 s (AMR_BODY_TIMEOUT_S)")),
         401: ("missing or wrong API key", error_example(
             "unauthorized", "this server needs an API key: send `X-API-Key: KEY` or `Authorization: Bearer KEY`")),
         404: ("no such model or route", error_example("not_found", "no model 'outdoor'; this server has 'indoor'")),
