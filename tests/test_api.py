@@ -632,23 +632,25 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(tiny):
         url = str(client.base_url).rstrip("/")
         _wait_ready(url)
         schema = schemathesis.openapi.from_url(f"{url}/openapi.json")
-        for result in schema.get_all_operations():
-            operation = result.ok()
-            for mode in schemathesis.GenerationMode:
-                @settings(max_examples=25, derandomize=True, deadline=None, database=None,
-                          suppress_health_check=list(HealthCheck))
-                @given(operation.as_strategy(generation_mode=mode))
-                def check(case):
-                    nonlocal calls
-                    calls += 1
-                    try:
-                        case.call_and_validate(base_url=url, checks=validations)
-                    except Exception as exc:  # collected, so one run reports every operation's failures
-                        failures.append(f"{operation.method.upper()} {operation.path} ({mode.value}): "
-                                        f"{type(exc).__name__}: {str(exc)[:300]}")
-
+        def checked(operation, mode):
+            @settings(max_examples=25, derandomize=True, deadline=None, database=None,
+                      suppress_health_check=list(HealthCheck))
+            @given(operation.as_strategy(generation_mode=mode))
+            def check(case):
+                nonlocal calls
+                calls += 1
                 try:
-                    check()
+                    case.call_and_validate(base_url=url, checks=validations)
+                except Exception as exc:  # collected, so one run reports every operation's failures
+                    failures.append(f"{operation.method.upper()} {operation.path} ({mode.value}): "
+                                    f"{type(exc).__name__}: {str(exc)[:300]}")
+
+            return check
+
+        for result in schema.get_all_operations():
+            for mode in schemathesis.GenerationMode:
+                try:
+                    checked(result.ok(), mode)()
                 except Unsatisfiable:  # no invalid request exists for an operation without inputs
                     assert mode is schemathesis.GenerationMode.NEGATIVE
         assert client.get("/v2/health/live").status_code == 200
