@@ -3,22 +3,34 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+RUNTIME_STAMP := $(VENV)/.installed-runtime
 EXTRAS ?= dev,gicp,train
 
-.PHONY: setup syslibs test serve lint clean
+.PHONY: setup setup-runtime syslibs test serve lint clean
 
+# Everything (tests, training, export): the package with its extras.
 setup: syslibs $(STAMP)
+
+# What serving needs: the torch-free runtime alone (no train, dev or gicp extra).
+setup-runtime: syslibs $(RUNTIME_STAMP)
 
 # open3d loads libusb-1.0, libGL and libEGL at import; install them when missing.
 syslibs:
 	@bash scripts/ensure_syslibs.sh
 
-$(STAMP): pyproject.toml
+# The venv itself (pip upgraded once); both installs below start from it.
+$(PY):
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e ".[$(EXTRAS)]"
-	touch $(STAMP)
+	touch $(STAMP) $(RUNTIME_STAMP)
+
+$(RUNTIME_STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install -q -e .
+	touch $(RUNTIME_STAMP)
 
 test: setup
 	$(VENV)/bin/ruff check service export tests bench
@@ -30,7 +42,7 @@ lint: setup
 # The HTTP API on the shipped bundle (settings: AMR_* variables, see docs/API.md).
 HOST ?= 127.0.0.1
 PORT ?= 8000
-serve: setup
+serve: setup-runtime
 	$(VENV)/bin/amr serve --bundle models/indoor --host $(HOST) --port $(PORT)
 
 clean:
