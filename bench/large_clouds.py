@@ -24,13 +24,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def peak_rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmHWM in /proc/self/status")
+from memory import peak_rss_mib  # noqa: E402  (bench/memory.py: the process's VmHWM)
 
 
 def floor_pair(root: Path, scenes: list[str], fragments: dict, points: int, seed: int):

@@ -608,7 +608,9 @@ def test_a_full_server_refuses_a_registration_before_reading_its_body(tiny, pair
                 raw.sendall(b"POST /v1/register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
                             b"Content-Length: 50000000\r\n\r\n{\"source\": ")
                 started = time.monotonic()
-                answer = raw.recv(65536)
+                answer = b""
+                while chunk := raw.recv(65536):  # headers and body may come in two packets; then it closes
+                    answer += chunk
                 waited = time.monotonic() - started
             assert busy.result().status_code == 200
         assert answer.startswith(b"HTTP/1.1 503"), answer[:200]

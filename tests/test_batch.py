@@ -242,7 +242,8 @@ def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_
 
     out = tmp_path / "killed.jsonl"
     batch = subprocess.Popen([sys.executable, "-m", "service.cli", "batch", str(scan_dir), "--out", str(out),
-                              "--pairs", "all", "--bundle", str(tiny_bundle.dir), "--workers", "2", "--quiet"],
+                              "--pairs", "all", "--bundle", str(tiny_bundle.dir), "--workers", "2", "--quiet",
+                              "--hypotheses", "24"],  # enough work that the batch is still running when hit
                              stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     parent = psutil.Process(batch.pid)
     deadline = time.monotonic() + 60

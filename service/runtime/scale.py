@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry import PreprocessConfig
+from service.geometry import PreprocessConfig, stage_points
 from service.geometry.frames import REFERENCE_VOXEL
 from service.geometry.subsampling import grid_subsample
 from service.io.errors import InvalidPointCloudError
@@ -67,13 +67,10 @@ def count_sample(points: np.ndarray) -> np.ndarray:
 
 
 def superpoint_count(sample: np.ndarray, voxel_size: float, preprocess: PreprocessConfig) -> int:
-    """Superpoints of a cloud (a `count_sample`) at the data voxel voxel_size: its coarsest
-    pyramid stage, by the same successive grid subsampling as the pyramid."""
-    points = (sample * (REFERENCE_VOXEL / voxel_size)).astype(np.float32)
-    points = grid_subsample(points, preprocess.voxel_size)
-    for stage in range(1, preprocess.num_stages):
-        points = grid_subsample(points, preprocess.voxel_size * 2**stage)
-    return len(points)
+    """Superpoints of a cloud (a `count_sample`) at the data voxel voxel_size: the coarsest stage
+    of the pyramid's own stage points (without its neighbour searches)."""
+    points = grid_subsample((sample * (REFERENCE_VOXEL / voxel_size)).astype(np.float32), preprocess.voxel_size)
+    return len(stage_points(points, preprocess.pyramid_config())[-1])
 
 
 def _fit_voxel(samples: tuple[np.ndarray, np.ndarray], target: float, preprocess: PreprocessConfig,
