@@ -117,6 +117,31 @@ def test_runtime_units_steps_and_init(tiny_bundle):
         runtime.register(src, tgt, RegistrationOptions(voxel_size=0.025, unit_scale=1.0))
 
 
+def test_the_manifests_reference_voxel_is_the_one_source_of_the_models_scale(tiny_bundle, tmp_path):
+    import dataclasses
+    import shutil
+
+    from service.runtime.bundle import seal_bundle, write_manifest
+
+    copy = tmp_path / "coarser"
+    shutil.copytree(tiny_bundle.dir, copy)
+    manifest = load_manifest(copy)
+    assert manifest.reference_voxel == 0.025
+    write_manifest(copy, dataclasses.replace(manifest, reference_voxel=0.05))
+    seal_bundle(copy)
+    original, coarser = Runtime.load(tiny_bundle.dir), Runtime.load(copy)
+    pair = tiny_bundle.pair_set.pairs[0]
+    src, tgt = pair.load_source(), pair.load_target()
+    # data at the bundle's own reference voxel reach the networks unscaled, whatever that voxel is
+    assert coarser.encode(src, 0.05).frame.scale == 1.0 and coarser.encode(src, 0.025).frame.scale == 2.0
+    at_reference = original.register(src, tgt, RegistrationOptions(steps=1, voxel_size=0.025))
+    same = coarser.register(src, tgt, RegistrationOptions(steps=1, voxel_size=0.05))
+    assert np.allclose(same.transform, at_reference.transform, atol=1e-9)
+    # the default scale (this bundle has no calibration: the reference voxel itself) follows it too
+    assert coarser.register(src, tgt, RegistrationOptions(steps=0)).scale.voxel_size == 0.05
+    assert original.register(src, tgt, RegistrationOptions(steps=0)).scale.voxel_size == 0.025
+
+
 def test_a_corrupt_or_incomplete_bundle_is_refused_clearly(tiny_bundle, tmp_path):
     import shutil
 

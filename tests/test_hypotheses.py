@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from service.errors import OptionsError
 from service.geometry import apply
 from service.geometry.frames import ScaledFrame, transform_to_data_units, transform_to_model_units
 from service.geometry.transforms import make_transform
@@ -163,26 +164,28 @@ def test_a_bundle_with_a_calibration_verifies_it_and_gives_a_verdict(tiny, tmp_p
 def test_automatic_scale_keeps_units_exact_fits_objects_and_refuses_what_no_scale_suits(runtime, scene):
     preprocess, cap = runtime.manifest.preprocess, 1200
     scale_range = ScaleRange(low=40.0, median=200.0, high=900.0)
-    metres = choose_voxel(scene, scene[::2], preprocess, cap, scale_range)
-    millimetres = choose_voxel(scene * 1000, scene[::2] * 1000, preprocess, cap, scale_range)
+    metres = choose_voxel(scene, scene[::2], preprocess, cap, scale_range, reference_voxel=0.025)
+    millimetres = choose_voxel(scene * 1000, scene[::2] * 1000, preprocess, cap, scale_range, reference_voxel=0.025)
     assert metres.strategy == "auto-units" and metres.voxel_size == pytest.approx(0.025)
     assert millimetres.voxel_size == pytest.approx(25.0)
     # a 60 cm object: no power of ten of 2.5 cm gives the trained counts, so the voxel is fitted
-    small = choose_voxel(scene * 0.2, scene[::2] * 0.2, preprocess, cap, scale_range)
+    small = choose_voxel(scene * 0.2, scene[::2] * 0.2, preprocess, cap, scale_range, reference_voxel=0.025)
     assert small.strategy == "auto-fitted" and 0.0025 < small.voxel_size < 0.025
     assert max(small.superpoints) == pytest.approx(200, rel=0.25)
     # a given voxel too fine for the cap is coarsened until both clouds fit
-    fine = choose_voxel(scene, scene, preprocess, 100, scale_range, voxel_size=0.002)
+    fine = choose_voxel(scene, scene, preprocess, 100, scale_range, voxel_size=0.002, reference_voxel=0.025)
     assert fine.strategy == "coarsened" and max(fine.superpoints) <= 100 and fine.voxel_size > 0.002
     sparse = np.random.default_rng(0).uniform(-1, 1, size=(30, 3))
     with pytest.raises(ScaleError, match="no scale suits"):
-        choose_voxel(sparse, scene, preprocess, cap, scale_range)
+        choose_voxel(sparse, scene, preprocess, cap, scale_range, reference_voxel=0.025)
     with pytest.raises(ValueError, match="not both"):
-        choose_voxel(scene, scene, preprocess, cap, scale_range, voxel_size=0.02, unit_scale=1.0)
+        choose_voxel(scene, scene, preprocess, cap, scale_range, voxel_size=0.02, unit_scale=1.0, reference_voxel=0.025)
 
 
 def test_hypotheses_option_is_checked():
-    with pytest.raises(ValueError, match="1..24"):
+    with pytest.raises(OptionsError, match="hypotheses: Input should be greater than or equal to 1"):
         RegistrationOptions(hypotheses=0)
-    with pytest.raises(ValueError, match="not both"):
+    with pytest.raises(OptionsError, match="hypotheses: Input should be less than or equal to 24"):
+        RegistrationOptions(hypotheses=25)
+    with pytest.raises(OptionsError, match="not both"):
         RegistrationOptions(voxel_size=0.01, unit_scale=1.0)

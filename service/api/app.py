@@ -276,7 +276,7 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
             return (points_from_json(body.source, "source", limits),
                     points_from_json(body.target, "target", limits))
 
-        return await registered(request, decode, body.options.to_options())
+        return await registered(request, decode, body.options)
 
     @form_routes.post("/v1/register/files", response_model=RegisterResponse, tags=["registration"],
                       summary="Register two uploaded cloud files",

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import UploadFile
 from pydantic import (
     BaseModel,
@@ -15,19 +14,14 @@ from pydantic import (
     Strict,
     Tag,
     field_validator,
-    model_validator,
 )
 
-from service.io.pairsets import check_transform
-from service.runtime.bundle import MAX_STEPS
-from service.runtime.hypotheses import MAX_HYPOTHESES
-from service.runtime.runtime import RegistrationOptions
+from service.geometry.transforms import check_rigid
+from service.options import Matrix4, RegistrationOptions
 
 CONVENTION = ("row-major 4x4 that maps source points into the target frame: p_target = R @ p_source + t, "
               "translation in the clouds' units")
 
-Matrix4 = Annotated[list[list[float]], Field(min_length=4, max_length=4,
-                                             description="4x4, row-major (rows of the matrix)")]
 # Strict: a coordinate is a JSON number (integers included), never true/false or "1.5".
 PointRows = Annotated[list[list[Annotated[float, Strict()]]], Field(
     description="(N, 3) rows of x, y, z in the data's units; N within the model's min/max points",
@@ -56,56 +50,15 @@ Cloud = Annotated[Annotated[PointRows, Tag("rows")] | Annotated[EncodedPoints, T
                   Field(description="a cloud: (N, 3) rows, or base64 with a shape")]
 
 
-class RegistrationParams(BaseModel):
-    """What a caller may choose per registration (JSON `options`, or form fields of the upload)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    steps: int | None = Field(None, ge=0, le=MAX_STEPS, description="refinement steps K; default the model's (see "
-                              "/v2/models/{name}); 0 gives the base estimate alone")
-    voxel_size: float | None = Field(None, gt=0, allow_inf_nan=False,
-                                     description="the data's equivalent of the model's 2.5 cm reference "
-                                                 "voxel, in the data's units (0.002 for a 15 cm object)")
-    unit_scale: float | None = Field(None, gt=0, allow_inf_nan=False,
-                                     description="metres per data unit (0.001 for millimetres); give this "
-                                                 "or voxel_size, not both; neither: automatic scale from "
-                                                 "the clouds (see `scale` in the response)")
-    init: Matrix4 | None = Field(None, description="initial transform X_0 (source into target, row-major "
-                                                   "4x4, rigid) used instead of the base model's estimate")
-    refine: Literal["icp", "gicp"] | None = Field(None, description="classical refinement after the chain: "
-                                                  "point-to-plane ICP or VGICP")
-    hypotheses: int | None = Field(None, ge=1, le=MAX_HYPOTHESES,
-                                   description="source rotations tried when the first result is not "
-                                               "confidently right; default the model's; 1: one chain only")
-
-    @field_validator("init")
-    @classmethod
-    def _rigid_init(cls, value: list[list[float]] | None) -> list[list[float]] | None:
-        if value is not None:
-            check_transform(value, "init")  # raises ValueError with what is wrong
-        return value
-
-    @model_validator(mode="after")
-    def _one_unit(self) -> RegistrationParams:
-        if self.voxel_size is not None and self.unit_scale is not None:
-            raise ValueError("give voxel_size or unit_scale, not both")
-        return self
-
-    def to_options(self) -> RegistrationOptions:
-        init = None if self.init is None else np.asarray(self.init, dtype=np.float64)
-        return RegistrationOptions(steps=self.steps, voxel_size=self.voxel_size, unit_scale=self.unit_scale,
-                                   init=init, refine=self.refine, hypotheses=self.hypotheses)
-
-
 class RegisterRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     source: Cloud = Field(description="the cloud to move")
     target: Cloud = Field(description="the cloud to align it to")
-    options: RegistrationParams = Field(default_factory=RegistrationParams)
+    options: RegistrationOptions = Field(default_factory=RegistrationOptions)
 
 
-class RegisterFilesForm(RegistrationParams):
+class RegisterFilesForm(RegistrationOptions):
     """The multipart/form-data fields of /v1/register/files: two files and the options."""
 
     source: UploadFile = Field(description="the cloud to move: .ply, .pcd, .xyz/.txt/.csv or .npy")
@@ -117,18 +70,23 @@ class RegisterFilesForm(RegistrationParams):
                                                         "name's extension")
     target_format: str | None = Field(None, description="as source_format, for the target")
 
+    @field_validator("init", mode="before")
+    @classmethod
+    def _array_init(cls, value: Any) -> Any:
+        return value  # replaces RegistrationOptions' conversion: a form field is text
+
     @field_validator("init")
     @classmethod
     def _rigid_init(cls, value: str | None) -> str | None:
-        # Replaces RegistrationParams' check: a form field carries the matrix as JSON text.
+        # Replaces RegistrationOptions' check: a form field carries the matrix as JSON text.
         if value is not None:
-            check_transform(_matrix_json(value), "init")
+            check_rigid(_matrix_json(value), "init")
         return value
 
     def to_options(self) -> RegistrationOptions:
-        fields = self.model_dump(include=set(RegistrationParams.model_fields) - {"init"})
+        fields = self.model_dump(include=set(RegistrationOptions.model_fields) - {"init"})
         init = None if self.init is None else _matrix_json(self.init)
-        return RegistrationParams(**fields, init=init).to_options()
+        return RegistrationOptions(**fields, init=init)
 
 
 def _matrix_json(text: str) -> object:

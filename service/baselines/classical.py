@@ -21,6 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from ..geometry.subsampling import grid_subsample
+from ..geometry.transforms import check_rigid
 from .config import ClassicalConfig
 
 _reg = o3d.pipelines.registration
@@ -126,13 +127,6 @@ def _check_points(points: Any, name: str, min_points: int) -> np.ndarray:
     array = array.astype(np.float64, copy=False)
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} holds NaN or infinite coordinates")
-    return array
-
-
-def _check_transform(transform: Any, name: str = "init") -> np.ndarray:
-    array = np.asarray(transform, dtype=np.float64)
-    if array.shape != (4, 4) or not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be a finite (4, 4) transform, got shape {array.shape}")
     return array
 
 
@@ -351,7 +345,7 @@ def icp_refine(
         points with a target point within the distance), icp_inlier_rmse (data units),
         icp_correspondences, time_icp_s.
     """
-    init = _check_transform(init)
+    init = check_rigid(init, "init")
     start = time.perf_counter()
     point_to_plane = config.icp_kind == "point_to_plane"
     with _open3d_threads(config.num_threads):
@@ -410,7 +404,7 @@ def gicp_refine(
         ImportError: small_gicp is not installed (see GICP_AVAILABLE).
     """
     small_gicp = _import_small_gicp()
-    init = _check_transform(init)
+    init = check_rigid(init, "init")
     src = src_points.points if isinstance(src_points, Features) else src_points
     tgt = tgt_points.points if isinstance(tgt_points, Features) else tgt_points
     src = _check_points(src, "source", config.min_points)

@@ -33,7 +33,10 @@ from .pyramid import Pyramid, PyramidConfig, build_pyramid, calibrate_neighbor_l
 from .subsampling import grid_subsample
 from .supervision import NodeCorrespondences, node_correspondences
 from .transforms import (
+    RIGID_TOL,
+    NotRigidError,
     apply,
+    check_rigid,
     compose,
     interpolate_transform,
     invert,
@@ -79,6 +82,9 @@ __all__ = [
     "interpolate_transform",
     "invert",
     "is_rigid",
+    "check_rigid",
+    "NotRigidError",
+    "RIGID_TOL",
     "local_to_global_registration",
     "make_transform",
     "matched_point_mask",

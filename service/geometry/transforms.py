@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from service.errors import AmrError
+
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """Builds a transform from rotation (..., 3, 3) and translation (..., 3).
@@ -132,14 +134,48 @@ def random_transform(
     )
 
 
-def is_rigid(transform: np.ndarray, atol: float = 1e-6) -> bool:
-    """True when transform (4, 4) is finite, has an orthonormal rotation with det +1 and last row 0 0 0 1."""
-    transform = np.asarray(transform, dtype=np.float64)
-    if transform.shape != (4, 4) or not np.all(np.isfinite(transform)):
-        return False
+# One tolerance for every rigid-transform check: |R^T R - I| and |det R - 1| at most this.
+# Real trajectories (7-Scenes KinectFusion, written in float32) are off by up to ~1e-5, and a
+# matrix typed in with 6 decimals by ~1e-6; a scaled or sheared matrix is off by far more.
+RIGID_TOL = 1e-3
+
+
+class NotRigidError(AmrError, ValueError):
+    """A matrix that should be a rigid transform is not one (shape, finiteness, last row,
+    rotation block). A ValueError so that option validators can raise it directly."""
+
+    code = "not_rigid"
+
+
+def check_rigid(matrix: object, what: str = "transform") -> np.ndarray:
+    """`matrix` as a (4, 4) float64 rigid transform, or NotRigidError saying what is wrong.
+
+    Checks the shape, finiteness, the last row (0, 0, 0, 1) and that the rotation block is
+    orthonormal with determinant +1 (catches a scaled or mirrored matrix, or a 3x4 pose pasted
+    in by mistake), all at RIGID_TOL.
+    """
+    try:
+        transform = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise NotRigidError(f"{what} is not a numeric matrix") from exc
+    if transform.shape != (4, 4):
+        raise NotRigidError(f"{what} has shape {transform.shape}, expected (4, 4)")
+    if not np.isfinite(transform).all():
+        raise NotRigidError(f"{what} has non-finite entries")
+    if np.abs(transform[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOL:
+        raise NotRigidError(f"{what}: the last row is {transform[3].tolist()}, not [0, 0, 0, 1]")
     rotation = transform[:3, :3]
-    return bool(
-        np.allclose(rotation.T @ rotation, np.eye(3), atol=atol)
-        and abs(np.linalg.det(rotation) - 1.0) < atol
-        and np.allclose(transform[3], [0.0, 0.0, 0.0, 1.0], atol=atol)
-    )
+    error, det = float(np.abs(rotation.T @ rotation - np.eye(3)).max()), float(np.linalg.det(rotation))
+    if error > RIGID_TOL or abs(det - 1.0) > RIGID_TOL:
+        raise NotRigidError(f"{what}: the rotation block is not a proper rotation "
+                            f"(|R^T R - I| = {error:.2g}, det = {det:.3f})")
+    return transform
+
+
+def is_rigid(transform: np.ndarray) -> bool:
+    """True when transform passes `check_rigid`."""
+    try:
+        check_rigid(transform)
+    except NotRigidError:
+        return False
+    return True

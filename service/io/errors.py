@@ -8,8 +8,10 @@ that only know "bad input" can still catch them in one place.
 
 from __future__ import annotations
 
+from service.errors import InputError
 
-class PointCloudError(ValueError):
+
+class PointCloudError(InputError):
     """Base class: the input is not a usable point cloud."""
 
     code: str = "point_cloud_error"
@@ -35,3 +37,29 @@ class InvalidPointCloudError(PointCloudError):
 
     code = "invalid_point_cloud"
     http_status = 422
+
+
+class PairSetError(InputError):
+    """A pair set (pairs.json, gt.log, KITTI poses) is malformed or refers to missing scans."""
+
+    code = "invalid_pair_set"
+
+
+class FormatLibraryMissingError(UnsupportedFormatError):
+    """The format is read through an optional library that is not installed here."""
+
+    code = "format_library_missing"
+    http_status = 415
+
+
+class DepthCameraError(PointCloudError):
+    """A depth image cannot be turned into points: intrinsics or depth scale missing or invalid."""
+
+    code = "invalid_depth_camera"
+    http_status = 422
+
+
+class MissingIntrinsicsError(DepthCameraError):
+    """A depth image came without the camera intrinsics that back-projecting it needs."""
+
+    code = "missing_intrinsics"

@@ -22,16 +22,16 @@ from typing import Any
 
 import numpy as np
 
+from service.geometry.transforms import NotRigidError, check_rigid
+
 from .clouds import read_point_cloud, read_velodyne_bin
+from .errors import PairSetError
 from .files import write_atomically
 
 CONVENTION = "T_target_source maps source into target: p_tgt = R @ p_src + t"
 PAIR_KEYS = ("id", "source", "target", "T_target_source", "overlap")
 # FCGF / GeoTransformer KITTI protocol: a pair's frames are at least this far apart.
 KITTI_MIN_DISTANCE_M = 10.0
-# A ground-truth rotation further than this from orthonormal is a broken file;
-# real trajectories (7-Scenes KinectFusion) are off by up to ~1e-5.
-ROTATION_TOL = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +108,7 @@ def load_pair_set(path: str | os.PathLike[str]) -> PairSet:
             return load_pairs_json(path)
         if path.name == "gt.log":
             return load_3dmatch(path.parent)
-        raise ValueError(f"{path}: not a pair set file (expected pairs.json or gt.log)")
+        raise PairSetError(f"{path}: not a pair set file (expected pairs.json or gt.log)")
     if (path / "pairs.json").is_file():
         return load_pairs_json(path / "pairs.json")
     if (path / "gt.log").is_file():
@@ -135,7 +135,7 @@ def load_pair_sets(paths: list[str | os.PathLike[str]]) -> PairSet:
         FileNotFoundError, ValueError: as `load_pair_set`, for any one set.
     """
     if not paths:
-        raise ValueError("load_pair_sets: no pair set given")
+        raise PairSetError("load_pair_sets: no pair set given")
     sets = [load_pair_set(path) for path in paths]
     if len(sets) == 1:
         return sets[0]
@@ -161,10 +161,10 @@ def load_pairs_json(path: str | os.PathLike[str]) -> PairSet:
     try:
         document = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        raise PairSetError(f"{path}: not valid JSON ({exc})") from exc
     entries = document.get("pairs") if isinstance(document, dict) else None
     if not isinstance(entries, list):
-        raise ValueError(f"{path}: expected an object with a 'pairs' list")
+        raise PairSetError(f"{path}: expected an object with a 'pairs' list")
     pairs = [_pair_from_entry(entry, index, root, path) for index, entry in enumerate(entries)]
     _check_unique_ids(pairs, path)
     _check_files_exist(pairs, path)
@@ -174,10 +174,10 @@ def load_pairs_json(path: str | os.PathLike[str]) -> PairSet:
 
 def _pair_from_entry(entry: Any, index: int, root: Path, where: Path) -> Pair:
     if not isinstance(entry, dict):
-        raise ValueError(f"{where}: pair {index} is not an object")
+        raise PairSetError(f"{where}: pair {index} is not an object")
     missing = [key for key in ("source", "target", "T_target_source") if key not in entry]
     if missing:
-        raise ValueError(f"{where}: pair {index} lacks {', '.join(missing)}")
+        raise PairSetError(f"{where}: pair {index} lacks {', '.join(missing)}")
     pair_id = str(entry.get("id", f"pair_{index:04d}"))
     transform = check_transform(entry["T_target_source"], f"{where}: pair '{pair_id}'")
     overlap = entry.get("overlap")
@@ -195,30 +195,12 @@ def _pair_from_entry(entry: Any, index: int, root: Path, where: Path) -> Pair:
 
 
 def check_transform(matrix: Any, where: str) -> np.ndarray:
-    """Returns `matrix` as a (4, 4) float64 rigid transform or raises ValueError.
-
-    Checks the shape, finiteness, the last row (0, 0, 0, 1) and that the
-    rotation block is orthonormal with determinant +1 (catches a scaled or
-    mirrored matrix, or a 3x4 pose pasted in by mistake).
-    """
+    """Returns a pair's `T_target_source` as a (4, 4) float64 rigid transform (see
+    `service.geometry.check_rigid`), or PairSetError saying where it is wrong."""
     try:
-        transform = np.asarray(matrix, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: T_target_source is not a numeric matrix") from exc
-    if transform.shape != (4, 4):
-        raise ValueError(f"{where}: T_target_source has shape {transform.shape}, expected (4, 4)")
-    if not np.isfinite(transform).all():
-        raise ValueError(f"{where}: T_target_source has non-finite entries")
-    if not np.allclose(transform[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise ValueError(f"{where}: T_target_source last row is {transform[3]}, not [0 0 0 1]")
-    rotation = transform[:3, :3]
-    error = np.abs(rotation.T @ rotation - np.eye(3)).max()
-    if error > ROTATION_TOL or np.linalg.det(rotation) < 0:
-        raise ValueError(
-            f"{where}: T_target_source rotation is not a proper rotation "
-            f"(|R^T R - I| = {error:.2g}, det = {np.linalg.det(rotation):.3f})"
-        )
-    return transform
+        return check_rigid(matrix, f"{where}: T_target_source")
+    except NotRigidError as exc:
+        raise PairSetError(str(exc)) from None
 
 
 def check_overlap(value: Any, where: str) -> float:
@@ -226,9 +208,9 @@ def check_overlap(value: Any, where: str) -> float:
     try:
         overlap = float(value)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: overlap {value!r} is not a number") from exc
+        raise PairSetError(f"{where}: overlap {value!r} is not a number") from exc
     if not 0.0 <= overlap <= 1.0:
-        raise ValueError(f"{where}: overlap {overlap} is not a fraction in [0, 1]")
+        raise PairSetError(f"{where}: overlap {overlap} is not a fraction in [0, 1]")
     return overlap
 
 
@@ -236,7 +218,7 @@ def _check_unique_ids(pairs: list[Pair], where: Path) -> None:
     seen: set[str] = set()
     for pair in pairs:
         if pair.id in seen:
-            raise ValueError(f"{where}: pair id '{pair.id}' appears twice")
+            raise PairSetError(f"{where}: pair id '{pair.id}' appears twice")
         seen.add(pair.id)
 
 
@@ -263,7 +245,7 @@ def write_pair_set(root: str | os.PathLike[str], pairs: list[dict], name: str) -
     ids = [entry["id"] for entry in entries]
     duplicates = sorted({i for i in ids if ids.count(i) > 1})
     if duplicates:
-        raise ValueError(f"write_pair_set: duplicate pair ids {duplicates}")
+        raise PairSetError(f"write_pair_set: duplicate pair ids {duplicates}")
     document = {"set": name, "convention": CONVENTION, "pairs": entries}
     target = root / "pairs.json"
     write_atomically(target, (json.dumps(document, indent=1, default=_json_default) + "\n").encode("utf-8"))
@@ -273,7 +255,7 @@ def write_pair_set(root: str | os.PathLike[str], pairs: list[dict], name: str) -
 def _entry_from_dict(pair: dict, index: int, root: Path) -> dict[str, Any]:
     missing = [key for key in ("id", "source", "target", "T_target_source") if key not in pair]
     if missing:
-        raise ValueError(f"write_pair_set: pair {index} lacks {', '.join(missing)}")
+        raise PairSetError(f"write_pair_set: pair {index} lacks {', '.join(missing)}")
     pair_id = str(pair["id"])
     where = f"write_pair_set: pair '{pair_id}'"
     entry: dict[str, Any] = {
@@ -295,7 +277,7 @@ def _relative_to_root(path: str | os.PathLike[str], root: Path, where: str) -> s
     for base in (root, root.resolve()):
         if path.is_relative_to(base):
             return path.relative_to(base).as_posix()
-    raise ValueError(f"{where}: {path} is not under {root}")
+    raise PairSetError(f"{where}: {path} is not under {root}")
 
 
 def _json_default(value: Any) -> Any:
@@ -317,10 +299,10 @@ def save_cloud_npy(
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"save_cloud_npy: expected (N, 3) points, got shape {points.shape}")
+        raise PairSetError(f"save_cloud_npy: expected (N, 3) points, got shape {points.shape}")
     relative = Path(rel_path)
     if relative.is_absolute():
-        raise ValueError(f"save_cloud_npy: rel_path must be relative, got {relative}")
+        raise PairSetError(f"save_cloud_npy: rel_path must be relative, got {relative}")
     destination = Path(root) / relative
     destination.parent.mkdir(parents=True, exist_ok=True)
     np.save(destination, np.ascontiguousarray(points, dtype=np.float32), allow_pickle=False)
@@ -366,7 +348,7 @@ def read_gt_log(path: Path) -> list[tuple[tuple[int, int, int], np.ndarray]]:
     """Parses a Redwood/3DMatch trajectory log into ((i, j, n), (4, 4) matrix) records."""
     lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
     if len(lines) % 5:
-        raise ValueError(
+        raise PairSetError(
             f"{path}: {len(lines)} non-blank lines, expected 5 per pair (header + 4 matrix rows)"
         )
     records = []
@@ -376,9 +358,9 @@ def read_gt_log(path: Path) -> list[tuple[tuple[int, int, int], np.ndarray]]:
             i, j, n = (int(word) for word in header[:3])
             matrix = np.array([[float(word) for word in row] for row in rows])
         except ValueError as exc:
-            raise ValueError(f"{path}: line {start + 1}: bad record ({exc})") from exc
+            raise PairSetError(f"{path}: line {start + 1}: bad record ({exc})") from exc
         if len(header) < 3 or matrix.shape != (4, 4):
-            raise ValueError(f"{path}: line {start + 1}: expected 'i j n' and 4 rows of 4 numbers")
+            raise PairSetError(f"{path}: line {start + 1}: expected 'i j n' and 4 rows of 4 numbers")
         records.append(((i, j, n), matrix))
     return records
 
@@ -393,11 +375,11 @@ def read_gt_overlap(path: Path) -> dict[tuple[int, int], float]:
         if not words:
             continue
         if len(words) < 3:
-            raise ValueError(f"{path}: line {number}: expected 'i j overlap'")
+            raise PairSetError(f"{path}: line {number}: expected 'i j overlap'")
         try:
             key = (int(words[0]), int(words[1]))
         except ValueError as exc:
-            raise ValueError(f"{path}: line {number}: bad fragment indices") from exc
+            raise PairSetError(f"{path}: line {number}: bad fragment indices") from exc
         overlaps[key] = check_overlap(words[2], f"{path}: line {number}")
     return overlaps
 
@@ -447,7 +429,7 @@ def load_kitti(root: str | os.PathLike[str], min_distance: float = KITTI_MIN_DIS
     pairs = []
     for seq, i, j in frame_pairs:
         if seq not in poses:
-            raise ValueError(
+            raise PairSetError(
                 f"{root / 'pairs.txt'}: sequence {seq} has no velodyne folder or poses"
             )
         pairs.append(_kitti_pair(root, seq, i, j, poses[seq], calibrations[seq]))
@@ -468,9 +450,9 @@ def read_kitti_poses(path: Path) -> np.ndarray:
     try:
         values = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as exc:
-        raise ValueError(f"{path}: not a KITTI poses file ({exc})") from exc
+        raise PairSetError(f"{path}: not a KITTI poses file ({exc})") from exc
     if values.shape[1] != 12:
-        raise ValueError(f"{path}: expected 12 numbers per line, got {values.shape[1]}")
+        raise PairSetError(f"{path}: expected 12 numbers per line, got {values.shape[1]}")
     return _homogeneous(values.reshape(-1, 3, 4))
 
 
@@ -484,9 +466,9 @@ def read_kitti_calibration(path: Path) -> np.ndarray:
             try:
                 values = np.array([float(word) for word in rest.split()])
             except ValueError as exc:
-                raise ValueError(f"{path}: bad Tr line ({exc})") from exc
+                raise PairSetError(f"{path}: bad Tr line ({exc})") from exc
             if values.size != 12:
-                raise ValueError(f"{path}: Tr should have 12 numbers, got {values.size}")
+                raise PairSetError(f"{path}: Tr should have 12 numbers, got {values.size}")
             return _homogeneous(values.reshape(1, 3, 4))[0]
     return np.eye(4)
 
@@ -534,7 +516,7 @@ def _read_kitti_pair_list(path: Path) -> list[tuple[str, int, int]] | None:
             seq, i, j = words
             pairs.append((f"{int(seq):02d}", int(i), int(j)))
         except ValueError as exc:
-            raise ValueError(f"{path}: line {number}: expected 'seq i j', got '{line}'") from exc
+            raise PairSetError(f"{path}: line {number}: expected 'seq i j', got '{line}'") from exc
     return pairs
 
 
@@ -542,7 +524,7 @@ def _kitti_pair(
     root: Path, seq: str, i: int, j: int, poses: np.ndarray, calibration: np.ndarray
 ) -> Pair:
     if not (0 <= i < len(poses) and 0 <= j < len(poses)):
-        raise ValueError(
+        raise PairSetError(
             f"{root}: sequence {seq} pair ({i}, {j}) is outside its {len(poses)} poses"
         )
     velodyne_to_camera = calibration

@@ -25,8 +25,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from service.errors import BundleError, OptionsError
 from service.geometry import LGRConfig, PreprocessConfig
 from service.geometry.structure import StructureConfig
+from service.options import MAX_STEPS
 
 from .chain import ChainConfig
 
@@ -39,12 +41,7 @@ MANIFEST_NAME = "manifest.json"
 # sha256 of every file of the bundle, the manifest included (sha256sum's format), rewritten with
 # the manifest: an edited manifest (limits, chain settings) is refused like an edited graph
 CHECKSUMS_NAME = "bundle.sha256"
-MAX_STEPS = 32
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "indoor"
-
-
-class BundleError(RuntimeError):
-    """A model bundle cannot be used: missing, corrupt, or of another format version."""
 
 
 def sha256_of(path: Path) -> str:
@@ -105,11 +102,11 @@ class Manifest:
         """The step models run for `steps` refinement steps (at most MAX_STEPS: a chain converges
         in a few, and an unbounded count would let one request allocate without limit)."""
         if not 0 <= steps <= MAX_STEPS:
-            raise ValueError(f"steps must be in 0..{MAX_STEPS}, got {steps}")
+            raise OptionsError(f"steps must be in 0..{MAX_STEPS}, got {steps}")
         if self.mode == "peal":
             return (1,) * steps if self.num_step_models else ()
         if steps > self.num_step_models:
-            raise ValueError(f"this bundle has {self.num_step_models} step models; {steps} steps were asked for")
+            raise OptionsError(f"this bundle has {self.num_step_models} step models; {steps} steps were asked for")
         return tuple(range(1, steps + 1))
 
     def to_dict(self) -> dict:

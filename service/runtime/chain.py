@@ -6,7 +6,7 @@ models of export/ (validation, evaluation, parity) and the ONNX graphs of a bund
 written once, here.
 
 Units: the chain works in model units (each cloud centred on its centroid and scaled by
-REFERENCE_VOXEL / voxel_size, see `service.geometry.frames`); what it returns is in the
+reference_voxel / voxel_size, see `service.geometry.frames`); what it returns is in the
 caller's units.
 """
 
@@ -204,10 +204,14 @@ class ChainResult:
 
 
 def encode_cloud(networks: StepNetworks, points: np.ndarray, preprocess: PreprocessConfig,
-                 voxel_size: float = REFERENCE_VOXEL) -> EncodedCloud:
-    """Scales a cloud (N, 3, data units at voxel_size) into model units, prepares and encodes it."""
+                 voxel_size: float = REFERENCE_VOXEL, reference_voxel: float = REFERENCE_VOXEL) -> EncodedCloud:
+    """Scales a cloud (N, 3, data units at voxel_size) into model units, prepares and encodes it.
+
+    reference_voxel: the data voxel the model was trained at, in metres; a bundle's
+    `Manifest.reference_voxel` (the default is the training side's, for torch models).
+    """
     points = np.asarray(points, dtype=np.float64)
-    frame = ScaledFrame(points.mean(axis=0), REFERENCE_VOXEL / voxel_size)
+    frame = ScaledFrame(points.mean(axis=0), reference_voxel / voxel_size)
     prepared = prepare_cloud(frame.to_model(points), preprocess)
     feats_c, feats_f = networks.encode(prepared)
     return EncodedCloud(frame, prepared.points_f, prepared.points_c, prepared.patches, feats_c, feats_f,

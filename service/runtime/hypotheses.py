@@ -25,7 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from service.errors import OptionsError
 from service.geometry.frames import transform_to_model_units
+from service.options import MAX_HYPOTHESES
 
 from .chain import (
     ChainConfig,
@@ -36,8 +38,6 @@ from .chain import (
     run_chain,
 )
 from .verification import Calibration, last_network_step, verification_features
-
-MAX_HYPOTHESES = 24
 
 
 def _greedy_order(rotations: Rotation, start: Sequence[int] = ()) -> list[int]:
@@ -58,7 +58,7 @@ def rotation_hypotheses(count: int) -> np.ndarray:
     """(count, 3, 3) well-spread rotations, the identity first: the tetrahedral group (12) in
     farthest-first order, then the rest of the octahedral group (24). count in 1..24."""
     if not 1 <= count <= MAX_HYPOTHESES:
-        raise ValueError(f"hypotheses must be in 1..{MAX_HYPOTHESES}, got {count}")
+        raise OptionsError(f"hypotheses must be in 1..{MAX_HYPOTHESES}, got {count}")
     tetrahedral = Rotation.create_group("T").as_matrix()
     octahedral = Rotation.create_group("O").as_matrix()
     in_tetrahedral = [any(np.allclose(o, t, atol=1e-9) for t in tetrahedral) for o in octahedral]

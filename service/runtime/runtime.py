@@ -16,54 +16,25 @@ from typing import Any
 
 import numpy as np
 
+from service.errors import OptionsError
 from service.geometry import matrix_to_quaternion
-from service.geometry.frames import REFERENCE_VOXEL
 from service.io.errors import InvalidPointCloudError
 from service.io.validate import validate_points
+from service.options import REFINE_METHODS, RegistrationOptions
 
 from .bundle import DEFAULT_BUNDLE, BundleError, Manifest, load_manifest
 from .chain import ChainResult, EncodedCloud, encode_cloud, transform_change
-from .hypotheses import MAX_HYPOTHESES, HypothesisSearch, search_hypotheses
+from .hypotheses import HypothesisSearch, search_hypotheses
 from .onnx_networks import OnnxStepNetworks
 from .scale import ScaleChoice, choose_voxel
 from .verification import Calibration, CalibrationError
 
-REFINE_METHODS = ("icp", "gicp")
 OVERFLOW_RETRIES = 3
 OVERFLOW_COARSENING = 1.15
 
 
 class TooManySuperpointsError(InvalidPointCloudError):
     """A cloud has more superpoints at the chosen scale than the bundle admits."""
-
-
-@dataclass(frozen=True)
-class RegistrationOptions:
-    """What a caller may choose per registration: one object for the library, the CLI, the HTTP
-    API and batch.
-
-    steps: refinement steps K (None: the bundle's default; 0: the base estimate alone).
-    voxel_size: the data's equivalent of the model's 2.5 cm reference voxel, in the data's
-        units; or unit_scale: metres per data unit (0.001 for millimetres). At most one;
-        neither: automatic scale from the clouds (`service.runtime.scale`).
-    init: (4, 4) initial transform (source into target) used as X_0 instead of the base model.
-    refine: None, "icp" (open3d point-to-plane) or "gicp" (small_gicp VGICP) after the chain.
-    hypotheses: rotations of the source tried when the first result is not confidently right
-        (None: the bundle's calibrated default; 1: the single chain alone), 1..24.
-    """
-
-    steps: int | None = None
-    voxel_size: float | None = None
-    unit_scale: float | None = None
-    init: np.ndarray | None = None
-    refine: str | None = None
-    hypotheses: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.voxel_size is not None and self.unit_scale is not None:
-            raise ValueError("give voxel_size or unit_scale, not both")
-        if self.hypotheses is not None and not 1 <= int(self.hypotheses) <= MAX_HYPOTHESES:
-            raise ValueError(f"hypotheses must be in 1..{MAX_HYPOTHESES}, got {self.hypotheses}")
 
 
 @dataclass(frozen=True)
@@ -128,7 +99,7 @@ class Runtime:
         validated and in the caller's units."""
         return choose_voxel(src_points, tgt_points, self.manifest.preprocess, self.manifest.limits.max_superpoints,
                             None if self.calibration is None else self.calibration.scale_range,
-                            options.voxel_size, options.unit_scale)
+                            options.voxel_size, options.unit_scale, reference_voxel=self.manifest.reference_voxel)
 
     @property
     def model_info(self) -> dict[str, str]:
@@ -144,7 +115,8 @@ class Runtime:
         can be reused in any pair."""
         if not validated:
             points = self.check_cloud(points, name)
-        cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size)
+        cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size,
+                             self.manifest.reference_voxel)
         limit = self.manifest.limits.max_superpoints
         if len(cloud.points_c) > limit:
             raise TooManySuperpointsError(
@@ -166,9 +138,7 @@ class Runtime:
         schedule = manifest.schedule(steps)
         prior: str | np.ndarray = "base"
         if options.init is not None:
-            prior = np.asarray(options.init, dtype=np.float64)
-            if prior.shape != (4, 4) or not np.all(np.isfinite(prior)):
-                raise ValueError("init must be a finite 4x4 transform")
+            prior = options.init_matrix  # validated rigid by RegistrationOptions
         hypotheses = self.default_hypotheses() if options.hypotheses is None else int(options.hypotheses)
         refine_top = 2 if self.calibration is None else int(self.calibration.search.get("refine_top", 2))
         start = time.perf_counter()
@@ -180,11 +150,11 @@ class Runtime:
         transform, refinement = chain.transform, {}
         if options.refine is not None:
             if options.refine not in REFINE_METHODS:
-                raise ValueError(f"refine must be one of {REFINE_METHODS}, got {options.refine!r}")
+                raise OptionsError(f"refine must be one of {REFINE_METHODS}, got {options.refine!r}")
             if src_points is None or tgt_points is None:
-                raise ValueError("refinement needs the raw points")
+                raise OptionsError("refinement needs the raw points")
             start = time.perf_counter()
-            voxel = scale.voxel_size if scale is not None else REFERENCE_VOXEL / src.frame.scale
+            voxel = scale.voxel_size if scale is not None else manifest.reference_voxel / src.frame.scale
             transform, refinement = refine_transform(src_points, tgt_points, transform, options.refine, voxel)
             timings["refine_s"] = time.perf_counter() - start
         confidence = registered = None
@@ -197,9 +167,10 @@ class Runtime:
                                   confidence, search, scale)
 
     def register(self, src_points: np.ndarray, tgt_points: np.ndarray,
-                 options: RegistrationOptions = RegistrationOptions(), exhaustive: bool = False) -> RegistrationResult:
+                 options: RegistrationOptions | None = None, exhaustive: bool = False) -> RegistrationResult:
         """Registers source (N, 3) onto target (M, 3), both in the caller's units."""
         start = time.perf_counter()
+        options = options or RegistrationOptions()
         src_points = self.check_cloud(src_points, "source")
         tgt_points = self.check_cloud(tgt_points, "target")
         scale = self.choose_scale(src_points, tgt_points, options)

@@ -4,9 +4,9 @@ The networks were trained on room-sized fragments in metres, where a cloud has a
 superpoints. A cloud's superpoint count at a given voxel says whether that voxel suits it, so
 automatic scale ("auto", the default) works from the counts:
 
-1. Units first. If one power of ten of the metric voxel (0.025 * 10**k: metres, decimetres,
-   centimetres, millimetres, ...) puts both clouds' counts inside the range the model was
-   trained on, that voxel is used. So room scans in metres keep exactly today's 2.5 cm, the same
+1. Units first. If one power of ten of the bundle's reference voxel (`Manifest.reference_voxel`;
+   0.025 * 10**k for the shipped one: metres, decimetres, centimetres, millimetres, ...) puts
+   both clouds' counts inside the range the model was trained on, that voxel is used. So room scans in metres keep exactly today's 2.5 cm, the same
    scans in millimetres get exactly 25 mm (the same transform, scaled), and no rounding of a
    continuous estimate moves a metric scan off its trained scale.
 2. Otherwise (objects, very large scans) the voxel is fitted: the one at which the larger
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.errors import OptionsError
 from service.geometry import PreprocessConfig, stage_points
-from service.geometry.frames import REFERENCE_VOXEL
 from service.geometry.subsampling import grid_subsample
 from service.io.errors import InvalidPointCloudError
 
@@ -66,21 +66,22 @@ def count_sample(points: np.ndarray) -> np.ndarray:
     return points - points.mean(axis=0)
 
 
-def superpoint_count(sample: np.ndarray, voxel_size: float, preprocess: PreprocessConfig) -> int:
+def superpoint_count(sample: np.ndarray, voxel_size: float, preprocess: PreprocessConfig,
+                     reference_voxel: float) -> int:
     """Superpoints of a cloud (a `count_sample`) at the data voxel voxel_size: the coarsest stage
-    of the pyramid's own stage points (without its neighbour searches)."""
-    points = grid_subsample((sample * (REFERENCE_VOXEL / voxel_size)).astype(np.float32), preprocess.voxel_size)
+    of the pyramid's own stage points (without its neighbour searches). reference_voxel: the
+    bundle's (`Manifest.reference_voxel`), the data voxel that maps to the model's scale."""
+    points = grid_subsample((sample * (reference_voxel / voxel_size)).astype(np.float32), preprocess.voxel_size)
     return len(stage_points(points, preprocess.pyramid_config())[-1])
 
 
-def _fit_voxel(samples: tuple[np.ndarray, np.ndarray], target: float, preprocess: PreprocessConfig,
-               low: float, high: float) -> float:
+def _fit_voxel(counts, target: float, low: float, high: float) -> float:
     """The voxel in [low, high] at which the larger count is closest to target, by bisection in
     log voxel (the count falls as the voxel grows)."""
     lo, hi = math.log(low), math.log(high)
     for _ in range(FIT_ITERATIONS):
         middle = 0.5 * (lo + hi)
-        count = max(superpoint_count(s, math.exp(middle), preprocess) for s in samples)
+        count = max(counts(math.exp(middle)))
         if count > target:
             lo = middle
         else:
@@ -88,7 +89,8 @@ def _fit_voxel(samples: tuple[np.ndarray, np.ndarray], target: float, preprocess
     return math.exp(hi)
 
 
-def _unit_voxel(counts, scale_range: ScaleRange, max_superpoints: int) -> tuple[float, tuple[int, int]] | None:
+def _unit_voxel(counts, scale_range: ScaleRange, max_superpoints: int,
+                reference_voxel: float) -> tuple[float, tuple[int, int]] | None:
     """The power of ten of the metric voxel that puts both counts in the trained range (the one
     nearest the median when two do), walking from metres towards the counts' side: the counts
     fall as the voxel grows, so a few counts find it. None when none does."""
@@ -97,7 +99,7 @@ def _unit_voxel(counts, scale_range: ScaleRange, max_superpoints: int) -> tuple[
 
     def at(power: int) -> tuple[int, int]:
         if power not in seen:
-            seen[power] = counts(REFERENCE_VOXEL * 10.0**power)
+            seen[power] = counts(reference_voxel * 10.0**power)
         return seen[power]
 
     def fits(power: int) -> bool:
@@ -114,7 +116,7 @@ def _unit_voxel(counts, scale_range: ScaleRange, max_superpoints: int) -> tuple[
         return None
     fitting = [p for p in (power - 1, power, power + 1) if p in UNIT_POWERS and fits(p)]
     best = min(fitting, key=lambda p: abs(math.log(math.sqrt(at(p)[0] * at(p)[1]) / scale_range.median)))
-    return REFERENCE_VOXEL * 10.0**best, at(best)
+    return reference_voxel * 10.0**best, at(best)
 
 
 def _extent(sample: np.ndarray) -> float:
@@ -123,42 +125,43 @@ def _extent(sample: np.ndarray) -> float:
 
 def choose_voxel(src_points: np.ndarray, tgt_points: np.ndarray, preprocess: PreprocessConfig,
                  max_superpoints: int, scale_range: ScaleRange | None, voxel_size: float | None = None,
-                 unit_scale: float | None = None) -> ScaleChoice:
-    """The voxel to register source (N, 3) and target (M, 3) at (see the module docstring).
+                 unit_scale: float | None = None, *, reference_voxel: float) -> ScaleChoice:
+    """The voxel to register source (N, 3) and target (M, 3) at (see the module docstring), for a
+    model whose reference voxel (`Manifest.reference_voxel`, metres) is reference_voxel.
     Without a scale_range (a bundle with no calibration) "auto" means metres, as before."""
     if voxel_size is not None and unit_scale is not None:
-        raise ValueError("give voxel_size or unit_scale, not both")
+        raise OptionsError("give voxel_size or unit_scale, not both")
     samples = (count_sample(src_points), count_sample(tgt_points))
 
     def counts(voxel: float) -> tuple[int, int]:
-        return tuple(superpoint_count(s, voxel, preprocess) for s in samples)  # type: ignore[return-value]
+        return tuple(superpoint_count(s, voxel, preprocess, reference_voxel) for s in samples)  # type: ignore[return-value]
 
     given = None
     if voxel_size is not None:
         if not math.isfinite(voxel_size) or voxel_size <= 0:
-            raise ValueError(f"voxel_size must be a positive number, got {voxel_size}")
+            raise OptionsError(f"voxel_size must be a positive number, got {voxel_size}")
         given, strategy = float(voxel_size), "given"
     elif unit_scale is not None:
         if not math.isfinite(unit_scale) or unit_scale <= 0:
-            raise ValueError(f"unit_scale must be a positive number, got {unit_scale}")
-        given, strategy = REFERENCE_VOXEL / float(unit_scale), "unit_scale"
+            raise OptionsError(f"unit_scale must be a positive number, got {unit_scale}")
+        given, strategy = reference_voxel / float(unit_scale), "unit_scale"
     elif scale_range is None:
-        given, strategy = REFERENCE_VOXEL, "given"
+        given, strategy = reference_voxel, "given"
     if given is not None:
         at_given = counts(given)
         if max(at_given) <= max_superpoints:
             return ScaleChoice(given, strategy, at_given)
         extent = max(_extent(s) for s in samples)
-        voxel = _fit_voxel(samples, 0.95 * max_superpoints, preprocess, given, max(extent, given * 2))
+        voxel = _fit_voxel(counts, 0.95 * max_superpoints, given, max(extent, given * 2))
         return ScaleChoice(voxel, "coarsened", counts(voxel))
 
-    units = _unit_voxel(counts, scale_range, max_superpoints)
+    units = _unit_voxel(counts, scale_range, max_superpoints, reference_voxel)
     if units is not None:
         return ScaleChoice(units[0], "auto-units", units[1])
 
     extent = max(_extent(s) for s in samples)
     target = min(scale_range.median, 0.95 * max_superpoints)
-    voxel = _fit_voxel(samples, target, preprocess, extent * 1e-5, extent)
+    voxel = _fit_voxel(counts, target, extent * 1e-5, extent)
     at_voxel = counts(voxel)
     if min(at_voxel) < scale_range.low:
         raise ScaleError(

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from service.errors import BundleError
+
 from .chain import ChainResult, EncodedCloud, StepResult
 
 CALIBRATION_FORMAT = 1
@@ -32,7 +34,7 @@ FEATURE_NAMES = ("log_inliers", "inlier_ratio", "overlap_src", "overlap_tgt", "r
 NORMAL_NEIGHBOURS = 10
 
 
-class CalibrationError(ValueError):
+class CalibrationError(BundleError):
     """A calibration file that cannot be used."""
 
 
