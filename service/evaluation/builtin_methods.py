@@ -51,17 +51,17 @@ for _global, _global_label in (("ransac", "fpfh-ransac"), ("fgr", "fgr")):
 @register_method("amr-onnx-K", "the shipped bundle through onnxruntime, K steps (amr-onnx-5; --option bundle=DIR, "
                  "hypotheses=N, exhaustive=true)")
 def _amr_onnx(options: MethodOptions):
-    from ..runtime.runtime import RegistrationOptions, Runtime
+    from ..options import RegistrationOptions
+    from ..runtime.runtime import Runtime
 
-    known = {"steps", "bundle", "threads", "refine", "hypotheses", "exhaustive"}
-    unknown = set(options.extra) - known
-    if unknown:
-        raise ValueError(f"unknown options for amr-onnx-K: {sorted(unknown)}; known: {sorted(known)}")
-    runtime = Runtime.load(options.extra.get("bundle"), threads=int(options.extra.get("threads", 1)))
-    registration = RegistrationOptions(steps=options.extra.get("steps"), voxel_size=options.voxel_size,
-                                       refine=options.extra.get("refine"),
-                                       hypotheses=options.extra.get("hypotheses"))
-    exhaustive = bool(options.extra.get("exhaustive", False))
+    # --option keys of the evaluation itself; every other key is a registration option, checked
+    # (unknown names included) by the one contract
+    evaluation = {key: options.extra[key] for key in ("bundle", "threads", "exhaustive") if key in options.extra}
+    registration = RegistrationOptions(
+        voxel_size=options.voxel_size,
+        **{key: value for key, value in options.extra.items() if key not in evaluation})
+    runtime = Runtime.load(evaluation.get("bundle"), threads=int(evaluation.get("threads", 1)))
+    exhaustive = bool(evaluation.get("exhaustive", False))
 
     def run(src_points: np.ndarray, tgt_points: np.ndarray) -> MethodResult:
         result = runtime.register(src_points, tgt_points, registration, exhaustive=exhaustive)
