@@ -278,7 +278,7 @@ def test_bad_inputs_raise_value_error(config, features):
         fpfh_ransac(*features, config.replace(voxel_size=0.1))
     with pytest.raises(ValueError, match="at least 10"):
         icp_refine(rng.normal(size=(4, 3)), rng.normal(size=(100, 3)), np.eye(4), config)
-    with pytest.raises(ValueError, match="transform"):
+    with pytest.raises(ValueError, match=r"init has shape \(3, 3\), expected \(4, 4\)"):
         icp_refine(*features, np.eye(3), config)
     with pytest.raises(ValueError, match="voxel_size"):
         ClassicalConfig(voxel_size=0.0)
