@@ -17,9 +17,10 @@ RUN python3 -m venv /opt/venv
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY service ./service
-# Only the core dependencies: no extras, so no torch.
+# The core dependencies and the small `las` extra (laspy, lazrs: 3 MB) for LAS/LAZ uploads; not the
+# train extra (no torch) nor the e57 one (pye57 brings 60 MB of libE57Format and Xerces).
 RUN --mount=type=bind,source=build/container/wheels,target=/wheels \
-    /opt/venv/bin/pip install --no-cache-dir --find-links /wheels /src
+    /opt/venv/bin/pip install --no-cache-dir --find-links /wheels "/src[las]"
 
 FROM ${BASE_IMAGE}
 # open3d loads libGL, libEGL, libX11 and libusb at import, and its kernels need libgomp.

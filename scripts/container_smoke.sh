@@ -76,7 +76,9 @@ say "wheels of the runtime dependencies -> $WORK/wheels"
 mkdir -p "$WORK/wheels"
 "$PY" - > "$WORK/requirements.txt" <<'EOF'
 import tomllib
-print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]))
+project = tomllib.load(open("pyproject.toml", "rb"))["project"]
+# what the Dockerfile installs: the core dependencies and the las extra
+print("\n".join(project["dependencies"] + project["optional-dependencies"]["las"]))
 EOF
 "$PY" -m pip download -q --only-binary=:all: -d "$WORK/wheels" -r "$WORK/requirements.txt" "setuptools>=68" wheel
 du -sh "$WORK/wheels" | cut -f1

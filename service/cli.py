@@ -163,12 +163,33 @@ def _add_runtime_options(p, noun: str, threads_help: str) -> None:
     p.add_argument("--hypotheses", type=int, help="source rotations tried when the first result is not "
                                                   "confidently right (default: the bundle's; 1 = one chain)")
     p.add_argument("--threads", type=int, default=1, help=threads_help)
+    _add_depth_options(p)
+
+
+# What the readers accept, for the help of the commands that read clouds.
+FORMATS_HELP = "PLY, PCD, XYZ/TXT/CSV, NPY, KITTI .bin, LAS/LAZ, E57 or a 16-bit depth PNG"
+
+
+def _add_depth_options(p) -> None:
+    """How depth images (.png) become points: one camera for every image the command reads."""
+    p.add_argument("--intrinsics", metavar="FX,FY,CX,CY|FILE",
+                   help="pinhole intrinsics of depth images in pixels: four numbers, or a text file holding them "
+                        "or the 3x3 camera matrix (as 7-Scenes' camera-intrinsics.txt); needed for .png")
+    p.add_argument("--depth-scale", metavar="UNITS_PER_METRE|NAME",
+                   help="raw depth units per metre of depth images: a number, or tum (5000), 7scenes or "
+                        "3dmatch (1000); default 1000 (millimetres)")
+
+
+def _depth_camera(args):
+    from .io import camera_from_argument
+
+    return camera_from_argument(args.intrinsics, args.depth_scale)
 
 
 def _add_register(subparsers) -> None:
     p = subparsers.add_parser("register", help="register a source cloud onto a target cloud")
-    p.add_argument("source", type=Path, help="source cloud (PLY, PCD, XYZ/TXT or NPY)")
-    p.add_argument("target", type=Path, help="target cloud (PLY, PCD, XYZ/TXT or NPY)")
+    p.add_argument("source", type=Path, help=f"source cloud ({FORMATS_HELP})")
+    p.add_argument("target", type=Path, help=f"target cloud ({FORMATS_HELP})")
     _add_runtime_options(p, "clouds", "onnxruntime threads (default 1)")
     p.add_argument("--init", type=Path, help="4x4 text file: initial transform (source into target) as X_0")
     p.add_argument("--method", help="use a registry method (`amr methods`) instead of the bundle, "
@@ -192,7 +213,8 @@ def _run_register(args) -> int:
     from .geometry import relative_rotation_error, relative_translation_error
     from .io import read_point_cloud
 
-    src, tgt = read_point_cloud(args.source), read_point_cloud(args.target)
+    camera = _depth_camera(args)
+    src, tgt = read_point_cloud(args.source, camera=camera), read_point_cloud(args.target, camera=camera)
     start = time.perf_counter()
     if args.method:
         from .evaluation.methods import MethodOptions, build_method
@@ -233,9 +255,12 @@ def _run_register(args) -> int:
 
 def _add_batch(subparsers) -> None:
     p = subparsers.add_parser("batch", help="register the scans of a folder pair by pair, each scan encoded once")
-    p.add_argument("scans", type=Path, help="folder of scans (PLY, PCD, XYZ/TXT/CSV or NPY), in name order")
+    p.add_argument("scans", type=Path, help=f"folder of scans ({FORMATS_HELP}), in name order; a folder "
+                                            "with depth PNGs: those alone (their pose or intrinsics texts are skipped)")
     p.add_argument("--out", type=Path, required=True,
-                   help="results, one JSON line per pair, appended as each completes; a rerun skips finished pairs")
+                   help="results, one JSON line per pair, appended as each completes; a rerun skips finished pairs. "
+                        "Consecutive or all pairs also write the trajectory (scan 0 = world) beside it: "
+                        "OUT_STEM.kitti.txt and OUT_STEM.tum.txt")
     p.add_argument("--pairs", default="consecutive",
                    help="consecutive (i, i+1; default), all (i < j), or a text file of `source target` scan "
                         "names, one pair per line")
@@ -263,7 +288,7 @@ def _run_batch(args) -> int:
     try:
         summary = run_batch(args.scans, args.out, args.pairs, _bundle_dir(args), options, workers=workers,
                             threads=args.threads, merged=args.merged, quiet=args.quiet,
-                            retry_errors=args.retry_errors)
+                            retry_errors=args.retry_errors, camera=_depth_camera(args))
     except BundleError as exc:
         print(f"amr batch: error: {exc}", file=sys.stderr)
         return 2

@@ -427,7 +427,7 @@ def test_unknown_extension(tmp_path, points):
     ):
         read_point_cloud(path)
     with pytest.raises(UnsupportedFormatError) as raised:
-        decode_point_cloud(b"data", "las")
+        decode_point_cloud(b"data", "obj")
     assert raised.value.code == "unsupported_format" and raised.value.http_status == 415
     with pytest.raises(UnsupportedFormatError, match="cannot write '.csv'"):
         write_point_cloud(tmp_path / "out.csv", points)

@@ -20,7 +20,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 
 from service import __version__
-from service.io import SUPPORTED_FORMATS
+from service.io import SUPPORTED_FORMATS, camera_from_text
 from service.io.errors import PointCloudError
 from service.runtime.runtime import RegistrationOptions, Runtime
 
@@ -57,7 +57,8 @@ on onnxruntime). A registration returns the 4x4 transform that maps **source** p
 **target** frame, row-major: `p_target = R @ p_source + t`, with `t` in the clouds' units.
 
 - `POST /v1/register`: JSON, clouds as (N, 3) rows or base64 float32 with a shape.
-- `POST /v1/register/files`: multipart upload of two PLY/PCD/XYZ/NPY files.
+- `POST /v1/register/files`: multipart upload of two cloud files (PLY, PCD, XYZ, NPY, KITTI .bin,
+  LAS/LAZ, E57, or 16-bit depth PNG with the `intrinsics` field).
 - Health and metadata follow the Open Inference Protocol (`/v2/health/*`, `/v2/models/{name}`).
 
 Errors are `{"error": {"code", "message", "request_id"}}`; every response carries `X-Request-ID`.
@@ -280,9 +281,11 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
 
     @form_routes.post("/v1/register/files", response_model=RegisterResponse, tags=["registration"],
                       summary="Register two uploaded cloud files",
-                      description="multipart/form-data with the files `source` and `target` (PLY, PCD, XYZ/TXT/CSV or "
-                                  "NPY, by extension unless `source_format`/`target_format` say) and the options "
-                                  "as form fields (`init` as JSON text). Same response as /v1/register.",
+                      description="multipart/form-data with the files `source` and `target` (PLY, PCD, XYZ/TXT/CSV, "
+                                  "NPY, KITTI .bin, LAS/LAZ, E57 or 16-bit depth PNG, by extension unless "
+                                  "`source_format`/`target_format` say) and the options as form fields (`init` as "
+                                  "JSON text; `intrinsics` and `depth_scale` for depth images). Same response as "
+                                  "/v1/register.",
                       responses=responses)
     async def register_files(request: Request, form: Annotated[RegisterFilesForm, Form(
             media_type="multipart/form-data", openapi_examples=REGISTER_FORM_EXAMPLES)]) -> dict:
@@ -291,8 +294,12 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
         source_bytes, target_bytes = await form.source.read(), await form.target.read()
 
         def decode() -> tuple[np.ndarray, np.ndarray]:
-            return (points_from_upload(source_bytes, form.source.filename, form.source_format, "source", limits),
-                    points_from_upload(target_bytes, form.target.filename, form.target_format, "target", limits))
+            # malformed intrinsics are refused whatever the files are (a typed 422)
+            camera = camera_from_text(form.intrinsics, form.depth_scale)
+            return (points_from_upload(source_bytes, form.source.filename, form.source_format, "source", limits,
+                                       camera),
+                    points_from_upload(target_bytes, form.target.filename, form.target_format, "target", limits,
+                                       camera))
 
         return await registered(request, decode, options)
 

@@ -13,7 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.io import decode_point_cloud, format_from_path, normalize_format, validate_points
+from service.io import (
+    DepthCamera,
+    decode_point_cloud,
+    format_from_path,
+    normalize_format,
+    validate_points,
+)
 from service.io.errors import PointCloudDecodeError
 
 from .schemas import EncodedPoints
@@ -51,11 +57,13 @@ def points_from_json(cloud: list[list[float]] | EncodedPoints, name: str, limits
 
 
 def points_from_upload(data: bytes, filename: str | None, file_format: str | None, name: str,
-                       limits: CloudLimits) -> np.ndarray:
-    """An uploaded file (PLY, PCD, XYZ/TXT/CSV, NPY) as validated (N, 3) float64 in its units.
+                       limits: CloudLimits, camera: DepthCamera | None = None) -> np.ndarray:
+    """An uploaded file (any format of service.io) as validated (N, 3) float64 in its units.
 
-    file_format: overrides the format the file name's extension gives.
+    file_format: overrides the format the file name's extension gives. camera: the intrinsics
+    and depth scale of a depth image (its points come out in metres).
     """
     label = f"{name} ({filename})" if filename else name
     fmt = normalize_format(file_format) if file_format else format_from_path(filename or label)
-    return decode_point_cloud(data, fmt, name=label, min_points=limits.min_points, max_points=limits.max_points)
+    return decode_point_cloud(data, fmt, name=label, min_points=limits.min_points, max_points=limits.max_points,
+                              camera=camera)

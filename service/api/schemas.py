@@ -61,14 +61,24 @@ class RegisterRequest(BaseModel):
 class RegisterFilesForm(RegistrationOptions):
     """The multipart/form-data fields of /v1/register/files: two files and the options."""
 
-    source: UploadFile = Field(description="the cloud to move: .ply, .pcd, .xyz/.txt/.csv or .npy")
+    source: UploadFile = Field(description="the cloud to move: .ply, .pcd, .xyz/.txt/.csv, .npy, KITTI .bin, "
+                                           ".las/.laz, .e57 or a 16-bit depth .png (with `intrinsics`)")
     target: UploadFile = Field(description="the cloud to align it to, same formats")
     init: str | None = Field(None, description="initial transform X_0 as JSON of a row-major 4x4 rigid "
                                                "matrix (source into target)",
                              examples=["[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"])
-    source_format: str | None = Field(None, description="ply, pcd, xyz, txt, csv or npy; default: the file "
-                                                        "name's extension")
+    source_format: str | None = Field(None, description="ply, pcd, xyz, txt, csv, npy, bin, las, laz, e57 or "
+                                                        "png; default: the file name's extension")
     target_format: str | None = Field(None, description="as source_format, for the target")
+    intrinsics: str | None = Field(None, max_length=1024,
+                                   description="pinhole intrinsics of depth images (png) in pixels: `fx,fy,cx,cy`, "
+                                               "or the nine numbers of the 3x3 camera matrix; one camera for both "
+                                               "files; points come out in metres in the camera frame",
+                                   examples=["585,585,320,240"])
+    depth_scale: str | None = Field(None, max_length=32,
+                                    description="raw depth units per metre of depth images: a number, or tum "
+                                                "(5000), 7scenes or 3dmatch (1000); default 1000 (millimetres)",
+                                    examples=["1000"])
 
     @field_validator("init", mode="before")
     @classmethod

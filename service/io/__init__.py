@@ -15,13 +15,26 @@ from .clouds import (
     read_velodyne_bin,
     write_point_cloud,
 )
+from .depth import (
+    DEPTH_SCALES,
+    DepthCamera,
+    camera_from_argument,
+    camera_from_text,
+    decode_depth_png,
+    depth_to_points,
+)
+from .e57 import decode_e57, read_e57_file
 from .errors import (
+    DepthCameraError,
+    FormatLibraryMissingError,
     InvalidPointCloudError,
+    MissingIntrinsicsError,
     PointCloudDecodeError,
     PointCloudError,
     UnsupportedFormatError,
 )
 from .files import write_atomically
+from .las import decode_las
 from .npy import decode_npy, encode_npy
 from .pairsets import (
     CONVENTION,
@@ -45,21 +58,32 @@ from .validate import principal_spreads, validate_points
 
 __all__ = [
     "CONVENTION",
+    "DEPTH_SCALES",
     "SUPPORTED_FORMATS",
     "WRITABLE_FORMATS",
+    "DepthCamera",
+    "DepthCameraError",
+    "FormatLibraryMissingError",
     "InvalidPointCloudError",
+    "MissingIntrinsicsError",
     "Pair",
     "PairSet",
     "PointCloudDecodeError",
     "PointCloudError",
     "UnsupportedFormatError",
+    "camera_from_argument",
+    "camera_from_text",
     "check_transform",
+    "decode_depth_png",
+    "decode_e57",
+    "decode_las",
     "decode_npy",
     "decode_pcd",
     "decode_ply",
     "decode_point_cloud",
     "decode_velodyne_bin",
     "decode_xyz",
+    "depth_to_points",
     "encode_npy",
     "encode_pcd",
     "encode_ply",
@@ -74,6 +98,7 @@ __all__ = [
     "load_pairs_json",
     "normalize_format",
     "principal_spreads",
+    "read_e57_file",
     "read_point_cloud",
     "read_velodyne_bin",
     "save_cloud_npy",

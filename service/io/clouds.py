@@ -1,7 +1,9 @@
 """Reading and writing point clouds by file type: the entry points of service.io.
 
-All readers return (N, 3) float64 arrays in the file's own unit (the service
-rescales later, see ARCHITECTURE.md), validated by `validate_points`.
+All readers return (N, 3) float64 arrays in the file's own unit and frame (the service
+rescales later, see ARCHITECTURE.md), validated by `validate_points`. Depth images are the
+exception that needs more than the file: a `DepthCamera` (intrinsics, depth scale) turns them
+into camera-frame metres. LAS/LAZ and E57 need the optional libraries of the `formats` extra.
 """
 
 from __future__ import annotations
@@ -12,7 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .depth import DepthCamera, decode_depth_png
+from .e57 import decode_e57, read_e57_file
 from .errors import PointCloudDecodeError, UnsupportedFormatError
+from .las import decode_las
 from .npy import decode_npy, encode_npy
 from .pcd import decode_pcd, encode_pcd
 from .ply import decode_ply, encode_ply
@@ -20,7 +25,8 @@ from .text import decode_xyz, encode_xyz
 from .validate import validate_points
 
 # Formats accepted by read_point_cloud / decode_point_cloud, as file extensions.
-SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "xyz", "txt", "csv", "npy")
+# bin: KITTI velodyne scans; png: 16-bit depth images (with a DepthCamera).
+SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "xyz", "txt", "csv", "npy", "bin", "las", "laz", "e57", "png")
 # Formats write_point_cloud can produce.
 WRITABLE_FORMATS: tuple[str, ...] = ("ply", "pcd", "xyz", "txt", "npy")
 
@@ -31,13 +37,22 @@ _DECODERS: dict[str, Callable[[bytes, str], np.ndarray]] = {
     "txt": decode_xyz,
     "csv": decode_xyz,
     "npy": decode_npy,
+    "bin": lambda data, name: decode_velodyne_bin(data, name),
+}
+# The readers whose headers declare a count: they refuse an oversized one before reading the body.
+_COUNTED_DECODERS: dict[str, Callable[[bytes, str, int | None], np.ndarray]] = {
+    "ply": decode_ply,
+    "pcd": decode_pcd,
+    "las": decode_las,
+    "laz": decode_las,
+    "e57": decode_e57,
 }
 
 
 def normalize_format(fmt: str) -> str:
     """'.PLY', 'ply' -> 'ply'; raises UnsupportedFormatError for anything unknown."""
     key = fmt.strip().lower().lstrip(".")
-    if key not in _DECODERS:
+    if key not in SUPPORTED_FORMATS:
         shown = fmt if fmt else "(none)"
         raise UnsupportedFormatError(
             f"unsupported point cloud format '{shown}', expected one of "
@@ -62,6 +77,7 @@ def decode_point_cloud(
     min_points: int = 1,
     max_points: int | None = None,
     check_degenerate: bool = True,
+    camera: DepthCamera | None = None,
 ) -> np.ndarray:
     """Decodes an in-memory file (an upload) into validated (N, 3) float64 points.
 
@@ -70,14 +86,21 @@ def decode_point_cloud(
         fmt: the format, as an extension with or without the dot ("ply", ".npy").
         name: how messages refer to the cloud (the upload's file name).
         min_points, max_points, check_degenerate: see `validate_points`.
+        camera: intrinsics and depth scale of a depth image (png); ignored by the other formats.
 
     Raises:
-        UnsupportedFormatError, PointCloudDecodeError, InvalidPointCloudError.
+        UnsupportedFormatError (FormatLibraryMissingError: an optional library is not installed),
+        PointCloudDecodeError, InvalidPointCloudError, DepthCameraError (MissingIntrinsicsError).
     """
     key = normalize_format(fmt)
-    decoder = _DECODERS[key]
-    # the readers whose headers declare a count refuse an oversized one before reading the body
-    points = decoder(bytes(data), name, max_points) if key in ("ply", "pcd") else decoder(bytes(data), name)
+    if not data:
+        raise PointCloudDecodeError(f"{name}: file is empty (0 bytes)")
+    if key == "png":
+        points = decode_depth_png(bytes(data), name, camera, max_points)
+    elif key in _COUNTED_DECODERS:
+        points = _COUNTED_DECODERS[key](bytes(data), name, max_points)
+    else:
+        points = _DECODERS[key](bytes(data), name)
     return validate_points(
         points, name=name, min_points=min_points, max_points=max_points,
         check_degenerate=check_degenerate,
@@ -89,17 +112,23 @@ def read_point_cloud(
     min_points: int = 1,
     max_points: int | None = None,
     check_degenerate: bool = True,
+    camera: DepthCamera | None = None,
 ) -> np.ndarray:
     """Reads a point cloud file into validated (N, 3) float64 points, format from the extension.
 
     The default min_points=1 only refuses empty clouds; callers that register
-    tighten it. Raises FileNotFoundError or one of the PointCloudError subclasses.
+    tighten it. camera: the intrinsics and depth scale a depth image (.png) needs.
+    Raises FileNotFoundError or one of the PointCloudError subclasses.
     """
     path = Path(path)
     fmt = format_from_path(path)
+    if fmt == "e57" and path.stat().st_size:  # libE57Format reads the file itself: no copy of its bytes
+        points = read_e57_file(path, path.name, max_points)
+        return validate_points(points, name=path.name, min_points=min_points, max_points=max_points,
+                               check_degenerate=check_degenerate)
     return decode_point_cloud(
         path.read_bytes(), fmt, name=path.name, min_points=min_points,
-        max_points=max_points, check_degenerate=check_degenerate,
+        max_points=max_points, check_degenerate=check_degenerate, camera=camera,
     )  # fmt: skip
 
 

@@ -1,6 +1,6 @@
-"""PCD (Point Cloud Library) reading and writing, numpy only.
+"""PCD (Point Cloud Library) reading and writing: numpy, and python-lzf for LZF where installed.
 
-Reads DATA ascii, binary and binary_compressed (LZF, decompressed here), any
+Reads DATA ascii, binary and binary_compressed (LZF, see service.io.compression), any
 field layout: x, y, z are picked out of FIELDS wherever they are, other
 fields (intensity, rgb, padding "_") are skipped.
 
@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .compression import lzf_decompress_exact
 from .errors import InvalidPointCloudError, PointCloudDecodeError, UnsupportedFormatError
 from .text import format_rows
 
@@ -223,7 +224,7 @@ def _decode_compressed(data: bytes, header: PcdHeader, name: str) -> np.ndarray:
             f"{name}: binary_compressed PCD declares {raw_size} raw bytes, "
             f"{header.points} points need {expected}"
         )
-    raw = lzf_decompress(data[start : start + compressed_size], raw_size, name)
+    raw = lzf_decompress_exact(data[start : start + compressed_size], raw_size, name)
     # Compressed PCD stores field after field (all x, then all y, ...), which
     # compresses better than interleaved records.
     columns = []

@@ -14,6 +14,13 @@ usually comes from the scan (unreadable, NaN points) and would only repeat; `ret
 killed while writing it) is cut off and its pair redone. The file belongs to one configuration:
 a rerun with other options does not redo the pairs it already holds.
 
+Beside the results, a batch of consecutive (or all) pairs writes the trajectory that chains the
+consecutive pairs, scan 0 being the world frame, in two common formats (see `write_trajectories`):
+results.jsonl -> results.kitti.txt and results.tum.txt.
+
+A folder of depth images (16-bit PNG) is read with one `DepthCamera` for every scan; the text
+files beside them (poses, intrinsics, associations) are not scans then.
+
 Parallelism is behind the small `Executor` protocol: a process pool (each worker loads the
 runtime once) or in-process serial execution; any engine with `map_unordered` can be plugged in.
 """
@@ -41,6 +48,8 @@ from service.geometry import apply, grid_subsample, invert
 from service.geometry.frames import REFERENCE_VOXEL
 from service.io import (
     SUPPORTED_FORMATS,
+    DepthCamera,
+    MissingIntrinsicsError,
     PointCloudError,
     read_point_cloud,
     write_atomically,
@@ -74,14 +83,24 @@ class PlannedPair:
         return f"{self.source}->{self.target}"
 
 
+DEPTH_IMAGE_FORMATS = ("png",)
+
+
 def discover_scans(folder: Path) -> list[Path]:
-    """The point cloud files of a folder (readable extensions, not recursive), sorted by name."""
+    """The point cloud files of a folder (readable extensions, not recursive), sorted by name.
+
+    A folder that holds depth images: its depth images alone, since depth datasets keep text
+    files beside them (7-Scenes' frame-*.pose.txt, TUM's associations) that would read as XYZ.
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder} is not a folder")
     scans = sorted((p for p in folder.iterdir()
                     if p.is_file() and p.suffix.lower().lstrip(".") in SUPPORTED_FORMATS),
                    key=lambda p: p.name)
+    depth_images = [p for p in scans if p.suffix.lower().lstrip(".") in DEPTH_IMAGE_FORMATS]
+    if depth_images:
+        scans = depth_images
     if len(scans) < 2:
         raise ValueError(f"{folder} holds {len(scans)} point cloud file(s) "
                          f"({', '.join('.' + f for f in SUPPORTED_FORMATS)}); a batch needs at least 2")
@@ -239,6 +258,7 @@ class EncodeTask:
     cache_path: str
     voxel: float
     bundle: BundleKey
+    camera: DepthCamera | None = None
 
 
 @dataclass(frozen=True)
@@ -256,7 +276,8 @@ def encode_scan(task: EncodeTask) -> EncodeOutcome:
     try:
         runtime = load_worker_runtime(task.bundle)
         limits = runtime.manifest.limits
-        points = read_point_cloud(task.path, min_points=limits.min_points, max_points=limits.max_points)
+        points = read_point_cloud(task.path, min_points=limits.min_points, max_points=limits.max_points,
+                                  camera=task.camera)
         backbone_ran = True
         encoded = runtime.encode(points, task.voxel, task.name, validated=True)
         write_atomically(Path(task.cache_path), pickle.dumps(encoded, protocol=pickle.HIGHEST_PROTOCOL))
@@ -276,6 +297,7 @@ class PairTask:
     tgt_cache: str
     options: RegistrationOptions
     bundle: BundleKey
+    camera: DepthCamera | None = None
 
 
 def register_cached_pair(task: PairTask) -> dict[str, Any]:
@@ -286,7 +308,8 @@ def register_cached_pair(task: PairTask) -> dict[str, Any]:
         src, tgt = load_encoding(Path(task.src_cache)), load_encoding(Path(task.tgt_cache))
         src_points = tgt_points = None
         if task.options.refine is not None:  # the classical refinement works on the raw points
-            src_points, tgt_points = read_point_cloud(task.src_path), read_point_cloud(task.tgt_path)
+            src_points = read_point_cloud(task.src_path, camera=task.camera)
+            tgt_points = read_point_cloud(task.tgt_path, camera=task.camera)
         timings = {"load_s": time.perf_counter() - start}
         result = runtime.register_encoded(src, tgt, task.options, src_points, tgt_points, timings)
     except Exception as exc:  # recorded in the results; the batch goes on
@@ -319,14 +342,19 @@ def encoding_cache_folder(out: Path) -> Path:
     return out.parent / (out.stem + ENCODING_CACHE_SUFFIX)
 
 
-def encoding_cache_path(folder: Path, scan: Path, runtime: Runtime, voxel: float) -> Path:
+def encoding_cache_path(folder: Path, scan: Path, runtime: Runtime, voxel: float,
+                        camera: DepthCamera | None = None) -> Path:
     """The cache file of one scan's encoding. Its name hashes what the encoding depends on: the
     scan (path, and size and modification time, so an edited scan is re-encoded), the bundle
-    (name, version and backbone sha256) and the voxel (data units)."""
+    (name, version and backbone sha256), the voxel (data units) and, for a depth image, the
+    camera that back-projects it."""
     manifest = runtime.manifest
     stat = scan.stat()
-    key = "|".join(map(str, (scan.resolve(), stat.st_size, stat.st_mtime_ns, manifest.name, manifest.version,
-                             manifest.files[manifest.backbone.file], repr(float(voxel)))))
+    parts = [scan.resolve(), stat.st_size, stat.st_mtime_ns, manifest.name, manifest.version,
+             manifest.files[manifest.backbone.file], repr(float(voxel))]
+    if scan.suffix.lower().lstrip(".") in DEPTH_IMAGE_FORMATS:
+        parts.append(repr(camera))
+    key = "|".join(map(str, parts))
     return folder / f"{scan.stem}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pkl"
 
 
@@ -396,7 +424,8 @@ class BatchSummary:
     skipped: pairs an earlier run had finished; backbone_runs: scans this run encoded (the
     others came from the cache); registered / not_registered: this run's done pairs by their
     calibrated flag (not_registered_pairs names the second kind: check them); scale: the voxel
-    every scan was encoded at and why; pairs_per_second: (done + failed) / seconds."""
+    every scan was encoded at and why; pairs_per_second: (done + failed) / seconds; trajectory:
+    the KITTI and TUM files written and the scans they leave out (None: not a chain of pairs)."""
 
     scans: int
     pairs: int
@@ -414,6 +443,7 @@ class BatchSummary:
     encode_seconds: float = 0.0
     register_seconds: float = 0.0
     merged: dict[str, Any] | None = None
+    trajectory: dict[str, Any] | None = None
 
     @property
     def pairs_per_second(self) -> float:
@@ -426,14 +456,15 @@ class BatchSummary:
 
 
 def batch_scale(runtime: Runtime, options: RegistrationOptions, scan_by_name: dict[str, Path],
-                plan: list[PlannedPair]) -> ScaleChoice:
+                plan: list[PlannedPair], camera: DepthCamera | None = None) -> ScaleChoice:
     """One voxel for the whole folder (each scan is encoded once and reused in every pair): the
     scale the runtime chooses for the first planned pair (see service.runtime.scale)."""
     if not plan:
         return ScaleChoice(options.voxel_size or REFERENCE_VOXEL, "given", (0, 0))
     limits = runtime.manifest.limits
     first = plan[0]
-    clouds = [read_point_cloud(scan_by_name[name], min_points=limits.min_points, max_points=limits.max_points)
+    clouds = [read_point_cloud(scan_by_name[name], min_points=limits.min_points, max_points=limits.max_points,
+                               camera=camera)
               for name in (first.source, first.target)]
     return runtime.choose_scale(clouds[0], clouds[1], options)
 
@@ -459,6 +490,7 @@ def run_batch(
     retry_errors: bool = False,
     executor: Executor | None = None,
     on_result: Callable[[dict], None] | None = None,
+    camera: DepthCamera | None = None,
 ) -> BatchSummary:
     """Registers the planned pairs of the scans in scan_dir, appending results to out (JSONL).
 
@@ -467,6 +499,8 @@ def run_batch(
     write every scan brought into the first scan's frame through the chain of consecutive
     transforms, voxel-downsampled (consecutive pairs only). on_result: called with each results
     line once it is written (an exception there stops the batch; what was written stays).
+    camera: the intrinsics and depth scale of a folder of depth images. With pairs "consecutive"
+    or "all", the trajectory files are written beside out (see write_trajectories).
     """
     start = time.perf_counter()
     options = options or RegistrationOptions()
@@ -476,11 +510,19 @@ def run_batch(
         raise ValueError("merged output chains consecutive pairs: use pairs='consecutive'")
     if merged is not None and Path(merged).resolve().parent == Path(scan_dir).resolve():
         raise ValueError("write the merged cloud outside the scan folder: a rerun would take it for a scan")
+    chained = isinstance(pairs, str) and pairs in PAIR_MODES
+    if chained and Path(out).resolve().parent == Path(scan_dir).resolve():
+        raise ValueError("write the results outside the scan folder: the trajectory files beside them "
+                         "(.kitti.txt, .tum.txt) would be taken for scans by a rerun")
     scans = discover_scans(scan_dir)
+    if camera is None and any(scan.suffix.lower().lstrip(".") in DEPTH_IMAGE_FORMATS for scan in scans):
+        # once for the folder, rather than once per scan
+        raise MissingIntrinsicsError(f"{scan_dir} holds depth images: give their intrinsics (--intrinsics) "
+                                     "and depth scale")
     scan_by_name = {scan.name: scan for scan in scans}
     plan = plan_pairs(list(scan_by_name), pairs)
     runtime = load_bundle_runtime(bundle, threads)
-    scale = batch_scale(runtime, options, scan_by_name, plan)
+    scale = batch_scale(runtime, options, scan_by_name, plan, camera)
     voxel = scale.voxel_size
     # a step count the bundle lacks fails here, once, rather than in every pair
     runtime.manifest.schedule(runtime.manifest.default_steps if options.steps is None else options.steps)
@@ -500,9 +542,9 @@ def run_batch(
     cache_folder = encoding_cache_folder(out)
     try:
         needed = sorted({name for pair in todo for name in (pair.source, pair.target)})
-        cache_paths = {name: encoding_cache_path(cache_folder, scan_by_name[name], runtime, voxel)
+        cache_paths = {name: encoding_cache_path(cache_folder, scan_by_name[name], runtime, voxel, camera)
                        for name in needed}
-        to_encode = [EncodeTask(name, str(scan_by_name[name]), str(cache_paths[name]), voxel, key)
+        to_encode = [EncodeTask(name, str(scan_by_name[name]), str(cache_paths[name]), voxel, key, camera)
                      for name in needed if not cache_paths[name].is_file()]
         summary.encodings_reused = len(needed) - len(to_encode)
         encode_start = time.perf_counter()
@@ -544,7 +586,7 @@ def run_batch(
                 else:
                     tasks.append(PairTask(pair, str(scan_by_name[pair.source]), str(scan_by_name[pair.target]),
                                           str(cache_paths[pair.source]), str(cache_paths[pair.target]),
-                                          options, key))
+                                          options, key, camera))
             for record in executor.map_unordered(register_cached_pair, tasks):
                 write(record)
         progress.finish()
@@ -555,7 +597,9 @@ def run_batch(
         _RUNTIMES.pop(key, None)
 
     if merged is not None:
-        summary.merged = write_merged_cloud(Path(merged), scans, records, voxel)
+        summary.merged = write_merged_cloud(Path(merged), scans, records, voxel, camera)
+    if chained:
+        summary.trajectory = write_trajectories(out, scans, records)
     summary.seconds = time.perf_counter() - start
     return summary
 
@@ -574,13 +618,56 @@ def chain_to_first_frame(scan_names: list[str], records: dict[str, dict]) -> tup
     return to_first, []
 
 
-def write_merged_cloud(path: Path, scans: list[Path], records: dict[str, dict], voxel: float) -> dict[str, Any]:
+def write_merged_cloud(path: Path, scans: list[Path], records: dict[str, dict], voxel: float,
+                       camera: DepthCamera | None = None) -> dict[str, Any]:
     """Writes the scans reachable from the first through consecutive results, in its frame,
     downsampled to voxel (data units), and says which scans were left out."""
     to_first, broken = chain_to_first_frame([scan.name for scan in scans], records)
     # downsampling each scan first bounds the memory of the union for large scans
-    moved = [grid_subsample(apply(transform, read_point_cloud(scan)), voxel)
+    moved = [grid_subsample(apply(transform, read_point_cloud(scan, camera=camera)), voxel)
              for scan, transform in zip(scans, to_first, strict=False)]
     points = grid_subsample(np.concatenate(moved), voxel)
     write_point_cloud(path, points)
     return {"path": str(path), "scans": len(moved), "points": len(points), "skipped_scans": broken}
+
+
+def trajectory_paths(out: Path) -> tuple[Path, Path]:
+    """The KITTI and TUM trajectory files of a results file: results.jsonl -> results.kitti.txt,
+    results.tum.txt."""
+    return out.parent / (out.stem + ".kitti.txt"), out.parent / (out.stem + ".tum.txt")
+
+
+def tum_timestamp(scan: Path, index: int) -> str:
+    """A scan's TUM timestamp: its file stem when that is a number (TUM names frames by their
+    time, 1305031102.175304.png), else its index in the folder."""
+    try:
+        float(scan.stem)
+    except ValueError:
+        return str(index)
+    return scan.stem
+
+
+def write_trajectories(out: Path, scans: list[Path], records: dict[str, dict]) -> dict[str, Any]:
+    """Writes the poses of the scans that the consecutive results chain to scan 0 (the world
+    frame: its pose is the identity), one line per scan in folder order, in two formats:
+
+      KITTI odometry  12 numbers: the pose's top 3 rows (R | t), row-major
+      TUM RGB-D       timestamp tx ty tz qx qy qz qw (unit quaternion, scalar last)
+
+    A pose maps the scan's points into scan 0's frame (p_0 = R p_i + t), in the data's units.
+    The chain stops at the first missing or failed consecutive pair; the scans after it are
+    named in "skipped_scans" and have no line.
+    """
+    from scipy.spatial.transform import Rotation
+
+    to_first, broken = chain_to_first_frame([scan.name for scan in scans], records)
+    kitti_path, tum_path = trajectory_paths(out)
+    kitti_lines, tum_lines = [], []
+    for index, (scan, pose) in enumerate(zip(scans, to_first, strict=False)):
+        kitti_lines.append(" ".join(f"{value:.9e}" for value in pose[:3, :4].reshape(-1)))
+        quaternion = Rotation.from_matrix(pose[:3, :3]).as_quat()  # x, y, z, w
+        tum_lines.append(" ".join([tum_timestamp(scan, index), *(f"{value:.9f}" for value in pose[:3, 3]),
+                                   *(f"{value:.9f}" for value in quaternion)]))
+    write_atomically(kitti_path, ("\n".join(kitti_lines) + "\n").encode())
+    write_atomically(tum_path, ("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(tum_lines) + "\n").encode())
+    return {"kitti": str(kitti_path), "tum": str(tum_path), "scans": len(to_first), "skipped_scans": broken}
