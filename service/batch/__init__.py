@@ -1,0 +1,1 @@
+"""Batch registration of scan folders: the pose graph that makes them one map (`posegraph`)."""
