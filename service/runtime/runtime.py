@@ -55,6 +55,21 @@ class RegistrationResult:
     search: HypothesisSearch | None = None
     scale: ScaleChoice | None = None
 
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) rotation of `transform`."""
+        return self.transform[:3, :3]
+
+    @property
+    def translation(self) -> np.ndarray:
+        """(3,) translation of `transform`, in the caller's units."""
+        return self.transform[:3, 3]
+
+    @property
+    def steps(self) -> tuple:
+        """Every X_k of the chosen hypothesis (`StepResult`: transform, inlier ratio, anchors, time)."""
+        return self.chain.steps
+
     def to_dict(self) -> dict:
         rotation = self.transform[:3, :3]
         return {
