@@ -126,3 +126,12 @@ def test_point_to_node_partition(rng):
         row = patches.node_knn_indices[node]
         assert np.array_equal(row[: len(order)], order)
         assert np.all(row[len(order) :] == len(points))
+
+
+def test_pyramid_with_threaded_neighbour_searches_is_the_same(rng):
+    points = grid_subsample(rng.uniform(0.0, 1.0, size=(3000, 3)).astype(np.float32), 0.03)
+    config = PyramidConfig(0.03, 3, (20, 20, 20))
+    serial, threaded = build_pyramid(points, config), build_pyramid(points, config, workers=2)
+    for name in ("points", "neighbors", "subsampling", "upsampling"):
+        for a, b in zip(getattr(serial, name), getattr(threaded, name), strict=True):
+            assert np.array_equal(a, b)

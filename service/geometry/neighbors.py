@@ -12,6 +12,7 @@ def radius_neighbors(
     radius: float,
     limit: int,
     support_tree: cKDTree | None = None,
+    workers: int = 1,
 ) -> np.ndarray:
     """Indices of the support points within `radius` of each query, nearest first.
 
@@ -21,6 +22,7 @@ def radius_neighbors(
         radius: search radius, in the units of the points (inclusive).
         limit: the width of the result; farther neighbours past it are cut.
         support_tree: a cKDTree over `supports`, to reuse one already built.
+        workers: threads for the query (each query's answer is the same with any number).
 
     Returns:
         (Q, limit) int64 indices into `supports`, sorted by distance; missing
@@ -36,7 +38,8 @@ def radius_neighbors(
         return np.full((0, limit), num_supports, dtype=np.int64)
     # cKDTree marks misses with index n and distance inf, which is exactly the shadow index;
     # the tiny slack makes the bound inclusive as in the reference radius search.
-    _, indices = tree.query(queries, k=limit, distance_upper_bound=radius * (1 + 1e-9) + 1e-12)
+    _, indices = tree.query(queries, k=limit, distance_upper_bound=radius * (1 + 1e-9) + 1e-12,
+                            workers=workers)
     indices = np.asarray(indices, dtype=np.int64).reshape(len(queries), limit)
     return indices
 

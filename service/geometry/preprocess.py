@@ -75,9 +75,10 @@ def voxelise(points: np.ndarray, config: PreprocessConfig, rng: np.random.Genera
 
 
 def prepare_cloud(
-    points: np.ndarray, config: PreprocessConfig, rng: np.random.Generator | None = None
+    points: np.ndarray, config: PreprocessConfig, rng: np.random.Generator | None = None, workers: int = 1
 ) -> PreparedCloud:
-    """Voxelises points (N, 3, model units), builds the pyramid and the patches of the fine points."""
-    pyramid = build_pyramid(voxelise(points, config, rng), config.pyramid_config())
+    """Voxelises points (N, 3, model units), builds the pyramid and the patches of the fine points;
+    workers: threads for the neighbour searches (the result does not depend on it)."""
+    pyramid = build_pyramid(voxelise(points, config, rng), config.pyramid_config(), workers)
     patches = point_to_node_partition(pyramid.points[config.fine_stage], pyramid.points[-1], config.patch_size)
     return PreparedCloud(pyramid, patches, config.fine_stage)

@@ -85,21 +85,23 @@ def stage_points(points: np.ndarray, config: PyramidConfig) -> list[np.ndarray]:
     return stages
 
 
-def build_pyramid(points: np.ndarray, config: PyramidConfig) -> Pyramid:
-    """Builds the pyramid of one cloud (N, 3), already voxelised at config.voxel_size."""
+def build_pyramid(points: np.ndarray, config: PyramidConfig, workers: int = 1) -> Pyramid:
+    """Builds the pyramid of one cloud (N, 3), already voxelised at config.voxel_size; workers:
+    threads for the neighbour searches (the result does not depend on it)."""
     stages = stage_points(points, config)
     trees = [cKDTree(stage.astype(np.float64)) for stage in stages]
     limits = config.neighbor_limits
     neighbors, subsampling, upsampling = [], [], []
     for i, stage in enumerate(stages):
         radius = config.stage_radius(i)
-        neighbors.append(radius_neighbors(stage, stage, radius, limits[i], support_tree=trees[i]))
+        neighbors.append(radius_neighbors(stage, stage, radius, limits[i], support_tree=trees[i], workers=workers))
         if i + 1 < len(stages):
             subsampling.append(
-                radius_neighbors(stages[i + 1], stage, radius, limits[i], support_tree=trees[i])
+                radius_neighbors(stages[i + 1], stage, radius, limits[i], support_tree=trees[i], workers=workers)
             )
             upsampling.append(
-                radius_neighbors(stage, stages[i + 1], 2.0 * radius, limits[i + 1], support_tree=trees[i + 1])
+                radius_neighbors(stage, stages[i + 1], 2.0 * radius, limits[i + 1], support_tree=trees[i + 1],
+                                 workers=workers)
             )
     return Pyramid(tuple(stages), tuple(neighbors), tuple(subsampling), tuple(upsampling))
 
