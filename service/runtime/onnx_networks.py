@@ -1,11 +1,12 @@
 """`StepNetworks` over a bundle's ONNX graphs, with onnxruntime: no torch anywhere.
 
 One InferenceSession per graph, each with `threads` intra-op threads (the chain runs them one
-after another, so inter-op parallelism buys nothing) and no memory arena (see make_session).
+after another, so inter-op parallelism buys nothing) and no memory arena (see SessionSettings).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,19 +18,53 @@ from .bundle import BundleError, Manifest
 from .chain import EncodedCloud, PatchMatches, cloud_structure_codes, precompute_structure_codes
 
 
-def make_session(path: Path, threads: int) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = max(int(threads), 1)
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+@dataclass(frozen=True)
+class SessionSettings:
+    """onnxruntime session options the runtime sets (bench/latency.py --session compares them).
+
+    graph_optimization: "disable", "basic", "extended" or "all"; execution_mode: "sequential"
+    or "parallel" (inter-op threads run independent nodes at once); cpu_mem_arena: keep freed
+    buffers for the next run; mem_pattern: plan one allocation per run from the shapes seen.
+    """
+
+    graph_optimization: str = "all"
+    execution_mode: str = "sequential"
+    inter_op_threads: int = 1
     # Without the arena each run frees its temporaries: with it every session keeps its own
     # high-water mark (60-75 MB per head graph at 1000 superpoints, 7 graphs), which took a
     # 100k-point pair from 885 MB to 1.2 GB peak; the time per pair was the same (bench/memory.py,
     # bench/latency.py).
-    options.enable_cpu_mem_arena = False
+    cpu_mem_arena: bool = False
+    mem_pattern: bool = True
+    disabled_optimizers: tuple[str, ...] = ()
+
+
+GRAPH_OPTIMIZATION_LEVELS = {
+    "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+}
+EXECUTION_MODES = {"sequential": ort.ExecutionMode.ORT_SEQUENTIAL, "parallel": ort.ExecutionMode.ORT_PARALLEL}
+
+
+def session_options(threads: int, settings: SessionSettings = SessionSettings()) -> ort.SessionOptions:
+    """The onnxruntime options of every session: `threads` intra-op threads and `settings`."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = max(int(threads), 1)
+    options.inter_op_num_threads = max(int(settings.inter_op_threads), 1)
+    options.execution_mode = EXECUTION_MODES[settings.execution_mode]
+    options.graph_optimization_level = GRAPH_OPTIMIZATION_LEVELS[settings.graph_optimization]
+    options.enable_cpu_mem_arena = settings.cpu_mem_arena
+    options.enable_mem_pattern = settings.mem_pattern
+    return options
+
+
+def make_session(path: Path, threads: int, settings: SessionSettings = SessionSettings()) -> ort.InferenceSession:
+    options = session_options(threads, settings)
     try:
-        return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"],
+                                    disabled_optimizers=list(settings.disabled_optimizers) or None)
     except Exception as exc:  # onnxruntime raises its own exception types for a bad graph
         raise BundleError(f"onnxruntime cannot load {path.name}: {exc}") from exc
 
@@ -64,14 +99,16 @@ def cloud_feed(side: str, cloud: EncodedCloud, codes: np.ndarray) -> dict[str, n
 class OnnxStepNetworks:
     """The bundle's backbone and heads (step model 0 = the base head) as onnxruntime sessions."""
 
-    def __init__(self, directory: Path, manifest: Manifest, threads: int = 1, codes_chunk_rows: int = 64) -> None:
+    def __init__(self, directory: Path, manifest: Manifest, threads: int = 1, codes_chunk_rows: int = 64,
+                 settings: SessionSettings = SessionSettings()) -> None:
         directory = Path(directory)
         self.manifest = manifest
-        self.backbone = make_session(directory / manifest.backbone.file, threads)
+        self.backbone = make_session(directory / manifest.backbone.file, threads, settings)
         self.backbone_inputs = manifest.backbone.inputs
         self.codes_chunk_rows = max(int(codes_chunk_rows), 1)
         self.threads = max(int(threads), 1)  # also the threads for the two clouds' codes
-        self.heads = {spec.step_model: make_session(directory / spec.file, threads) for spec in manifest.steps}
+        self.heads = {spec.step_model: make_session(directory / spec.file, threads, settings)
+                      for spec in manifest.steps}
         if sorted(self.heads) != list(range(len(manifest.steps))):
             raise BundleError(f"the bundle's step graphs are {sorted(self.heads)}, not 0..{len(manifest.steps) - 1}")
 
@@ -88,6 +125,17 @@ class OnnxStepNetworks:
         kept in its cache (`cloud_structure_codes`), `codes_chunk_rows` rows at a time."""
         return cloud_structure_codes(cloud, self.manifest.structure, self.codes_chunk_rows)
 
+    def cloud_values(self, side: str, cloud: EncodedCloud) -> dict[str, ort.OrtValue]:
+        """The head inputs of one cloud as onnxruntime values, made once per cloud and side and
+        kept in its cache: every step binds them again instead of passing numpy arrays, which
+        onnxruntime's run() takes in again on every call (0.83x the time of three head runs,
+        bit for bit the same outputs: bench/session_options.py)."""
+        key = ("ort_values", side)
+        if key not in cloud.cache:
+            cloud.cache[key] = {name: ort.OrtValue.ortvalue_from_numpy(array)
+                                for name, array in cloud_feed(side, cloud, self.structure_codes(cloud)).items()}
+        return cloud.cache[key]
+
     def match(
         self,
         step_model: int,
@@ -97,13 +145,18 @@ class OnnxStepNetworks:
         tgt_anchor_mask: np.ndarray | None,
     ) -> PatchMatches:
         precompute_structure_codes((src, tgt), self.manifest.structure, self.codes_chunk_rows, self.threads)
-        feed = {**cloud_feed("src", src, self.structure_codes(src)),
-                **cloud_feed("tgt", tgt, self.structure_codes(tgt))}
+        session = self.heads[step_model]
+        binding = session.io_binding()
+        for side, cloud in (("src", src), ("tgt", tgt)):
+            for name, value in self.cloud_values(side, cloud).items():
+                binding.bind_ortvalue_input(name, value)
         if step_model > 0:
-            feed["src_anchor_mask"] = np.asarray(src_anchor_mask, dtype=bool)
-            feed["tgt_anchor_mask"] = np.asarray(tgt_anchor_mask, dtype=bool)
-        outputs = self.heads[step_model].run(None, feed)
+            binding.bind_cpu_input("src_anchor_mask", np.asarray(src_anchor_mask, dtype=bool))
+            binding.bind_cpu_input("tgt_anchor_mask", np.asarray(tgt_anchor_mask, dtype=bool))
+        for output in session.get_outputs():
+            binding.bind_output(output.name)
+        session.run_with_iobinding(binding)
         (src_corr, tgt_corr, corr_scores, score_matrices, src_points, tgt_points, src_masks,
-         tgt_masks) = outputs
+         tgt_masks) = binding.copy_outputs_to_cpu()
         return PatchMatches(src_corr, tgt_corr, corr_scores, score_matrices, src_points.astype(np.float64),
                             tgt_points.astype(np.float64), src_masks, tgt_masks)
