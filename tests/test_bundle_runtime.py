@@ -265,3 +265,25 @@ def test_a_peal_bundle_applies_its_one_step_model_every_step_like_torch(tiny_bun
     assert [step.model for step in result.chain.steps] == [step.model for step in expected.steps]
     assert all(step.model == 1 for step in result.chain.steps[1:]) and len(result.chain.steps) >= 2
     np.testing.assert_allclose(result.transform, expected.transform, atol=1e-4)
+
+
+def test_a_step_whose_anchors_were_seen_replays_its_output_instead_of_running_the_head(tiny_bundle, monkeypatch):
+    import service.runtime.chain as chain
+
+    manifest = load_manifest(tiny_bundle.dir)
+    networks = OnnxStepNetworks(tiny_bundle.dir, manifest)
+    pair = tiny_bundle.pair_set.pairs[0]
+    src, tgt = (encode_cloud(networks, points, manifest.preprocess) for points in (pair.load_source(), pair.load_target()))
+    # the anchors of every step the same: every step after the first of each model is a replay
+    fixed = (np.ones(len(src.points_c), dtype=bool), np.ones(len(tgt.points_c), dtype=bool))
+    monkeypatch.setattr(chain, "step_anchors", lambda *args: fixed)
+    match, calls = networks.match, []
+    monkeypatch.setattr(networks, "match", lambda step_model, *args: calls.append(step_model) or match(step_model, *args))
+    # no early stop, so the replays are seen: steps 1, 2, 1, 2 under the same anchors
+    config = chain.ChainConfig(manifest.preprocess, manifest.chain.lgr, stop_rotation_deg=-1.0)
+    result = chain.run_chain(networks, config, src, tgt, schedule=(1, 2, 1, 2))
+    assert calls == [0, 1, 2]  # the base, then each step model once
+    transforms = [step.transform for step in result.steps]
+    assert np.array_equal(transforms[3], transforms[1]) and np.array_equal(transforms[4], transforms[2])
+    fresh = chain.run_chain(networks, config, src, tgt, schedule=(1, 2))
+    assert all(np.array_equal(a.transform, b.transform) for a, b in zip(fresh.steps, result.steps[:3], strict=True))

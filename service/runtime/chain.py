@@ -212,7 +212,8 @@ def encode_cloud(networks: StepNetworks, points: np.ndarray, preprocess: Preproc
     """
     points = np.asarray(points, dtype=np.float64)
     frame = ScaledFrame(points.mean(axis=0), reference_voxel / voxel_size)
-    prepared = prepare_cloud(frame.to_model(points), preprocess)
+    # the networks' thread count (onnxruntime's intra-op threads) also runs the neighbour searches
+    prepared = prepare_cloud(frame.to_model(points), preprocess, workers=int(getattr(networks, "threads", 1)))
     feats_c, feats_f = networks.encode(prepared)
     return EncodedCloud(frame, prepared.points_f, prepared.points_c, prepared.patches, feats_c, feats_f,
                         cKDTree(prepared.points_f), pyramid=prepared.pyramid)
@@ -260,16 +261,17 @@ class StepOutput:
     tgt_anchor_mask: np.ndarray | None
 
 
-def register_step(networks: StepNetworks, config: ChainConfig, step_model: int, src: EncodedCloud,
-                  tgt: EncodedCloud, prior_model: np.ndarray | None) -> StepOutput:
-    """One network step: anchors from prior_model (4, 4, model units; None for the base model,
-    which reads no anchors), the step model's matching, then LGR."""
-    src_anchor_mask = tgt_anchor_mask = None
-    if prior_model is not None:
-        src_anchor_mask, tgt_anchor_mask = compute_anchors(
-            src.points_f, tgt.points_f, src.patches, tgt.patches,
-            prior_model, config.anchor_radius, tgt_tree=tgt.tree, src_tree=src.tree,
-        )
+def step_anchors(config: ChainConfig, src: EncodedCloud, tgt: EncodedCloud,
+                 prior_model: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Anchor masks (M_s,), (M_t,) bool under prior_model (4, 4, model units)."""
+    return compute_anchors(src.points_f, tgt.points_f, src.patches, tgt.patches, prior_model,
+                           config.anchor_radius, tgt_tree=tgt.tree, src_tree=src.tree)
+
+
+def match_and_register(networks: StepNetworks, config: ChainConfig, step_model: int, src: EncodedCloud,
+                       tgt: EncodedCloud, src_anchor_mask: np.ndarray | None,
+                       tgt_anchor_mask: np.ndarray | None) -> StepOutput:
+    """The step model's matching under the given anchor masks (None for the base), then LGR."""
     matches = networks.match(step_model, src, tgt, src_anchor_mask, tgt_anchor_mask)
     correspondences = extract_patch_correspondences(
         matches.score_matrices, matches.src_patch_points, matches.tgt_patch_points,
@@ -277,6 +279,16 @@ def register_step(networks: StepNetworks, config: ChainConfig, step_model: int, 
     )
     result = local_to_global_registration(correspondences, config.lgr)
     return StepOutput(result, correspondences, matches, src_anchor_mask, tgt_anchor_mask)
+
+
+def register_step(networks: StepNetworks, config: ChainConfig, step_model: int, src: EncodedCloud,
+                  tgt: EncodedCloud, prior_model: np.ndarray | None) -> StepOutput:
+    """One network step: anchors from prior_model (4, 4, model units; None for the base model,
+    which reads no anchors), the step model's matching, then LGR."""
+    src_anchor_mask = tgt_anchor_mask = None
+    if prior_model is not None:
+        src_anchor_mask, tgt_anchor_mask = step_anchors(config, src, tgt, prior_model)
+    return match_and_register(networks, config, step_model, src, tgt, src_anchor_mask, tgt_anchor_mask)
 
 
 def _network_step_result(step: int, step_model: int, output: StepOutput, current: np.ndarray,
@@ -338,11 +350,21 @@ def run_chain(
 
     stopped_early = False
     first = len(steps)
+    # A step's output is a function of its model and its anchor masks alone (the clouds are
+    # fixed), so a step whose masks were seen before in this chain replays that output instead
+    # of running the head and LGR again: the same transform, bit for bit. It happens when the
+    # chain cycles (X_k = X_{k-2} on a symmetric pair: every later step is then known).
+    seen: dict[tuple[int, bytes, bytes], StepOutput] = {}
     for k, step_model in enumerate(schedule, start=first):
         if not 1 <= step_model <= networks.num_step_models:
             raise ValueError(f"step model {step_model} is not in 1..{networks.num_step_models}")
         step_start = time.perf_counter()
-        output = register_step(networks, config, step_model, src, tgt, current)
+        src_anchor_mask, tgt_anchor_mask = step_anchors(config, src, tgt, current)
+        key = (step_model, src_anchor_mask.tobytes(), tgt_anchor_mask.tobytes())
+        output = seen.get(key)
+        if output is None:
+            output = seen[key] = match_and_register(networks, config, step_model, src, tgt,
+                                                    src_anchor_mask, tgt_anchor_mask)
         previous = current
         if output.result is not None:
             current = output.result.transform
