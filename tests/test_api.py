@@ -370,7 +370,7 @@ def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
          "not both"),
         ("init 3x3", "POST", R, options(init=np.eye(3).tolist()), 422, "invalid_request", "init"),
         ("init scaled, not rigid", "POST", R, options(init=(2 * np.eye(4)).tolist()), 422, "invalid_request",
-         "not [0 0 0 1]"),
+         "not [0, 0, 0, 1]"),
         ("unknown refinement", "POST", R, options(refine="ndt"), 422, "invalid_request", "refine"),
         ("unknown option", "POST", R, options(voxel=0.1), 422, "invalid_request", "voxel"),
         ("no hypotheses", "POST", R, options(hypotheses=0), 422, "invalid_request", "hypotheses"),
