@@ -3,7 +3,8 @@
     OMP_NUM_THREADS=1 .venv/bin/python bench/latency.py --pairs data/benchmarks/synth-match/test \\
         --bundle models/indoor [--checkpoint export/checkpoints/base/latest.pt] \\
         [--steps-dir export/checkpoints/steps] [--num-pairs 5] [--threads 1] \\
-        [--methods amr-onnx-5,amr-onnx-5@2,amr-onnx-5=OLD_BUNDLE,amr-5,fpfh-ransac-icp]
+        [--methods amr-onnx-5,amr-onnx-5@2,amr-onnx-5=OLD_BUNDLE,amr-5,fpfh-ransac-icp:v0.05] \\
+        [--profile [--ort-profile]]
 
 3DMatch fragments hold about 20k points at 2.5 cm; synthetic fragments hold about 13k, so each
 cloud here is a fragment merged with a neighbouring fragment of its scene (moved by their
@@ -13,8 +14,16 @@ to the first method, and for chains the mean number of steps run (they stop earl
 longer moves the estimate). Methods whose models are missing are skipped with the reason; `amr-onnx-K@T` runs the bundle
 with T onnxruntime threads (both cores: T = 2), `amr-onnx-K[@T]=DIR` runs the bundle in DIR instead of
 --bundle (an older bundle beside the new one, in the same run), and `amr-onnx-K:hN` tries at most N
-hypotheses (`amr-onnx-5:h1` is the single chain of before the hypothesis search).
+hypotheses (`amr-onnx-5:h1` is the single chain of before the hypothesis search); a classical
+method with `:vX` samples at a voxel of X metres instead of 2.5 cm (`fpfh-ransac-icp:v0.05`).
 --offset skips that many pairs first (to time pairs other than the first ones).
+
+--profile then registers every pair once more with the default chain of --bundle (after one
+warm-up registration) and prints where the time goes, stage by stage (bench/stage_profile.py):
+the npy decode of an upload, validation, voxel grid, neighbours, patches, structure codes, the
+backbone and each head graph, anchors, LGR, verification, refinement; --ort-profile adds
+onnxruntime's own profile of the graphs (kernel time per part of each graph: transformer,
+Sinkhorn, superpoint matching, KPConv stages) and splits the graph rows of the stage table by it.
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
@@ -46,6 +56,56 @@ def merged_fragment(root: Path, path: Path, partner: Path, fragments: dict, voxe
     return grid_subsample(points.astype(np.float32), voxel).astype(np.float64)
 
 
+def profile_default_chain(bundle: Path, threads: int, clouds: list[tuple[np.ndarray, np.ndarray]],
+                          ort_profile: bool, hypotheses: int | None = None) -> None:
+    """The stage table of the default chain over clouds [(source (N, 3), target (M, 3)), ...] in
+    metres, each uploaded as float32 npy (decoded in the timing), one registration per pair."""
+    from stage_profile import (
+        StageTimer,
+        print_ort_tables,
+        print_stage_table,
+        profiled,
+        profiling_session_factory,
+    )
+
+    import service.runtime.onnx_networks as onnx_networks
+    from service.io.npy import decode_npy, encode_npy
+    from service.options import RegistrationOptions
+    from service.runtime.runtime import Runtime
+
+    with tempfile.TemporaryDirectory() as profile_dir:
+        make_session = onnx_networks.make_session
+        if ort_profile:
+            onnx_networks.make_session = profiling_session_factory(Path(profile_dir))
+        try:
+            runtime = Runtime.load(bundle, threads=threads)
+        finally:
+            onnx_networks.make_session = make_session
+        options = RegistrationOptions(voxel_size=0.025, hypotheses=hypotheses)
+        runtime.register(*clouds[0], options)  # warm-up: first runs allocate (in the ORT profile too)
+        timer = StageTimer()
+        total_s, searched = 0.0, 0
+        for src, tgt in clouds:
+            uploads = [encode_npy(points, np.float32) for points in (src, tgt)]
+            start = time.perf_counter()
+            with profiled(runtime, timer):
+                decode = timer.wrap("read/decode (npy upload)", decode_npy)
+                result = runtime.register(decode(uploads[0]), decode(uploads[1]), options)
+            total_s += time.perf_counter() - start
+            searched += result.search is not None and result.search.summary()["tried"] > 1
+        print(f"\nstage profile: default chain of {bundle}, {threads} thread(s), {len(clouds)} pairs "
+              f"({searched} searched past the first hypothesis), {total_s / len(clouds):.3f} s per pair")
+        split = None
+        if ort_profile:
+            sessions = {"backbone graph": runtime.networks.backbone}
+            sessions.update({f"head graph {k}" + (" (base)" if k == 0 else ""): session
+                             for k, session in runtime.networks.heads.items()})
+            print("\nonnxruntime profile (the warm-up registration included):")
+            split = print_ort_tables({name: Path(session.end_profiling()) for name, session in sessions.items()})
+            print()
+        print_stage_table(timer, total_s, len(clouds), split)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pairs", type=Path, required=True, help="a synthetic pair set (amr synth)")
@@ -55,7 +115,11 @@ def main() -> None:
     parser.add_argument("--num-pairs", type=int, default=5)
     parser.add_argument("--offset", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--methods", default="amr-onnx-5,amr-onnx-1,amr-onnx-0,amr-5,amr-base,fpfh-ransac-icp")
+    parser.add_argument("--methods", default="amr-onnx-5,amr-onnx-1,amr-onnx-0,amr-5,amr-base,fpfh-ransac-icp",
+                        help="comma-separated; empty: only the profile")
+    parser.add_argument("--profile", action="store_true", help="the stage table of the default chain")
+    parser.add_argument("--ort-profile", action="store_true", help="with --profile: onnxruntime's profiler too")
+    parser.add_argument("--profile-hypotheses", type=int, help="with --profile: at most this many hypotheses")
     args = parser.parse_args()
 
     pair_set = load_pair_set(args.pairs)
@@ -68,11 +132,13 @@ def main() -> None:
     if args.steps_dir:
         torch_extra["steps_dir"] = str(args.steps_dir)
     methods = {}
-    for spec in args.methods.split(","):
+    for spec in filter(None, args.methods.split(",")):
         # NAME@T runs an onnx method with T intra-op threads (its sessions' own setting; torch's
         # thread count is process-wide, so torch methods all use --threads)
         head, _, bundle = spec.partition("=")
-        head, _, hypotheses = head.partition(":h")
+        head, *modifiers = head.split(":")
+        hypotheses = next((m[1:] for m in modifiers if m.startswith("h")), "")
+        voxel = next((float(m[1:]) for m in modifiers if m.startswith("v")), 0.025)
         name, _, threads = head.partition("@")
         if (threads or bundle) and not name.startswith("amr-onnx"):
             raise SystemExit(f"{spec}: only amr-onnx-K methods take a per-method thread count or bundle")
@@ -83,18 +149,22 @@ def main() -> None:
             if not name.startswith("amr-onnx"):
                 raise SystemExit(f"{spec}: only amr-onnx-K methods take a number of hypotheses")
             extra["hypotheses"] = int(hypotheses)
+        if voxel != 0.025 and name.startswith(("amr-", "peal-")):
+            raise SystemExit(f"{spec}: the learned methods see the 2.5 cm fragments at their own scale; :v is "
+                             "for classical methods")
         try:
-            methods[spec] = build_method(name, MethodOptions(voxel_size=0.025, extra=extra))
+            methods[spec] = build_method(name, MethodOptions(voxel_size=voxel, extra=extra))
         except Exception as exc:  # a missing bundle or checkpoint skips the method, with the reason
             print(f"skipped {spec}: {exc}")
     times: dict[str, list[float]] = {name: [] for name in methods}
     rmse: dict[str, list[float]] = {name: [] for name in methods}
     steps: dict[str, list[int]] = {name: [] for name in methods}
-    sizes = []
+    sizes, clouds = [], []
     for pair in pair_set.pairs[args.offset: args.offset + args.num_pairs]:
         src = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
         tgt = merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025)
         sizes += [len(src), len(tgt)]
+        clouds.append((src, tgt))
         for name, method in methods.items():
             start = time.perf_counter()
             result = method(src, tgt)
@@ -104,8 +174,14 @@ def main() -> None:
                 steps[name].append(result.info["steps_run"])
     print(f"{len(sizes) // 2} pairs, {int(np.median(sizes))} points per cloud at 2.5 cm (median; "
           f"{min(sizes)}-{max(sizes)}), {args.threads} thread(s)")
-    if not times:
-        return
+    if times:
+        print_method_table(times, rmse, steps)
+    if args.profile:
+        profile_default_chain(args.bundle, args.threads, clouds, args.ort_profile, args.profile_hypotheses)
+
+
+def print_method_table(times: dict[str, list[float]], rmse: dict[str, list[float]],
+                       steps: dict[str, list[int]]) -> None:
     first = next(iter(times))
     width = max(18, *(len(name) for name in times))
     print(f"{'method':<{width}} {'median s':>9} {'mean s':>7} {'min s':>7} {'max s':>7} {'x ' + first:>16} "
