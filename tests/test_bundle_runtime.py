@@ -287,3 +287,32 @@ def test_a_step_whose_anchors_were_seen_replays_its_output_instead_of_running_th
     assert np.array_equal(transforms[3], transforms[1]) and np.array_equal(transforms[4], transforms[2])
     fresh = chain.run_chain(networks, config, src, tgt, schedule=(1, 2))
     assert all(np.array_equal(a.transform, b.transform) for a, b in zip(fresh.steps, result.steps[:3], strict=True))
+
+
+def test_kpconv_distances_split_by_coordinate_give_the_same_backbone_bit_for_bit(tiny_bundle, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    import onnx
+
+    from service.geometry import prepare_cloud
+    from service.runtime.onnx_networks import backbone_feed, make_session
+
+    script = Path(__file__).resolve().parents[1] / "bench" / "split_kpconv_distances.py"
+    spec = importlib.util.spec_from_file_location("split_kpconv_distances", script)
+    split = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(split)
+    manifest = load_manifest(tiny_bundle.dir)
+    model = onnx.load(str(tiny_bundle.dir / manifest.backbone.file))
+    kernels = sum(node.op_type == "ReduceL2" for node in model.graph.node)
+    assert split.split_kernel_distances(model) == kernels > 0
+    assert not any(node.op_type == "ReduceL2" for node in model.graph.node)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(tmp_path / "backbone.onnx"))
+    original, rewritten = (make_session(path, 1) for path in (tiny_bundle.dir / manifest.backbone.file,
+                                                             tmp_path / "backbone.onnx"))
+    for pair in tiny_bundle.pair_set.pairs[:2]:
+        points = pair.load_source()
+        feed = backbone_feed(prepare_cloud(points - points.mean(axis=0), manifest.preprocess), manifest.backbone.inputs)
+        for a, b in zip(original.run(None, feed), rewritten.run(None, feed), strict=True):
+            assert np.array_equal(a, b)

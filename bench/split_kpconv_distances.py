@@ -1,0 +1,190 @@
+"""A bundle whose backbone computes KPConv's kernel distances one coordinate at a time: the same
+numbers, bit for bit, with the distance blocks about 3x and the whole backbone about 0.8x the time.
+
+    .venv/bin/python bench/split_kpconv_distances.py --bundle models/indoor --out models/indoor-split \\
+        [--check-pairs data/benchmarks/synth-match/test]
+
+Each exported KPConv computes the distance of every neighbour offset (N, H, 3) to every kernel
+point (P, 3) as ReduceL2(Unsqueeze(offsets, 2) - kernel_points, axis -1): a broadcast Sub whose
+two inputs alternate along the last axes, which onnxruntime's CPU kernel walks in runs of 3
+floats (half the backbone's time in its profiler, docs/RESULTS.md "Issue 22"). Written per
+coordinate, sqrt((x - kx)^2 + (y - ky)^2 + (z - kz)^2) with each (N, H, 1) - (P,) a scalar
+against a run of P, is the same float32 arithmetic in the same order (a sum of 3 squares, left
+to right, as the reduction does). The rewrite is checked, not assumed: the backbone's outputs
+on the clouds of --check-pairs must equal the original's exactly, else nothing is written.
+(Computing it kernel-major, (P, N, H), to get runs of N H floats gains nothing: onnxruntime's
+transpose optimiser moves the layout back. What is left is memory traffic: every elementwise
+pass over the (N, H, P) tensors streams them through memory.)
+
+Only backbone.onnx changes; the manifest gets its new sha256, a `+split` version suffix and a
+provenance note, and the bundle is sealed again (bundle.sha256). Needs the `onnx` package
+(the train extra), not the runtime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+
+def split_kernel_distances(model: onnx.ModelProto) -> int:
+    """Rewrites every Sub(offsets (N, H, 1, 3), kernel_points (P, 3)) -> ReduceL2(axes=[-1],
+    keepdims=0) of the graph in place; returns how many. offsets must come from an Unsqueeze at
+    axis 2 of an (N, H, 3) tensor (as export/nn/kpconv.py writes it)."""
+    graph = model.graph
+    producers = {output: node for node in graph.node for output in node.output}
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    initializers = {init.name: init for init in graph.initializer}
+    constants = {node.output[0]: node for node in graph.node if node.op_type == "Constant"}
+    reduce_position = {node.name: i for i, node in enumerate(graph.node) if node.op_type == "ReduceL2"}
+
+    def constant_value(name: str) -> np.ndarray | None:
+        """The value of an initializer, a Constant node's output or an Identity of one (the
+        exporter writes all three: equal kernel dispositions are shared through Identity)."""
+        if name in producers and producers[name].op_type == "Identity":
+            return constant_value(producers[name].input[0])
+        if name in initializers:
+            return numpy_helper.to_array(initializers[name])
+        if name in constants:
+            return numpy_helper.to_array(helper.get_attribute_value(constants[name].attribute[0]))
+        return None
+
+    def axes_of(node: onnx.NodeProto) -> list[int] | None:
+        for attribute in node.attribute:
+            if attribute.name == "axes":
+                return list(helper.get_attribute_value(attribute))
+        value = constant_value(node.input[1]) if len(node.input) > 1 else None
+        return None if value is None else value.tolist()
+
+    splits: dict[str, list[str]] = {}  # offsets (N, H, 3) -> its three (N, H, 1) coordinates
+    new_nodes: dict[int, list[onnx.NodeProto]] = {}  # insert before the node at this index
+    removed: set[int] = set()
+    count = 0
+    original = list(graph.node)  # one list of the nodes: protobuf makes a new wrapper per access
+    for position, sub in enumerate(original):
+        kernel = constant_value(sub.input[1]) if sub.op_type == "Sub" else None
+        if kernel is None or not sub.input[1].endswith("kernel_points") or kernel.ndim != 2 or kernel.shape[1] != 3:
+            continue
+        users = consumers.get(sub.output[0], [])
+        if len(users) != 1 or users[0].op_type != "ReduceL2":
+            continue
+        reduce = users[0]
+        keepdims = next((helper.get_attribute_value(a) for a in reduce.attribute if a.name == "keepdims"), 1)
+        unsqueeze = producers.get(sub.input[0])
+        if axes_of(reduce) != [-1] or keepdims != 0 or unsqueeze is None or unsqueeze.op_type != "Unsqueeze" \
+                or axes_of(unsqueeze) != [2]:
+            continue
+        offsets = unsqueeze.input[0]
+        before = new_nodes.setdefault(position, [])
+        if offsets not in splits:
+            splits[offsets] = [f"{offsets}/coordinate_{c}" for c in range(3)]
+            split_sizes = f"{offsets}/split_sizes"
+            graph.initializer.append(numpy_helper.from_array(np.array([1, 1, 1], dtype=np.int64), split_sizes))
+            before.append(helper.make_node("Split", [offsets, split_sizes], splits[offsets], axis=2,
+                                           name=f"{offsets}/split_coordinates"))
+        prefix = sub.name
+        squares = []
+        for c in range(3):
+            column = f"{sub.input[1]}/coordinate_{c}"
+            if column not in initializers:
+                graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(kernel[:, c]), column))
+                initializers[column] = graph.initializer[-1]
+            before += [helper.make_node("Sub", [splits[offsets][c], column], [f"{prefix}/d{c}"], name=f"{prefix}/d{c}"),
+                       helper.make_node("Mul", [f"{prefix}/d{c}", f"{prefix}/d{c}"], [f"{prefix}/d{c}^2"],
+                                        name=f"{prefix}/d{c}^2")]
+            squares.append(f"{prefix}/d{c}^2")
+        before += [helper.make_node("Add", squares[:2], [f"{prefix}/xy"], name=f"{prefix}/xy"),
+                   helper.make_node("Add", [f"{prefix}/xy", squares[2]], [f"{prefix}/xyz"], name=f"{prefix}/xyz"),
+                   helper.make_node("Sqrt", [f"{prefix}/xyz"], [reduce.output[0]], name=f"{prefix}/distance")]
+        removed.update({position, reduce_position[reduce.name]})
+        count += 1
+    nodes = []
+    for i, node in enumerate(original):
+        nodes += new_nodes.get(i, [])
+        if i not in removed:
+            nodes.append(node)
+    while True:  # drop what fed the old blocks alone: their Unsqueeze, kernel Constants and Identities
+        used = {name for node in nodes for name in node.input} | {output.name for output in graph.output}
+        kept = [node for node in nodes if node.op_type not in ("Unsqueeze", "Constant", "Identity")
+                or any(output in used for output in node.output)]
+        if len(kept) == len(nodes):
+            break
+        nodes = kept
+    del graph.node[:]
+    graph.node.extend(nodes)
+    unused = [init for init in graph.initializer if init.name not in used]  # the (P, 3) kernels
+    for init in unused:
+        graph.initializer.remove(init)
+    return count
+
+
+def backbone_outputs(path: Path, clouds, manifest) -> list[np.ndarray]:
+    from service.runtime.onnx_networks import backbone_feed, make_session
+
+    session = make_session(path, 1)
+    return [array for prepared in clouds
+            for array in session.run(["feats_c", "feats_f"], backbone_feed(prepared, manifest.backbone.inputs))]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--check-pairs", type=Path, default=Path("data/benchmarks/synth-match/test"))
+    parser.add_argument("--check-clouds", type=int, default=6)
+    args = parser.parse_args()
+
+    import dataclasses
+
+    from service.geometry import prepare_cloud
+    from service.geometry.frames import ScaledFrame
+    from service.io.pairsets import load_cloud, load_pair_set
+    from service.runtime.bundle import load_manifest, write_manifest
+
+    manifest = load_manifest(args.bundle)
+    model = onnx.load(str(args.bundle / manifest.backbone.file))
+    count = split_kernel_distances(model)
+    onnx.checker.check_model(model)
+    if args.out.exists():
+        raise SystemExit(f"{args.out} exists; remove it first")
+    shutil.copytree(args.bundle, args.out)
+    backbone_path = args.out / manifest.backbone.file
+    onnx.save(model, str(backbone_path))
+
+    pair_set = load_pair_set(args.check_pairs)
+    paths = [path for pair in pair_set.pairs for path in (pair.source, pair.target)][: args.check_clouds]
+    clouds = []
+    for path in paths:
+        points = load_cloud(path)
+        frame = ScaledFrame(points.mean(axis=0), manifest.reference_voxel / 0.025)
+        clouds.append(prepare_cloud(frame.to_model(points), manifest.preprocess))
+    original = backbone_outputs(args.bundle / manifest.backbone.file, clouds, manifest)
+    rewritten = backbone_outputs(backbone_path, clouds, manifest)
+    differences = [float(np.abs(a.astype(np.float64) - b).max()) for a, b in zip(original, rewritten, strict=True)]
+    if not all(np.array_equal(a, b) for a, b in zip(original, rewritten, strict=True)):
+        shutil.rmtree(args.out)
+        raise SystemExit(f"the rewritten backbone differs (max |difference| {max(differences):.3g}); nothing written")
+
+    from service.runtime.bundle import sha256_of
+
+    provenance = {**manifest.provenance, "split_kpconv_distances": {
+        "from": str(args.bundle), "rewritten": count, "original_backbone_sha256": manifest.files[manifest.backbone.file],
+        "check": f"backbone outputs equal bit for bit on {len(clouds)} clouds of {args.check_pairs}"}}
+    files = {**manifest.files, manifest.backbone.file: sha256_of(backbone_path)}
+    write_manifest(args.out, dataclasses.replace(manifest, version=f"{manifest.version}+split", files=files,
+                                                 provenance=provenance))
+    load_manifest(args.out)  # sealed and verifiable
+    print(f"{count} KPConv distance blocks rewritten; backbone outputs equal bit for bit on {len(clouds)} clouds; "
+          f"-> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
