@@ -120,9 +120,11 @@ def _run_eval(args) -> int:
 
 
 def _parse_part(text: str) -> tuple[int, int]:
+    from .errors import OptionsError
+
     k, sep, n = text.partition("/")
     if not (sep and k.isdigit() and n.isdigit() and 0 <= int(k) < int(n)):
-        raise ValueError(f"--part takes K/N with 0 <= K < N, got {text!r}")
+        raise OptionsError(f"--part takes K/N with 0 <= K < N, got {text!r}")
     return int(k), int(n)
 
 
@@ -162,8 +164,23 @@ def _add_runtime_options(p, noun: str, threads_help: str) -> None:
     p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
     p.add_argument("--hypotheses", type=int, help="source rotations tried when the first result is not "
                                                   "confidently right (default: the bundle's; 1 = one chain)")
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="registration options from a TOML or YAML file (the fields of RegistrationOptions: "
+                        "steps, voxel_size or unit_scale, refine, hypotheses, and init for register); "
+                        "flags given as well take precedence")
     p.add_argument("--threads", type=int, default=1, help=threads_help)
     _add_depth_options(p)
+
+
+def _registration_options(args, init: np.ndarray | None = None):
+    """The one RegistrationOptions of a register or batch command: --config, then the flags."""
+    from .options import RegistrationOptions
+
+    flags = {"steps": args.steps, "voxel_size": args.voxel_size, "unit_scale": args.unit_scale,
+             "refine": args.refine, "hypotheses": args.hypotheses, "init": init}
+    if args.config is not None:
+        return RegistrationOptions.from_file(args.config, **flags)
+    return RegistrationOptions(**{key: value for key, value in flags.items() if value is not None})
 
 
 # What the readers accept, for the help of the commands that read clouds.
@@ -201,9 +218,14 @@ def _add_register(subparsers) -> None:
 
 
 def _read_transform(path: Path) -> np.ndarray:
-    values = np.loadtxt(path, dtype=np.float64).reshape(-1)
+    from .errors import InputError
+
+    try:
+        values = np.loadtxt(path, dtype=np.float64).reshape(-1)
+    except ValueError as exc:
+        raise InputError(f"{path}: not a 4x4 transform of numbers ({exc})") from None
     if values.size != 16:
-        raise SystemExit(f"{path}: expected 16 numbers (a 4x4 transform), found {values.size}")
+        raise InputError(f"{path}: expected 16 numbers (a 4x4 transform), found {values.size}")
     return values.reshape(4, 4)
 
 
@@ -223,12 +245,10 @@ def _run_register(args) -> int:
         result = method(src, tgt)
         transform, details = np.asarray(result.transform), {"method": args.method, "info": result.info}
     else:
-        from .runtime.runtime import RegistrationOptions, Runtime
+        from .runtime.runtime import Runtime
 
+        options = _registration_options(args, _read_transform(args.init) if args.init else None)
         runtime = Runtime.load(_bundle_dir(args), threads=args.threads)
-        options = RegistrationOptions(steps=args.steps, voxel_size=args.voxel_size, unit_scale=args.unit_scale,
-                                      init=_read_transform(args.init) if args.init else None, refine=args.refine,
-                                      hypotheses=args.hypotheses)
         registration = runtime.register(src, tgt, options)
         transform, details = registration.transform, registration.to_dict()
         details.pop("transform")
@@ -280,10 +300,8 @@ def _bundle_dir(args) -> Path | None:
 def _run_batch(args) -> int:
     from .runtime.batch import run_batch
     from .runtime.bundle import BundleError
-    from .runtime.runtime import RegistrationOptions
 
-    options = RegistrationOptions(steps=args.steps, voxel_size=args.voxel_size, unit_scale=args.unit_scale,
-                                  refine=args.refine, hypotheses=args.hypotheses)
+    options = _registration_options(args)
     workers = args.workers or max(1, (os.cpu_count() or 1) // max(args.threads, 1))
     try:
         summary = run_batch(args.scans, args.out, args.pairs, _bundle_dir(args), options, workers=workers,
@@ -342,13 +360,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .io.errors import PointCloudError
-    from .runtime.bundle import BundleError
+    from .errors import AmrError
 
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (PointCloudError, BundleError, FileNotFoundError, KeyError, ValueError) as exc:
+    except (AmrError, OSError) as exc:
+        # the package's own errors and unreadable files: a message and exit 2; anything else is a
+        # bug and keeps its traceback
         print(f"amr {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -126,6 +126,9 @@ class RegistrationOptions(BaseModel):
             data = {}
         if not isinstance(data, dict):
             raise OptionsError(f"{path}: expected a table of options, got {type(data).__name__}")
+        if overrides.get("voxel_size") is not None or overrides.get("unit_scale") is not None:
+            # a scale given as a flag replaces the file's, whichever of the two each names
+            data = {k: v for k, v in data.items() if k not in ("voxel_size", "unit_scale")}
         return cls(**{**data, **{k: v for k, v in overrides.items() if v is not None}})
 
 

@@ -87,3 +87,25 @@ def test_the_evaluation_method_checks_its_registration_options_through_the_contr
         build_method("amr-onnx-5", MethodOptions(extra={"hypotheess": 4}))
     with pytest.raises(OptionsError, match="hypotheses: Input should be less than or equal to 24"):
         build_method("amr-onnx-5", MethodOptions(extra={"hypotheses": 25}))
+
+
+def test_the_cli_reads_options_from_a_file_and_flags_win(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "bunny"
+    config = tmp_path / "options.yaml"
+    config.write_text("steps: 2\nhypotheses: 1\nvoxel_size: 0.002\n")
+    command = [sys.executable, "-m", "service.cli", "register", str(example / "source.npy"),
+               str(example / "target.npy"), "--config", str(config)]
+    done = subprocess.run([*command, "--steps", "1"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert len(result["steps"]) == 2  # X_0 and the one step the flag asked for, not the file's two
+    assert result["scale"] == {"voxel_size": 0.002, "strategy": "given", "superpoints": result["scale"]["superpoints"]}
+    assert result["hypotheses"]["tried"] == 1
+    config.write_text("steps: 2\nvoxel: 0.002\n")
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "voxel: Extra inputs are not permitted" in done.stderr

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 
+from ..errors import OptionsError
 from .methods import MethodOptions, MethodResult, register_method
 
 
@@ -24,7 +25,7 @@ def _classical_factory(global_method: str, refine: str | None):
         known = {f.name for f in dataclasses.fields(ClassicalConfig)}
         unknown = set(options.extra) - known
         if unknown:  # a typo in --option must not be ignored silently
-            raise ValueError(f"unknown options for a classical method: {sorted(unknown)}; known: {sorted(known)}")
+            raise OptionsError(f"unknown options for a classical method: {sorted(unknown)}; known: {sorted(known)}")
         config = ClassicalConfig.from_options(options)
         pipeline = ClassicalPipeline(config, global_method, refine)
 

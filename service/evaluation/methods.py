@@ -13,6 +13,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ..errors import OptionsError
+
+
+class UnknownMethodError(OptionsError, KeyError):
+    """No registered method has this name (a KeyError too, for callers that look names up)."""
+
+    def __str__(self) -> str:  # KeyError would print the message quoted
+        return str(self.args[0]) if self.args else ""
+
 DEFAULT_VOXEL = 0.025
 
 
@@ -101,7 +110,7 @@ def _load_builtin_methods() -> None:
 
 def _unavailable(name: str, exc: Exception) -> MethodFactory:
     def factory(options: MethodOptions):
-        raise RuntimeError(f"method {name!r} cannot be built here: {exc}")
+        raise OptionsError(f"method {name!r} cannot be built here: {exc}")
 
     return factory
 
@@ -119,7 +128,7 @@ def resolve_method_name(name: str) -> tuple[str, dict[str, Any]]:
     prefix, _, count = name.rpartition("-")
     if prefix and count.isdigit() and f"{prefix}-K" in _REGISTRY:
         return f"{prefix}-K", {"steps": int(count)}
-    raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(_REGISTRY))} (K = a number of steps)")
+    raise UnknownMethodError(f"unknown method {name!r}; known: {', '.join(sorted(_REGISTRY))} (K = a number of steps)")
 
 
 def build_method(name: str, options: MethodOptions) -> RegistrationMethod:

@@ -44,8 +44,8 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from service.errors import InputError, OptionsError
 from service.geometry import apply, grid_subsample, invert
-from service.geometry.frames import REFERENCE_VOXEL
 from service.io import (
     SUPPORTED_FORMATS,
     DepthCamera,
@@ -102,7 +102,7 @@ def discover_scans(folder: Path) -> list[Path]:
     if depth_images:
         scans = depth_images
     if len(scans) < 2:
-        raise ValueError(f"{folder} holds {len(scans)} point cloud file(s) "
+        raise InputError(f"{folder} holds {len(scans)} point cloud file(s) "
                          f"({', '.join('.' + f for f in SUPPORTED_FORMATS)}); a batch needs at least 2")
     return scans
 
@@ -124,20 +124,20 @@ def plan_pairs(scan_names: list[str], how: str | Path) -> list[PlannedPair]:
             continue
         where = f"{path.name} line {number}"
         if len(words) != 2:
-            raise ValueError(f"{where}: expected `source target`, got {line.strip()!r}")
+            raise InputError(f"{where}: expected `source target`, got {line.strip()!r}")
         unknown = [name for name in words if name not in known]
         if unknown:
-            raise ValueError(f"{where}: no scan named {', '.join(unknown)} in the folder "
+            raise InputError(f"{where}: no scan named {', '.join(unknown)} in the folder "
                              f"(scans: {', '.join(scan_names[:5])}{', ...' if len(scan_names) > 5 else ''})")
         if words[0] == words[1]:
-            raise ValueError(f"{where}: a scan cannot be registered onto itself ({words[0]})")
+            raise InputError(f"{where}: a scan cannot be registered onto itself ({words[0]})")
         pair = PlannedPair(words[0], words[1])
         if pair.id in seen:
-            raise ValueError(f"{where}: the pair {words[0]} {words[1]} is listed twice")
+            raise InputError(f"{where}: the pair {words[0]} {words[1]} is listed twice")
         seen.add(pair.id)
         pairs.append(pair)
     if not pairs:
-        raise ValueError(f"{path}: lists no pairs")
+        raise InputError(f"{path}: lists no pairs")
     return pairs
 
 
@@ -331,9 +331,9 @@ def load_encoding(path: Path) -> EncodedCloud:
         with open(path, "rb") as f:
             encoded = pickle.load(f)
     except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
-        raise RuntimeError(f"cannot read the cached encoding {path.name} ({exc}); delete it to re-encode") from exc
+        raise InputError(f"cannot read the cached encoding {path.name} ({exc}); delete it to re-encode") from exc
     if not isinstance(encoded, EncodedCloud):
-        raise RuntimeError(f"{path.name} does not hold an encoded cloud; delete it to re-encode")
+        raise InputError(f"{path.name} does not hold an encoded cloud; delete it to re-encode")
     return encoded
 
 
@@ -382,9 +382,9 @@ def read_results(out: Path, retry_errors: bool = False) -> dict[str, dict]:
         try:
             record = json.loads(line)
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{out} line {number} is not JSON ({exc}); remove or fix that line") from exc
+            raise InputError(f"{out} line {number} is not JSON ({exc}); remove or fix that line") from exc
         if not isinstance(record, dict) or not isinstance(record.get("id"), str):
-            raise ValueError(f"{out} line {number} is not a batch result (no pair id)")
+            raise InputError(f"{out} line {number} is not a batch result (no pair id)")
         records[record["id"]] = record
     if retry_errors and any("error" in r for r in records.values()):
         records = {pair_id: r for pair_id, r in records.items() if "error" not in r}
@@ -460,7 +460,7 @@ def batch_scale(runtime: Runtime, options: RegistrationOptions, scan_by_name: di
     """One voxel for the whole folder (each scan is encoded once and reused in every pair): the
     scale the runtime chooses for the first planned pair (see service.runtime.scale)."""
     if not plan:
-        return ScaleChoice(options.voxel_size or REFERENCE_VOXEL, "given", (0, 0))
+        return ScaleChoice(options.voxel_size or runtime.manifest.reference_voxel, "given", (0, 0))
     limits = runtime.manifest.limits
     first = plan[0]
     clouds = [read_point_cloud(scan_by_name[name], min_points=limits.min_points, max_points=limits.max_points,
@@ -505,14 +505,14 @@ def run_batch(
     start = time.perf_counter()
     options = options or RegistrationOptions()
     if options.init is not None:
-        raise ValueError("a batch takes no initial transform: one init cannot fit every pair")
+        raise OptionsError("a batch takes no initial transform: one init cannot fit every pair")
     if merged is not None and pairs != "consecutive":
-        raise ValueError("merged output chains consecutive pairs: use pairs='consecutive'")
+        raise OptionsError("merged output chains consecutive pairs: use pairs='consecutive'")
     if merged is not None and Path(merged).resolve().parent == Path(scan_dir).resolve():
-        raise ValueError("write the merged cloud outside the scan folder: a rerun would take it for a scan")
+        raise OptionsError("write the merged cloud outside the scan folder: a rerun would take it for a scan")
     chained = isinstance(pairs, str) and pairs in PAIR_MODES
     if chained and Path(out).resolve().parent == Path(scan_dir).resolve():
-        raise ValueError("write the results outside the scan folder: the trajectory files beside them "
+        raise OptionsError("write the results outside the scan folder: the trajectory files beside them "
                          "(.kitti.txt, .tum.txt) would be taken for scans by a rerun")
     scans = discover_scans(scan_dir)
     if camera is None and any(scan.suffix.lower().lstrip(".") in DEPTH_IMAGE_FORMATS for scan in scans):
