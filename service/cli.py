@@ -277,8 +277,8 @@ def _add_batch(subparsers) -> None:
     p = subparsers.add_parser("batch", help="register the scans of a folder pair by pair, each scan encoded once")
     p.add_argument("scans", type=Path, help=f"folder of scans ({FORMATS_HELP}), in name order; a folder "
                                             "with depth PNGs: those alone (their pose or intrinsics texts are skipped)")
-    p.add_argument("--out", type=Path, required=True,
-                   help="results, one JSON line per pair, appended as each completes; a rerun skips finished pairs. "
+    p.add_argument("--out", type=Path,
+                   help="(required unless --map) results, one JSON line per pair, appended as each completes; a rerun skips finished pairs. "
                         "Consecutive or all pairs also write the trajectory (scan 0 = world) beside it: "
                         "OUT_STEM.kitti.txt and OUT_STEM.tum.txt")
     p.add_argument("--pairs", default="consecutive",
@@ -288,6 +288,15 @@ def _add_batch(subparsers) -> None:
     _add_runtime_options(p, "scans", "onnxruntime threads per worker (default 1)")
     p.add_argument("--merged", type=Path, help="also write the scans merged in the first scan's frame, "
                                                "voxel-downsampled (consecutive pairs only)")
+    p.add_argument("--map", type=Path, metavar="OUTDIR",
+                   help="place every scan in one frame (the first scan's): register each scan with the next "
+                        "--window ones (every pair in a folder of at most 12) and with its --loops most similar "
+                        "scans, optimise the pose graph (open3d, line process: inconsistent edges are pruned) "
+                        "and write OUTDIR/poses.json (world_from_scan 4x4 per scan, null when unconnected), "
+                        "trajectory.kitti.txt, trajectory.tum.txt, edges.jsonl (every edge and whether it was "
+                        "kept), map.ply and summary.json; pairs.jsonl there makes a rerun resume")
+    p.add_argument("--window", type=int, default=3, help="with --map: the next scans each scan is registered with")
+    p.add_argument("--loops", type=int, default=2, help="with --map: loop-closure candidates per scan")
     p.add_argument("--retry-errors", action="store_true", help="run the pairs the results file records as errors again")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run_batch)
@@ -303,6 +312,19 @@ def _run_batch(args) -> int:
 
     options = _registration_options(args)
     workers = args.workers or max(1, (os.cpu_count() or 1) // max(args.threads, 1))
+    if args.map is not None:
+        from .batch.map import run_map
+
+        if args.out is not None or args.merged is not None or args.pairs != "consecutive":
+            raise SystemExit("amr batch: --map plans its own pairs and writes its own files: "
+                             "leave out --out, --pairs and --merged")
+        summary = run_map(args.scans, args.map, _bundle_dir(args), options, workers=workers, threads=args.threads,
+                          window=args.window, loop_candidates=args.loops, quiet=args.quiet,
+                          camera=_depth_camera(args))
+        print(json.dumps(summary.to_dict(), indent=1))
+        return 0
+    if args.out is None:
+        raise SystemExit("amr batch: give --out (the results file) or --map (a map folder)")
     try:
         summary = run_batch(args.scans, args.out, args.pairs, _bundle_dir(args), options, workers=workers,
                             threads=args.threads, merged=args.merged, quiet=args.quiet,
