@@ -525,3 +525,18 @@ def test_an_npy_whose_shape_overflows_is_a_decode_error():
     forged = header.getvalue() + bytes(48)
     with pytest.raises(PointCloudDecodeError, match="truncated .npy"):
         decode_point_cloud(forged, "npy")
+
+
+def test_text_tables_are_read_in_blocks_and_stop_at_the_point_limit(monkeypatch):
+    from service.io import encode_xyz, text
+
+    monkeypatch.setattr(text, "BLOCK_BYTES", 64)  # many blocks from a small table
+    rows = np.arange(300, dtype=np.float64).reshape(100, 3)
+    table = encode_xyz(rows)
+    np.testing.assert_array_equal(decode_point_cloud(b"x y z\n" + table, "xyz", check_degenerate=False), rows)
+    ply = encode_ply(rows, "ascii")
+    np.testing.assert_array_equal(decode_point_cloud(ply, "ply", check_degenerate=False), rows)
+    with pytest.raises(InvalidPointCloudError, match="more than 40 points exceed the limit of 40"):
+        decode_point_cloud(table, "xyz", max_points=40)
+    with pytest.raises(PointCloudDecodeError, match="longer than 64 bytes"):
+        decode_point_cloud(b"1 2 3 " + b"0 " * 40 + b"\n" + table, "xyz")

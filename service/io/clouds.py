@@ -30,7 +30,7 @@ SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "xyz", "txt", "csv", "npy", 
 # Formats write_point_cloud can produce.
 WRITABLE_FORMATS: tuple[str, ...] = ("ply", "pcd", "xyz", "txt", "npy")
 
-_DECODERS: dict[str, Callable[[bytes, str], np.ndarray]] = {
+_DECODERS: dict[str, Callable[..., np.ndarray]] = {
     "ply": decode_ply,
     "pcd": decode_pcd,
     "xyz": decode_xyz,
@@ -39,10 +39,14 @@ _DECODERS: dict[str, Callable[[bytes, str], np.ndarray]] = {
     "npy": decode_npy,
     "bin": lambda data, name: decode_velodyne_bin(data, name),
 }
-# The readers whose headers declare a count: they refuse an oversized one before reading the body.
+# The readers that take max_points: those whose headers declare a count refuse an oversized one
+# before reading the body; a text table stops at its first row past it.
 _COUNTED_DECODERS: dict[str, Callable[[bytes, str, int | None], np.ndarray]] = {
     "ply": decode_ply,
     "pcd": decode_pcd,
+    "xyz": decode_xyz,
+    "txt": decode_xyz,
+    "csv": decode_xyz,
     "las": decode_las,
     "laz": decode_las,
     "e57": decode_e57,

@@ -21,7 +21,7 @@ import numpy as np
 
 from .compression import lzf_decompress_exact
 from .errors import InvalidPointCloudError, PointCloudDecodeError, UnsupportedFormatError
-from .text import format_rows
+from .text import format_rows, read_text_rows, trailing_text
 
 MAX_HEADER_BYTES = 1 << 16
 PCD_TYPES = {("F", 4), ("F", 8), ("I", 1), ("I", 2), ("I", 4), ("I", 8),
@@ -191,19 +191,18 @@ def _decode_binary(data: bytes, header: PcdHeader, name: str) -> np.ndarray:
 
 
 def _decode_ascii(data: bytes, header: PcdHeader, name: str) -> np.ndarray:
-    body = data[header.body_offset :].decode("ascii", errors="replace")
-    tokens = body.split()
+    # one point per line, as PCL writes it
     n_columns = sum(header.counts)
-    if len(tokens) != header.points * n_columns:
+    columns = tuple(header.column(axis) for axis in "xyz")
+    points, end = read_text_rows(
+        data, header.body_offset, name, columns, lines=header.points, width=n_columns
+    )
+    if len(points) != header.points or trailing_text(data, end):
         raise PointCloudDecodeError(
             f"{name}: ASCII PCD should hold {header.points} points x {n_columns} values, "
-            f"found {len(tokens)} values"
+            f"found {len(points)} rows{' and more text after them' if trailing_text(data, end) else ''}"
         )
-    try:
-        values = np.array(tokens, dtype=np.float64).reshape(header.points, n_columns)
-    except ValueError as exc:
-        raise PointCloudDecodeError(f"{name}: ASCII PCD body holds a non-number") from exc
-    return values[:, [header.column(axis) for axis in "xyz"]]
+    return points
 
 
 def _decode_compressed(data: bytes, header: PcdHeader, name: str) -> np.ndarray:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InvalidPointCloudError, PointCloudDecodeError, UnsupportedFormatError
-from .text import format_rows
+from .text import format_rows, read_text_rows, skip_lines
 
 # A real header is a few KB; refusing to look further keeps a garbage upload
 # from making us scan megabytes for "end_header".
@@ -196,40 +196,20 @@ def _decode_ascii_vertices(
     data: bytes, header: PlyHeader, vertex_index: int, name: str
 ) -> np.ndarray:
     # In ASCII PLY every element instance is one line, whatever its lists,
-    # so skipping earlier elements is skipping lines.
+    # so skipping earlier elements is skipping lines; whatever follows the
+    # vertices is never read.
     skip = sum(e.count for e in header.elements[:vertex_index])
     vertex = header.elements[vertex_index]
-    wanted = skip + vertex.count
-    # maxsplit leaves whatever follows the vertices as one unsplit chunk.
-    lines = data[header.body_offset :].split(b"\n", wanted)
-    rows = lines[skip:wanted]
-    if len(rows) < vertex.count or (rows and not rows[-1].strip()):
-        present = sum(1 for row in rows if row.strip())
+    start = skip_lines(data, header.body_offset, skip, name)
+    names = [p.name for p in vertex.properties]
+    columns = tuple(names.index(axis) for axis in "xyz")
+    points, _ = read_text_rows(data, start, name, columns, lines=vertex.count, width=len(names))
+    if len(points) != vertex.count:
         raise PointCloudDecodeError(
             f"{name}: truncated ASCII PLY, {vertex.count} vertices declared, "
-            f"{present} vertex lines present"
+            f"{len(points)} vertex lines present"
         )
-    names = [p.name for p in vertex.properties]
-    columns = [names.index(axis) for axis in "xyz"]
-    return _parse_ascii_rows(rows, len(names), columns, name)
-
-
-def _parse_ascii_rows(
-    rows: list[bytes], n_columns: int, columns: list[int], name: str
-) -> np.ndarray:
-    if not rows:
-        return np.empty((0, 3), dtype=np.float64)
-    tokens = b" ".join(rows).split()
-    if len(tokens) != len(rows) * n_columns:
-        raise PointCloudDecodeError(
-            f"{name}: ASCII PLY vertex rows should have {n_columns} values each, "
-            f"found {len(tokens)} values in {len(rows)} rows"
-        )
-    try:
-        values = np.array(tokens, dtype=np.float64)
-    except ValueError as exc:
-        raise PointCloudDecodeError(f"{name}: ASCII PLY vertex rows hold a non-number") from exc
-    return values.reshape(len(rows), n_columns)[:, columns]
+    return points
 
 
 def _decode_binary_vertices(
