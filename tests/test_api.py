@@ -34,6 +34,8 @@ pytest.importorskip("onnx")
 
 BODY_LIMIT = 1_000_000  # bytes: small, so the 413 cases stay cheap
 MAX_POINTS = 20_000  # below the bundle's 2M, to show the server's own cap applies
+ROOMY_MAX_POINTS = 600_000  # the 64 MiB server's: a body past it is cheap to make, one under it quick to parse
+RSS_BOUND_MIB = 300  # the most one request may grow the server's resident memory by
 IDENTITY = np.eye(4).tolist()
 
 
@@ -85,26 +87,41 @@ def _wait_ready(url: str, timeout_s: float = 60.0, process: subprocess.Popen | N
     raise TimeoutError(f"{url} not ready within {timeout_s} s")
 
 
-@pytest.fixture(scope="module")
-def server(tiny, tmp_path_factory):
-    """`amr serve` on a free loopback port, in its own process."""
+@contextmanager
+def amr_serve(bundle, log_path, **settings: str):
+    """`amr serve` on a free loopback port, in its own process, with these AMR_* settings."""
     port = _free_port()
-    log_path = tmp_path_factory.mktemp("server") / "server.log"
-    env = {**os.environ, "AMR_MAX_BODY_BYTES": str(BODY_LIMIT), "AMR_MAX_POINTS": str(MAX_POINTS),
+    env = {**os.environ, **{f"AMR_{name.upper()}": value for name, value in settings.items()},
            "OMP_NUM_THREADS": "1"}
     env.pop("AMR_API_KEY", None)
     with open(log_path, "w") as log:
         process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port),
-                                    "--bundle", str(tiny.dir)], cwd=REPO_ROOT, env=env, stdout=log,
+                                    "--bundle", str(bundle)], cwd=REPO_ROOT, env=env, stdout=log,
                                    stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
         _wait_ready(url, process=process)
         with httpx.Client(base_url=url, timeout=60) as client:
-            yield types.SimpleNamespace(url=url, process=process, client=client, log=log_path)
+            yield types.SimpleNamespace(url=url, port=port, process=process, client=client, log=log_path)
     finally:
         process.terminate()
         process.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def server(tiny, tmp_path_factory):
+    """`amr serve` with a 1 MB body limit and a point limit of MAX_POINTS."""
+    with amr_serve(tiny.dir, tmp_path_factory.mktemp("server") / "server.log", max_body_bytes=str(BODY_LIMIT),
+                   max_points=str(MAX_POINTS)) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def roomy_server(tiny, tmp_path_factory):
+    """`amr serve` with the default 64 MiB body limit and a point limit of ROOMY_MAX_POINTS."""
+    with amr_serve(tiny.dir, tmp_path_factory.mktemp("roomy_server") / "server.log",
+                   max_points=str(ROOMY_MAX_POINTS)) as running:
+        yield running
 
 
 @contextmanager
@@ -325,19 +342,20 @@ def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
         ("no source", "POST", R, {"json": {"target": ok["target"]}}, 422, "invalid_request", "source"),
         ("unknown field", "POST", R, {"json": {**ok, "sauce": 1}}, 422, "invalid_request", "sauce"),
         ("empty cloud", "POST", R, {"json": {"source": [], "target": ok["target"]}}, 422, "invalid_point_cloud",
-         "(N, 3)"),
+         "no points"),
         ("two columns", "POST", R, {"json": {"source": src[:, :2].tolist(), "target": ok["target"]}}, 422,
          "invalid_point_cloud", "(N, 3)"),
         ("ragged rows", "POST", R, {"json": {"source": [[0, 0, 0], [1, 2]] * 60, "target": ok["target"]}}, 422,
-         "invalid_point_cloud", "numeric"),
+         "invalid_point_cloud", "row 1 has 2 values"),
         ("text coordinates", "POST", R, {"json": {"source": [["a", "b", "c"]], "target": ok["target"]}}, 422,
          "invalid_request", "number"),
         ("boolean coordinates", "POST", R, {"json": {"source": [[True, False, True]] * 200, "target": ok["target"]}},
          422, "invalid_request", "number"),
         ("numbers as strings", "POST", R, {"json": {"source": [["1.5", "2", "3"]] * 200, "target": ok["target"]}},
          422, "invalid_request", "number"),
-        ("NaN", "POST", R, _json(raw_nan), 422, "invalid_point_cloud", "NaN or infinite"),
-        ("Infinity", "POST", R, _json(raw_inf), 422, "invalid_point_cloud", "NaN or infinite"),
+        # NaN and Infinity are not JSON (RFC 8259), whatever Python's json module writes
+        ("NaN", "POST", R, _json(raw_nan), 422, "invalid_json", "not valid JSON"),
+        ("Infinity", "POST", R, _json(raw_inf), 422, "invalid_json", "not valid JSON"),
         ("too few points", "POST", R, {"json": {"source": src[:10].tolist(), "target": ok["target"]}}, 422,
          "invalid_point_cloud", "at least 100"),
         ("points on a line", "POST", R, {"json": {"source": _line(500), "target": ok["target"]}}, 422,
@@ -658,3 +676,182 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(tiny):
         assert client.get("/v2/health/live").status_code == 200
     assert calls >= 150  # operations with few inputs have fewer distinct cases than max_examples
     assert not failures, "\n".join(failures[:10])
+
+
+# memory and the event loop: bodies are parsed in a worker thread, the point limit applies while
+# a cloud is read, and the server's peak RSS (VmHWM, reset before each request) stays bounded
+
+
+def _status_kib(pid: int, field: str) -> int:
+    with open(f"/proc/{pid}/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith(field + ":"))
+
+
+@contextmanager
+def rss_growth(pid: int):
+    """Yields a namespace whose `mib`, after the block, is the server's peak resident memory
+    during it less its resident memory before it."""
+    measured = types.SimpleNamespace(mib=None)
+    with open(f"/proc/{pid}/clear_refs", "w") as clear:
+        clear.write("5")  # resets VmHWM to the current RSS
+    before = _status_kib(pid, "VmRSS")
+    yield measured
+    measured.mib = (_status_kib(pid, "VmHWM") - before) / 1024
+
+
+@contextmanager
+def liveness_probe(url: str):
+    """Polls /v2/health/live every 20 ms from its own thread; yields a namespace whose `slowest_s`
+    (after the block) is the longest any answer took, and `answers` how many came."""
+    seen = types.SimpleNamespace(slowest_s=0.0, answers=0, failures=[])
+    stop = threading.Event()
+
+    def poll() -> None:
+        with httpx.Client(base_url=url, timeout=30) as client:
+            while not stop.is_set():
+                started = time.monotonic()
+                status = client.get("/v2/health/live").status_code
+                seen.slowest_s = max(seen.slowest_s, time.monotonic() - started)
+                seen.answers += 1
+                if status != 200:
+                    seen.failures.append(status)
+                stop.wait(0.02)
+
+    thread = threading.Thread(target=poll, daemon=True)
+    thread.start()
+    try:
+        yield seen
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+
+
+def _rows_json(rows: int, row: bytes = b"[0.125,1.5,2.25]") -> bytes:
+    """A /v1/register body whose source is `rows` copies of `row` (the target a valid small cloud)."""
+    target = json.dumps(np.random.default_rng(0).uniform(0, 1, (200, 3)).round(3).tolist()).encode()
+    return b'{"source":[' + b",".join([row] * rows) + b'],"target":' + target + b"}"
+
+
+def _ascii_ply(rows: int, row: bytes, declared: int | None = None) -> bytes:
+    """An ASCII PLY of `rows` copies of `row`, its header declaring `declared` vertices (default: rows)."""
+    width = len(row.split())
+    properties = b"".join(b"property float p%d\n" % k for k in range(width - 3))
+    return (b"ply\nformat ascii 1.0\nelement vertex %d\nproperty float x\nproperty float y\nproperty float z\n"
+            % (rows if declared is None else declared) + properties + b"end_header\n" + row * rows)
+
+
+def test_a_large_json_body_past_the_point_limit_is_refused_while_it_is_read(roomy_server):
+    body = _rows_json(5_000_000, b"[0,0,0]")  # 40 MB, eight times the server's point limit
+    with rss_growth(roomy_server.process.pid) as growth, liveness_probe(roomy_server.url) as live:
+        started = time.monotonic()
+        response = roomy_server.client.post("/v1/register", content=body,
+                                            headers={"content-type": "application/json"})
+        took = time.monotonic() - started
+    assert_error(response, 422, "invalid_point_cloud", f"limit of {ROOMY_MAX_POINTS}")
+    assert took < 10.0, took
+    assert growth.mib < RSS_BOUND_MIB, growth.mib  # the whole tree of Python lists took 3 GB
+    assert live.answers and not live.failures and live.slowest_s < 1.0, vars(live)
+
+
+def test_a_large_json_body_is_parsed_off_the_event_loop_in_bounded_memory(roomy_server):
+    body = _rows_json(500_000)  # 9 MB of rows under the point limit, all of them parsed
+    with rss_growth(roomy_server.process.pid) as growth, liveness_probe(roomy_server.url) as live:
+        response = roomy_server.client.post("/v1/register", content=body,
+                                            headers={"content-type": "application/json"})
+    assert_error(response, 422, "invalid_point_cloud", "all 500000 points are identical")  # read to the end
+    assert growth.mib < RSS_BOUND_MIB, growth.mib
+    assert live.answers >= 3 and not live.failures and live.slowest_s < 1.0, vars(live)
+
+
+def test_large_ascii_uploads_are_read_in_blocks_and_stop_at_the_point_limit(roomy_server):
+    over = b"0.125 1.5 2.25\n" * 3_000_000  # 45 MB of XYZ, five times the point limit
+    # an ASCII PLY under the limit with ten values a row (58 MB): read whole, one block at a time
+    wide = _ascii_ply(ROOMY_MAX_POINTS - 1, b"0.125 1.5 2.25 0.5 0.5 0.5 0.25 0.25 0.25 1.0\n")
+    target = ("b.npy", encode_npy(np.random.default_rng(0).uniform(0, 1, (200, 3))))
+    for name, upload, status, code, fragment in [
+        ("a.xyz", over, 422, "invalid_point_cloud", f"limit of {ROOMY_MAX_POINTS}"),
+        ("a.ply", wide, 422, "invalid_point_cloud", "identical"),
+    ]:
+        with rss_growth(roomy_server.process.pid) as growth, liveness_probe(roomy_server.url) as live:
+            started = time.monotonic()
+            response = roomy_server.client.post("/v1/register/files",
+                                                files={"source": (name, upload), "target": target})
+            took = time.monotonic() - started
+        assert_error(response, status, code, fragment)
+        assert took < 15.0, (name, took)
+        # the old readers held a Python object per value: 40 times the file
+        assert growth.mib < RSS_BOUND_MIB, (name, growth.mib)
+        assert not live.failures and live.slowest_s < 1.0, (name, vars(live))
+
+
+def test_no_request_of_at_most_1_mb_grows_the_servers_memory_by_300_mb(server, pair):
+    limit = BODY_LIMIT - 20_000  # room for the multipart framing and the other file
+    rng = np.random.default_rng(3)
+    scattered = rng.uniform(0, 2, (MAX_POINTS, 3))
+    bomb = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2000000\nHEIGHT 1\n"
+            b"POINTS 2000000\nDATA binary_compressed\n" + np.array([6000, 24_000_000], dtype="<u4").tobytes()
+            + bytes(6000))
+    small = ("b.npy", encode_npy(pair.target[:: len(pair.target) // 300]))  # about 10 KB
+    cases = {
+        "JSON rows past the limit": {"content": _rows_json(limit // 8, b"[0,0,0]"),
+                                     "headers": {"content-type": "application/json"}},
+        "JSON nested deep": {"content": b'{"options": ' + b"[" * (limit // 2) + b"]" * (limit // 2) + b"}",
+                             "headers": {"content-type": "application/json"}},
+        "JSON steps 4e8": {"json": {"source": b64(pair.source), "target": b64(pair.target),
+                                    "options": {"steps": 400000000}}},
+        "XYZ past the limit": {"files": {"source": ("a.xyz", b"1 2 3\n" * (limit // 6)), "target": small}},
+        "ASCII PLY": {"files": {"source": ("a.ply", encode_ply(scattered[: limit // 60], "ascii")),
+                                "target": small}},
+        "ASCII PCD": {"files": {"source": ("a.pcd", encode_pcd(scattered[: limit // 60], "ascii")),
+                                "target": small}},
+        "compressed PCD declaring 2M points": {"files": {"source": ("a.pcd", bomb), "target": small}},
+        "PLY declaring 1e20 vertices": {"files": {"source": ("a.ply", _ascii_ply(2, b"0 0 0\n", declared=10**20)),
+                                                  "target": small}},
+    }
+    grown = {}
+    for name, arguments in cases.items():
+        with rss_growth(server.process.pid) as growth:
+            response = server.client.post("/v1/register/files" if "files" in arguments else "/v1/register",
+                                          **arguments)
+        assert response.status_code < 500 and response.request.headers.get("content-length") and \
+            int(response.request.headers["content-length"]) <= BODY_LIMIT, (name, response.text[:300])
+        grown[name] = growth.mib
+    assert max(grown.values()) < RSS_BOUND_MIB, grown
+
+
+def test_a_malformed_content_length_gets_the_json_error_shape(server):
+    for length in (b"12abc", b"-1", b"1, 2"):
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as raw:
+            raw.sendall(b"POST /v1/register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                        b"Content-Length: " + length + b"\r\n\r\n{}")
+            answer = b""
+            while chunk := raw.recv(65536):  # the server answers, then closes
+                answer += chunk
+        head, _, payload = answer.partition(b"\r\n\r\n")
+        headers = dict(line.split(b": ", 1) for line in head.split(b"\r\n")[1:])
+        assert head.startswith(b"HTTP/1.1 400"), head
+        assert headers[b"content-type"] == b"application/json"
+        error = json.loads(payload)["error"]
+        assert error["code"] == "bad_request" and "Content-Length" in error["message"]
+        assert error["request_id"] == headers[b"x-request-id"].decode()
+    assert server.client.get("/v2/health/live").status_code == 200
+
+
+def test_every_openapi_example_is_a_request_the_server_accepts(server):
+    operations = server.client.get("/openapi.json").json()["paths"]
+    json_examples = operations["/v1/register"]["post"]["requestBody"]["content"]["application/json"]["examples"]
+    form_examples = operations["/v1/register/files"]["post"]["requestBody"]["content"]["multipart/form-data"][
+        "examples"]
+    assert len(json_examples) >= 3 and len(form_examples) >= 2
+    for name, example in json_examples.items():
+        response = server.client.post("/v1/register", json=example["value"])
+        assert response.status_code == 200, (name, response.text[:500])
+    for name, example in form_examples.items():
+        fields = dict(example["value"])
+        files = {}
+        for field in ("source", "target"):
+            path = fields.pop(field).removeprefix("(binary: ").removesuffix(")")
+            files[field] = (os.path.basename(path), (REPO_ROOT / path).read_bytes())
+        response = server.client.post("/v1/register/files", files=files,
+                                      data={key: str(value) for key, value in fields.items()})
+        assert response.status_code == 200, (name, response.text[:500])

@@ -15,9 +15,10 @@ from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Body, FastAPI, Form, Request, Response
+from fastapi import APIRouter, FastAPI, Form, Request, Response
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
+from pydantic.json_schema import models_json_schema
 
 from service import __version__
 from service.io import SUPPORTED_FORMATS, camera_from_text
@@ -33,7 +34,7 @@ from .examples import (
 )
 from .metrics import ApiMetrics
 from .middleware import PUBLIC_PREFIX, STARTED_KEY, ApiGuard
-from .payloads import points_from_json, points_from_upload
+from .payloads import parse_register_body, points_from_upload
 from .schemas import (
     InputContract,
     Liveness,
@@ -236,13 +237,12 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
     responses = {200: _example(REGISTER_RESPONSE_EXAMPLE),
                  **error_responses(400, 401, 408, 413, 415, 422, 503, 504)}
 
-    async def registered(request: Request, decode: Callable[[], tuple[np.ndarray, np.ndarray]],
-                         options: RegistrationOptions) -> dict:
+    async def registered(request: Request,
+                         decode: Callable[[], tuple[np.ndarray, np.ndarray, RegistrationOptions]]) -> dict:
         # From the request's arrival, so server_s includes reading and parsing the body.
         started = request.scope.get(STARTED_KEY, time.perf_counter())
-        state.check_options(options)
         try:
-            result, src, tgt, stage_timings = await state.register(decode, options)
+            result, src, tgt, stage_timings = await state.register(decode)
         except PointCloudError:
             raise
         except ValueError as exc:
@@ -268,16 +268,21 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
                                   "their shape; `options` as in the schema. Returns the transform that maps source "
                                   "into target (row-major 4x4), R, its quaternion (x, y, z, w), t, every step, "
                                   "quality figures, timings per stage and the model's name and version.",
-                      responses=responses)
-    async def register(request: Request,
-                       body: Annotated[RegisterRequest, Body(openapi_examples=REGISTER_JSON_EXAMPLES)]) -> dict:
+                      responses=responses, openapi_extra={"requestBody": {"required": True, "content": {
+                          "application/json": {"schema": {"$ref": "#/components/schemas/RegisterRequest"},
+                                               "examples": REGISTER_JSON_EXAMPLES}}}})
+    async def register(request: Request) -> dict:
+        # The body is read here and parsed in a worker thread by parse_register_body (not by
+        # FastAPI on the event loop): see service/api/payloads.py. The schema is documented by
+        # openapi_extra above.
         limits = state.limits
+        body = await request.body()
 
-        def decode() -> tuple[np.ndarray, np.ndarray]:
-            return (points_from_json(body.source, "source", limits),
-                    points_from_json(body.target, "target", limits))
+        def decode() -> tuple[np.ndarray, np.ndarray, RegistrationOptions]:
+            payload = parse_register_body(body, limits)
+            return payload.source, payload.target, payload.options
 
-        return await registered(request, decode, body.options)
+        return await registered(request, decode)
 
     @form_routes.post("/v1/register/files", response_model=RegisterResponse, tags=["registration"],
                       summary="Register two uploaded cloud files",
@@ -293,15 +298,16 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
         options = form.to_options()
         source_bytes, target_bytes = await form.source.read(), await form.target.read()
 
-        def decode() -> tuple[np.ndarray, np.ndarray]:
+        def decode() -> tuple[np.ndarray, np.ndarray, RegistrationOptions]:
             # malformed intrinsics are refused whatever the files are (a typed 422)
             camera = camera_from_text(form.intrinsics, form.depth_scale)
             return (points_from_upload(source_bytes, form.source.filename, form.source_format, "source", limits,
                                        camera),
                     points_from_upload(target_bytes, form.target.filename, form.target_format, "target", limits,
-                                       camera))
+                                       camera),
+                    options)
 
-        return await registered(request, decode, options)
+        return await registered(request, decode)
 
     app.include_router(json_routes)
     app.include_router(form_routes)
@@ -324,7 +330,14 @@ def _document_auth(app: FastAPI, settings: ApiSettings) -> None:
         if app.openapi_schema is None:
             schema = get_openapi(title=app.title, version=app.version, description=app.description,
                                  routes=app.routes, tags=app.openapi_tags)
-            schema.setdefault("components", {})["securitySchemes"] = {
+            # /v1/register parses its own body (off the event loop), so FastAPI does not see its
+            # model: its schema is added here, from the same RegisterRequest that validates it.
+            _, request_schemas = models_json_schema([(RegisterRequest, "validation")],
+                                                    ref_template="#/components/schemas/{model}")
+            components = schema.setdefault("components", {})
+            for name, definition in request_schemas["$defs"].items():
+                components.setdefault("schemas", {}).setdefault(name, definition)
+            components["securitySchemes"] = {
                 "ApiKeyHeader": {"type": "apiKey", "in": "header", "name": "X-API-Key",
                                  "description": "needed when the server sets AMR_API_KEY"},
                 "BearerKey": {"type": "http", "scheme": "bearer", "description": "the same key as a bearer token"},

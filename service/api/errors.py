@@ -32,6 +32,10 @@ CODES_BY_STATUS = {
 }
 
 
+class InvalidJsonBody(Exception):
+    """A JSON request body that is not JSON, or nests deeper than the API reads (422 invalid_json)."""
+
+
 class ApiError(Exception):
     """An error answer decided by the API itself (auth, limits, readiness, options)."""
 
@@ -104,6 +108,10 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(PointCloudError)
     async def _point_cloud_error(request: Request, exc: PointCloudError) -> JSONResponse:
         return error_response(request, exc.http_status, exc.code, str(exc))
+
+    @app.exception_handler(InvalidJsonBody)
+    async def _invalid_json(request: Request, exc: InvalidJsonBody) -> JSONResponse:
+        return error_response(request, 422, "invalid_json", str(exc))
 
     @app.exception_handler(RequestValidationError)
     async def _request_validation(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -1,7 +1,9 @@
 """Examples for the OpenAPI schema: request bodies, and a response for every status a route gives.
 
-The clouds are cut to a few points to stay readable; real requests need the model's
-`min_points` (see /v2/models/{name}) or they get 422 invalid_point_cloud.
+Every request example is one the server accepts (tests/test_api.py posts each): the JSON
+clouds are a small synthetic room corner of EXAMPLE_POINTS points (a model's `min_points`, see
+/v2/models/{name}, is 100), the target that corner turned 10 degrees and moved; the upload
+examples name the committed pair in examples/synth_room.
 """
 
 from __future__ import annotations
@@ -12,40 +14,70 @@ import numpy as np
 
 from .schemas import CONVENTION
 
-_EXAMPLE_POINTS = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5], [0.2, 0.3, 1.0]])
-_EXAMPLE_BASE64 = base64.b64encode(_EXAMPLE_POINTS.astype("<f4").tobytes()).decode()
+EXAMPLE_POINTS = 120
+EXAMPLE_PAIR = "examples/synth_room"
+
+
+def _room_corner(count: int) -> np.ndarray:
+    """(count, 3) metres, millimetre precision: a floor, two walls and a box on the floor, so
+    that the pair is well posed (no symmetry turns it into itself)."""
+    rng = np.random.default_rng(7)
+    quarter = count // 4
+    floor = np.c_[rng.uniform(0, 3, (quarter, 2)), np.zeros(quarter)]
+    wall_y = np.c_[rng.uniform(0, 3, quarter), np.zeros(quarter), rng.uniform(0, 2, quarter)]
+    wall_x = np.c_[np.zeros(quarter), rng.uniform(0, 2, quarter), rng.uniform(0, 2, quarter)]
+    size = np.array([0.6, 0.4, 0.8])
+    box = rng.uniform(0, 1, (count - 3 * quarter, 3)) * size
+    face = rng.integers(0, 3, len(box))  # each box point onto one of its faces
+    box[np.arange(len(box)), face] = np.where(rng.random(len(box)) < 0.5, 0.0, size[face])
+    return np.concatenate([floor, wall_y, wall_x, box + [1.5, 1.0, 0.0]]).round(3)
+
+
+_TURN = np.radians(10.0)
+_ROTATION = np.array([[np.cos(_TURN), -np.sin(_TURN), 0.0], [np.sin(_TURN), np.cos(_TURN), 0.0], [0.0, 0.0, 1.0]])
+_SOURCE = _room_corner(EXAMPLE_POINTS)
+_TARGET = (_SOURCE @ _ROTATION.T + [0.1, -0.05, 0.02]).round(3)
+
+
+def _base64_mm(points: np.ndarray) -> dict:
+    data = base64.b64encode((points * 1000.0).astype("<f4").tobytes()).decode()
+    return {"data": data, "shape": list(points.shape), "dtype": "float32"}
+
+
 _IDENTITY = np.eye(4).tolist()
 _TRANSFORM = [[0.866, -0.5, 0.0, 0.12], [0.5, 0.866, 0.0, -0.03], [0.0, 0.0, 1.0, 0.4], [0.0, 0.0, 0.0, 1.0]]
 
 REGISTER_JSON_EXAMPLES = {
     "rows": {
         "summary": "clouds as rows of x, y, z (metres)",
-        "value": {"source": _EXAMPLE_POINTS.tolist(), "target": _EXAMPLE_POINTS.tolist()},
+        "value": {"source": _SOURCE.tolist(), "target": _TARGET.tolist(), "options": {"unit_scale": 1.0}},
     },
     "base64": {
         "summary": "clouds as base64 little-endian float32, in millimetres, two steps, ICP after",
         "value": {
-            "source": {"data": _EXAMPLE_BASE64, "shape": [4, 3], "dtype": "float32"},
-            "target": {"data": _EXAMPLE_BASE64, "shape": [4, 3], "dtype": "float32"},
+            "source": _base64_mm(_SOURCE),
+            "target": _base64_mm(_TARGET),
             "options": {"steps": 2, "unit_scale": 0.001, "refine": "icp"},
         },
     },
     "initial transform": {
         "summary": "refine from a known initial transform instead of the base model's estimate",
-        "value": {"source": _EXAMPLE_POINTS.tolist(), "target": _EXAMPLE_POINTS.tolist(),
-                  "options": {"init": _IDENTITY, "steps": 1}},
+        "value": {"source": _SOURCE.tolist(), "target": _TARGET.tolist(),
+                  "options": {"init": _IDENTITY, "steps": 1, "unit_scale": 1.0}},
     },
 }
 
+# File fields name a file of the repository, "(binary: PATH)"; the test uploads those files.
 REGISTER_FORM_EXAMPLES = {
     "files": {
-        "summary": "two files, the model's default steps, metres",
-        "value": {"source": "(binary: scan_a.ply)", "target": "(binary: scan_b.npy)"},
+        "summary": "two files, the model's default steps, the scale chosen from the clouds",
+        "value": {"source": f"(binary: {EXAMPLE_PAIR}/source.npy)", "target": f"(binary: {EXAMPLE_PAIR}/target.npy)"},
     },
     "options": {
-        "summary": "two files in millimetres, one step from an initial transform, then ICP",
-        "value": {"source": "(binary: scan_a.pcd)", "target": "(binary: scan_b.pcd)", "steps": 1,
-                  "unit_scale": 0.001, "init": "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "refine": "icp"},
+        "summary": "two files in metres, one step from an initial transform, one hypothesis, then ICP",
+        "value": {"source": f"(binary: {EXAMPLE_PAIR}/source.npy)", "target": f"(binary: {EXAMPLE_PAIR}/target.npy)",
+                  "steps": 1, "unit_scale": 1.0, "init": "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
+                  "hypotheses": 1, "refine": "icp"},
     },
 }
 

@@ -120,7 +120,10 @@ class ModelState:
         """Refuses, before any work, options this bundle or this installation cannot honour."""
         manifest = self.require_runtime().manifest
         if options.steps is not None:
-            manifest.schedule(options.steps)  # ValueError names the bundle's number of step models
+            try:
+                manifest.schedule(options.steps)
+            except ValueError as exc:  # it names the bundle's number of step models
+                raise ApiError(422, "invalid_options", str(exc)) from None
         if options.refine == "gicp":
             from service.baselines.classical import GICP_AVAILABLE
 
@@ -168,11 +171,13 @@ class ModelState:
         finally:
             self.metrics.running.dec()
 
-    async def register(self, decode: Callable[[], tuple[np.ndarray, np.ndarray]],
-                       options: RegistrationOptions) -> tuple[RegistrationResult, np.ndarray, np.ndarray, dict]:
-        """Decodes (in a thread, off the event loop) and registers within the request timeout.
+    async def register(self, decode: Callable[[], tuple[np.ndarray, np.ndarray, RegistrationOptions]]
+                       ) -> tuple[RegistrationResult, np.ndarray, np.ndarray, dict]:
+        """Decodes (in a thread, off the event loop: parsing a large body must not stall the
+        health routes) and registers, within the request timeout and an admitted slot.
 
-        decode: returns the validated source (N, 3) and target (M, 3). Returns the result, both
+        decode: parses the request, returning the validated source (N, 3), target (M, 3) and
+        the options (checked here against the bundle before any work). Returns the result, both
         clouds and the timings of the stages before the runtime's (decode_s, queue_s).
         """
         runtime = self.require_runtime()
@@ -182,8 +187,9 @@ class ModelState:
         try:
             async with asyncio.timeout(self.settings.request_timeout_s):
                 start = time.perf_counter()
-                src, tgt = await loop.run_in_executor(None, decode)
+                src, tgt, options = await loop.run_in_executor(None, decode)
                 decode_s = time.perf_counter() - start
+                self.check_options(options)
                 future = self.executor.submit(self._run, runtime, src, tgt, options, time.perf_counter())
                 future.add_done_callback(self._release)
                 result, queue_s = await asyncio.wrap_future(future)
