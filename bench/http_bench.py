@@ -62,9 +62,10 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
-def start_server(bundle: Path, port: int, concurrency: int, threads: int) -> subprocess.Popen:
+def start_server(bundle: Path, port: int, concurrency: int, threads: int, queue: int = 64) -> subprocess.Popen:
+    """`amr serve` on the loopback port, returned once ready; queue: AMR_MAX_QUEUE."""
     env = {**os.environ, "AMR_MAX_CONCURRENCY": str(concurrency), "AMR_THREADS": str(threads),
-           "AMR_MAX_QUEUE": "64", "AMR_MAX_BODY_BYTES": str(256 << 20), "OMP_NUM_THREADS": "1"}
+           "AMR_MAX_QUEUE": str(queue), "AMR_MAX_BODY_BYTES": str(256 << 20), "OMP_NUM_THREADS": "1"}
     env.pop("AMR_API_KEY", None)
     process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--bundle",
                                 str(bundle), "--log-level", "warning"], cwd=REPO, env=env)
