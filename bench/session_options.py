@@ -4,7 +4,8 @@
         [--bundle models/indoor] [--num-pairs 8] [--rounds 2]
 
 On the 3DMatch-size merged fragments of bench/latency.py, every variant runs the same work on
-every pair, in an order that rotates from pair to pair (so machine load hits all alike): the
+every pair, once untimed and then --rounds times in an order that rotates from round to round
+(so machine load hits all alike): the
 backbone on both clouds, then the base head and the step head twice under fixed anchors (those
 of the base's estimate), which is what a 2-step chain runs through onnxruntime. Variants:
 
@@ -15,7 +16,9 @@ of the base's estimate), which is what a 2-step chain runs through onnxruntime. 
   intra-op threads), against one after the other.
 
 Prints the median time per pair of each variant, its ratio to the default, and the largest
-difference of its outputs from the default's (0 means bit for bit).
+difference of its outputs from the default's (0 means bit for bit). Before every variant a
+64 MB buffer is written, so no variant finds the clouds' arrays (the codes: 40 MB a cloud) in
+the cache the previous one warmed: without it, whichever ran second looked 0.7-0.8x faster.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ from service.runtime.onnx_networks import OnnxStepNetworks, SessionSettings, clo
 
 SETTINGS = {
     "default (all, no arena, mem pattern)": SessionSettings(),
+    # the same settings in sessions used for nothing else (the default's also run the other groups)
+    "default again, sessions of their own": SessionSettings(),
     "graph optimisation basic": SessionSettings(graph_optimization="basic"),
     "all without MatMulTransposeFusion": SessionSettings(disabled_optimizers=("MatMulTransposeFusion",)),
     "graph optimisation extended": SessionSettings(graph_optimization="extended"),
@@ -99,6 +104,7 @@ def main() -> None:
     parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
     parser.add_argument("--num-pairs", type=int, default=8)
     parser.add_argument("--offset", type=int, default=0)
+    parser.add_argument("--rounds", type=int, default=2, help="timed runs of every variant per pair")
     args = parser.parse_args()
 
     manifest = load_manifest(args.bundle)
@@ -114,7 +120,10 @@ def main() -> None:
     times: dict[str, list[float]] = {}
     differences: dict[str, float] = {}
 
+    cache_flush = np.zeros(64 << 20, dtype=np.uint8)
+
     def timed(name: str, work):
+        cache_flush[:] += 1  # evict what the previous variant left in the caches
         start = time.perf_counter()
         value = work()
         times.setdefault(name, []).append(time.perf_counter() - start)
@@ -134,8 +143,13 @@ def main() -> None:
         anchors = step_anchors(chain, src, tgt, result.transform if result else np.eye(4))
 
         variants = build_variants(networks, bound, two_threads, manifest, src, tgt, anchors, points)
-        shift = index % len(variants)
-        outputs = {name: timed(name, work) for name, work in variants[shift:] + variants[:shift]}
+        # one untimed run of every variant first: a session's first run at new input shapes plans
+        # its memory and is slower, and whichever variant ran first on a pair paid for it
+        outputs = {name: work() for name, work in variants}
+        for round_index in range(args.rounds):
+            shift = (index * args.rounds + round_index) % len(variants)
+            for name, work in variants[shift:] + variants[:shift]:
+                timed(name, work)
         for group in _groups(list(outputs)):
             for name in group[1:]:
                 difference = max((float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max())
@@ -144,7 +158,7 @@ def main() -> None:
         print(f"pair {index}: {len(src.points_f)} + {len(tgt.points_f)} fine points, "
               f"{len(src.points_c)} + {len(tgt.points_c)} superpoints", flush=True)
 
-    print(f"\n{len(times[variants[0][0]])} pairs, one thread per session unless stated")
+    print(f"\n{args.num_pairs} pairs x {args.rounds} rounds, one thread per session unless stated")
     for group in _groups(list(times)):
         reference = statistics.median(times[group[0]])
         print(f"{'variant':<66} {'median s':>9} {'ratio':>6} {'max |difference|':>17}")

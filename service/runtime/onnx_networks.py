@@ -125,17 +125,6 @@ class OnnxStepNetworks:
         kept in its cache (`cloud_structure_codes`), `codes_chunk_rows` rows at a time."""
         return cloud_structure_codes(cloud, self.manifest.structure, self.codes_chunk_rows)
 
-    def cloud_values(self, side: str, cloud: EncodedCloud) -> dict[str, ort.OrtValue]:
-        """The head inputs of one cloud as onnxruntime values, made once per cloud and side and
-        kept in its cache: every step binds them again instead of passing numpy arrays, which
-        onnxruntime's run() takes in again on every call (0.83x the time of three head runs,
-        bit for bit the same outputs: bench/session_options.py)."""
-        key = ("ort_values", side)
-        if key not in cloud.cache:
-            cloud.cache[key] = {name: ort.OrtValue.ortvalue_from_numpy(array)
-                                for name, array in cloud_feed(side, cloud, self.structure_codes(cloud)).items()}
-        return cloud.cache[key]
-
     def match(
         self,
         step_model: int,
@@ -144,19 +133,17 @@ class OnnxStepNetworks:
         src_anchor_mask: np.ndarray | None,
         tgt_anchor_mask: np.ndarray | None,
     ) -> PatchMatches:
+        # plain numpy feeds: binding each cloud's inputs once as OrtValues (IO binding) measured
+        # 0.99x the time of the head runs with the caches flushed between variants
+        # (bench/session_options.py), so it is not worth the extra state
         precompute_structure_codes((src, tgt), self.manifest.structure, self.codes_chunk_rows, self.threads)
-        session = self.heads[step_model]
-        binding = session.io_binding()
-        for side, cloud in (("src", src), ("tgt", tgt)):
-            for name, value in self.cloud_values(side, cloud).items():
-                binding.bind_ortvalue_input(name, value)
+        feed = {**cloud_feed("src", src, self.structure_codes(src)),
+                **cloud_feed("tgt", tgt, self.structure_codes(tgt))}
         if step_model > 0:
-            binding.bind_cpu_input("src_anchor_mask", np.asarray(src_anchor_mask, dtype=bool))
-            binding.bind_cpu_input("tgt_anchor_mask", np.asarray(tgt_anchor_mask, dtype=bool))
-        for output in session.get_outputs():
-            binding.bind_output(output.name)
-        session.run_with_iobinding(binding)
+            feed["src_anchor_mask"] = np.asarray(src_anchor_mask, dtype=bool)
+            feed["tgt_anchor_mask"] = np.asarray(tgt_anchor_mask, dtype=bool)
+        outputs = self.heads[step_model].run(None, feed)
         (src_corr, tgt_corr, corr_scores, score_matrices, src_points, tgt_points, src_masks,
-         tgt_masks) = binding.copy_outputs_to_cpu()
+         tgt_masks) = outputs
         return PatchMatches(src_corr, tgt_corr, corr_scores, score_matrices, src_points.astype(np.float64),
                             tgt_points.astype(np.float64), src_masks, tgt_masks)
