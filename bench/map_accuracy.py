@@ -1,7 +1,7 @@
 """ATE and RPE of an `amr batch --map` folder against ground-truth poses, for its optimised and its
 chained poses (both in poses.json):
 
-    python bench/map_accuracy.py MAPDIR --gt-poses DIR [--pattern '{stem}.pose.txt']
+    python bench/map_accuracy.py MAPDIR --gt-poses DIR|truth.json
 
 --gt-poses: a folder with one 4x4 camera-to-world text file per scan (7-Scenes' frame-*.pose.txt;
 the scan's name with `.depth.png` replaced by `.pose.txt`), or a poses.json of the same shape
@@ -9,7 +9,8 @@ as the map's ("poses": {scan: 4x4}). Rotations of the ground truth are projected
 (7-Scenes' stored poses are not exactly orthonormal). Both trajectories are compared in the first
 scan's frame, without a further alignment (the map's world is the first scan): ATE is the RMSE
 of the scan positions; RPE the mean rotation and translation error of consecutive relative poses.
-Scans a trajectory leaves unplaced are counted, and left out of its figures.
+Scans a trajectory leaves unplaced are counted, and left out of its figures; so are scans the truth
+has no pose for (a foreign scan), which should stay unplaced ("foreign_placed" counts those placed).
 """
 
 from __future__ import annotations
@@ -34,17 +35,21 @@ def _rigid(matrix: np.ndarray) -> np.ndarray:
     return rigid
 
 
-def ground_truth(names: list[str], source: Path) -> list[np.ndarray]:
+def ground_truth(names: list[str], source: Path) -> list[np.ndarray | None]:
+    """Per scan its true world_from_scan, or None for a scan with no truth (a foreign scan)."""
     if source.is_file():
         poses = json.loads(source.read_text())["poses"]
-        return [_rigid(np.array(poses[name])) for name in names]
+        return [None if poses[name] is None else _rigid(np.array(poses[name])) for name in names]
     return [_rigid(np.loadtxt(source / name.replace(".depth.png", ".pose.txt"))) for name in names]
 
 
-def accuracy(poses: list[np.ndarray | None], truth: list[np.ndarray]) -> dict:
-    """Figures of one trajectory (world = its first scan) against the truth (any world)."""
+def accuracy(poses: list[np.ndarray | None], truth: list[np.ndarray | None]) -> dict:
+    """Figures of one trajectory (world = its first scan) against the truth (any world); scans
+    without a truth are left out, and counted when the trajectory placed them anyway."""
     reference = invert(truth[0])
-    truth = [reference @ t for t in truth]
+    foreign_placed = sum(t is None and p is not None for p, t in zip(poses, truth, strict=True))
+    keep = [i for i, t in enumerate(truth) if t is not None]
+    poses, truth = [poses[i] for i in keep], [reference @ truth[i] for i in keep]
     placed = [i for i, pose in enumerate(poses) if pose is not None]
     offsets = [np.linalg.norm(poses[i][:3, 3] - truth[i][:3, 3]) for i in placed]
     rpe_r, rpe_t = [], []
@@ -54,7 +59,7 @@ def accuracy(poses: list[np.ndarray | None], truth: list[np.ndarray]) -> dict:
         estimate, true = invert(poses[i]) @ poses[i + 1], invert(truth[i]) @ truth[i + 1]
         rpe_r.append(relative_rotation_error(estimate, true))
         rpe_t.append(float(np.linalg.norm(estimate[:3, 3] - true[:3, 3])))
-    return {"placed": len(placed), "scans": len(poses),
+    return {"placed": len(placed), "scans": len(poses), "foreign_placed": foreign_placed,
             "ate_rmse": float(np.sqrt(np.mean(np.square(offsets)))) if offsets else None,
             "ate_max": float(np.max(offsets)) if offsets else None,
             "rpe_rot_deg": float(np.mean(rpe_r)) if rpe_r else None,
