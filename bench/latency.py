@@ -15,7 +15,8 @@ longer moves the estimate). Methods whose models are missing are skipped with th
 with T onnxruntime threads (both cores: T = 2), `amr-onnx-K[@T]=DIR` runs the bundle in DIR instead of
 --bundle (an older bundle beside the new one, in the same run), and `amr-onnx-K:hN` tries at most N
 hypotheses (`amr-onnx-5:h1` is the single chain of before the hypothesis search); a classical
-method with `:vX` samples at a voxel of X metres instead of 2.5 cm (`fpfh-ransac-icp:v0.05`).
+method with `:vX` samples at a voxel of X metres instead of 2.5 cm, and `:KEY=VALUE` sets a field
+of its ClassicalConfig (`fpfh-ransac-icp:v0.05:ransac_max_iterations=1000000:ransac_confidence=0.9999`).
 --offset skips that many pairs first (to time pairs other than the first ones).
 
 --profile then registers every pair once more with the default chain of --bundle (after one
@@ -54,6 +55,17 @@ def merged_fragment(root: Path, path: Path, partner: Path, fragments: dict, voxe
         pose, other_pose = np.array(meta["pose_in_scene"]), np.array(fragments[other]["pose_in_scene"])
         points = np.concatenate([points, apply(compose(invert(pose), other_pose), np.load(root / other))])
     return grid_subsample(points.astype(np.float32), voxel).astype(np.float64)
+
+
+def _classical_setting(text: str) -> tuple[str, object]:
+    """KEY=VALUE of a classical method's spec, the value as an int, float or bool when it reads as one."""
+    key, _, value = text.partition("=")
+    for kind in (int, float):
+        try:
+            return key, kind(value)
+        except ValueError:
+            pass
+    return key, {"true": True, "false": False}.get(value.lower(), value)
 
 
 def profile_default_chain(bundle: Path, threads: int, clouds: list[tuple[np.ndarray, np.ndarray]],
@@ -135,8 +147,11 @@ def main() -> None:
     for spec in filter(None, args.methods.split(",")):
         # NAME@T runs an onnx method with T intra-op threads (its sessions' own setting; torch's
         # thread count is process-wide, so torch methods all use --threads)
-        head, _, bundle = spec.partition("=")
+        # amr-onnx-K[@T][:hN][=BUNDLE]; a classical NAME[:vX][:KEY=VALUE...] (ClassicalConfig fields)
+        head, _, bundle = spec.partition("=") if spec.startswith("amr-onnx") else (spec, "", "")
         head, *modifiers = head.split(":")
+        settings = dict(_classical_setting(m) for m in modifiers if "=" in m)
+        modifiers = [m for m in modifiers if "=" not in m]
         hypotheses = next((m[1:] for m in modifiers if m.startswith("h")), "")
         voxel = next((float(m[1:]) for m in modifiers if m.startswith("v")), 0.025)
         name, _, threads = head.partition("@")
@@ -152,6 +167,10 @@ def main() -> None:
         if voxel != 0.025 and name.startswith(("amr-", "peal-")):
             raise SystemExit(f"{spec}: the learned methods see the 2.5 cm fragments at their own scale; :v is "
                              "for classical methods")
+        if settings:
+            if name.startswith(("amr-", "peal-")):
+                raise SystemExit(f"{spec}: KEY=VALUE settings are for classical methods")
+            extra.update(settings)
         try:
             methods[spec] = build_method(name, MethodOptions(voxel_size=voxel, extra=extra))
         except Exception as exc:  # a missing bundle or checkpoint skips the method, with the reason
