@@ -1,5 +1,5 @@
 # syntax=docker/dockerfile:1
-# The registration service: the torch-free runtime (onnxruntime, numpy, scipy, open3d-cpu,
+# The registration service: the torch-free runtime (onnxruntime, numpy, scipy, no open3d,
 # FastAPI, uvicorn) and a model bundle, run as a non-root user on port 8000.
 #
 # pip installs only from build/container/wheels, downloaded on the host first (builds may not
@@ -16,20 +16,19 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python3 -m venv /opt/venv
 WORKDIR /src
 COPY pyproject.toml README.md ./
+# The wheel holds all three folders (imported as amr, amr.export and amr.models); export/ is
+# code only (nothing the service runs imports torch), models/ the shipped bundles.
 COPY service ./service
+COPY export ./export
+COPY models ./models
 # The core dependencies and the small `las` extra (laspy, lazrs: 3 MB) for LAS/LAZ uploads; not the
 # train extra (no torch) nor the e57 one (pye57 brings 60 MB of libE57Format and Xerces).
 RUN --mount=type=bind,source=build/container/wheels,target=/wheels \
     /opt/venv/bin/pip install --no-cache-dir --find-links /wheels "/src[las]"
 
 FROM ${BASE_IMAGE}
-# open3d loads libGL, libEGL, libX11 and libusb at import, and its kernels need libgomp.
-# Versions come with the base image's Debian release, so they are not pinned here.
-# hadolint ignore=DL3008
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends libegl1 libgl1 libx11-6 libusb-1.0-0 libgomp1 \
-    && rm -rf /var/lib/apt/lists/* \
-    && groupadd --gid 10001 amr \
+# No system libraries: open3d (which loads libGL, libEGL, libusb) is not in the image.
+RUN groupadd --gid 10001 amr \
     && useradd --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin amr
 COPY --from=build /opt/venv /opt/venv
 ARG BUNDLE_DIR=models/indoor

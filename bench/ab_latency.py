@@ -30,9 +30,9 @@ sys.path.insert(0, sys.argv[1])
 sys.path.insert(1, sys.argv[2])
 import numpy as np
 from latency import merged_fragment
-from service.io.pairsets import load_pair_set
-from service.options import RegistrationOptions
-from service.runtime.runtime import Runtime
+from amr.io.pairsets import load_pair_set
+from amr.options import RegistrationOptions
+from amr.runtime.runtime import Runtime
 runtime = Runtime.load(sys.argv[3], threads=int(sys.argv[5]))
 hypotheses = int(sys.argv[4]) or None
 pair_set = load_pair_set(sys.argv[6])

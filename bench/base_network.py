@@ -18,13 +18,13 @@ import time
 import numpy as np
 import torch
 
-from export.networks import TorchStepNetworks
-from export.nn.backbone import count_parameters
-from export.train.base import BaseTrainer
-from export.train.config import ExperimentConfig
-from service.geometry import LGRConfig, grid_subsample
-from service.io.pairsets import load_pair_set
-from service.runtime.chain import ChainConfig, encode_cloud, run_chain
+from amr.export.networks import TorchStepNetworks
+from amr.export.nn.backbone import count_parameters
+from amr.export.train.base import BaseTrainer
+from amr.export.train.config import ExperimentConfig
+from amr.geometry import LGRConfig, grid_subsample
+from amr.io.pairsets import load_pair_set
+from amr.runtime.chain import ChainConfig, encode_cloud, run_chain
 
 
 def main() -> None:

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from service.geometry import apply, random_transform
-from service.runtime.batch import PAIR_MODES, run_batch
-from service.runtime.bundle import DEFAULT_BUNDLE
-from service.runtime.runtime import RegistrationOptions
+from amr.geometry import apply, random_transform
+from amr.runtime.batch import PAIR_MODES, run_batch
+from amr.runtime.bundle import DEFAULT_BUNDLE
+from amr.runtime.runtime import RegistrationOptions
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 FRAGMENTS = REPO_ROOT / "data" / "benchmarks" / "synth-match" / "test" / "fragments"

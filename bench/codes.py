@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from service.geometry import prepare_cloud
-from service.geometry.structure import structure_codes
-from service.io.pairsets import load_pair_set
-from service.runtime.bundle import load_manifest
+from amr.geometry import prepare_cloud
+from amr.geometry.structure import structure_codes
+from amr.io.pairsets import load_pair_set
+from amr.runtime.bundle import load_manifest
 
 
 def onnx_codes(session: ort.InferenceSession, points_c: np.ndarray, chunk_rows: int = 64) -> np.ndarray:

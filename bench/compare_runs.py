@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
-from service.geometry import relative_rotation_error, relative_translation_error
+from amr.geometry import relative_rotation_error, relative_translation_error
 
 
 def sign_test_p(first_only: int, second_only: int) -> float:

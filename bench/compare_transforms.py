@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service.io.pairsets import load_cloud, load_pair_set
-from service.options import RegistrationOptions
-from service.runtime.runtime import Runtime
+from amr.io.pairsets import load_cloud, load_pair_set
+from amr.options import RegistrationOptions
+from amr.runtime.runtime import Runtime
 
 
 def main() -> None:

@@ -28,14 +28,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.geometry import grid_subsample  # noqa: E402
-from service.geometry.metrics import registration_rmse  # noqa: E402
-from service.io import write_atomically  # noqa: E402
-from service.io.pairsets import load_pair_set  # noqa: E402
-from service.runtime.bundle import load_manifest, sha256_of, write_manifest  # noqa: E402
-from service.runtime.runtime import RegistrationOptions, Runtime  # noqa: E402
-from service.runtime.scale import count_sample, superpoint_count  # noqa: E402
-from service.runtime.verification import FEATURE_NAMES, Calibration, LogisticModel, ScaleRange  # noqa: E402
+from amr.geometry import grid_subsample  # noqa: E402
+from amr.geometry.metrics import registration_rmse  # noqa: E402
+from amr.io import write_atomically  # noqa: E402
+from amr.io.pairsets import load_pair_set  # noqa: E402
+from amr.runtime.bundle import load_manifest, sha256_of, write_manifest  # noqa: E402
+from amr.runtime.runtime import RegistrationOptions, Runtime  # noqa: E402
+from amr.runtime.scale import count_sample, superpoint_count  # noqa: E402
+from amr.runtime.verification import FEATURE_NAMES, Calibration, LogisticModel, ScaleRange  # noqa: E402
 
 SUCCESS_RMSE = 0.2
 VOXEL = 0.025

@@ -33,8 +33,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from service.io import read_point_cloud
-from service.runtime.runtime import RegistrationOptions, Runtime
+from amr.io import read_point_cloud
+from amr.runtime.runtime import RegistrationOptions, Runtime
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def start_server(bundle: Path, port: int, concurrency: int, threads: int, queue:
     env = {**os.environ, "AMR_MAX_CONCURRENCY": str(concurrency), "AMR_THREADS": str(threads),
            "AMR_MAX_QUEUE": str(queue), "AMR_MAX_BODY_BYTES": str(256 << 20), "OMP_NUM_THREADS": "1"}
     env.pop("AMR_API_KEY", None)
-    process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--bundle",
+    process = subprocess.Popen([sys.executable, "-m", "amr.cli", "serve", "--port", str(port), "--bundle",
                                 str(bundle), "--log-level", "warning"], cwd=REPO, env=env)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:

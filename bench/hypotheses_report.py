@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service.evaluation.methods import DEFAULT_VOXEL
-from service.geometry import grid_subsample, registration_rmse
-from service.io.pairsets import load_pair_set
+from amr.evaluation.methods import DEFAULT_VOXEL
+from amr.geometry import grid_subsample, registration_rmse
+from amr.io.pairsets import load_pair_set
 
 
 def _merge(paths: list[Path]) -> dict[tuple, dict]:
@@ -110,7 +110,7 @@ def report(group: dict) -> dict:
 
 
 def _rotation_of(run: dict, index: int) -> np.ndarray | None:
-    from service.geometry import random_rotation
+    from amr.geometry import random_rotation
 
     degrees = run["options"]["random_rotation_deg"]
     if not degrees:
@@ -119,7 +119,7 @@ def _rotation_of(run: dict, index: int) -> np.ndarray | None:
 
 
 def _source_of_row(row: dict, pair, run: dict) -> np.ndarray:
-    from service.evaluation.runner import rotate_source
+    from amr.evaluation.runner import rotate_source
 
     src = pair.load_source()
     rotation = _rotation_of(run, row["_index"])
@@ -137,7 +137,7 @@ def main() -> None:
     parser.add_argument("--calibration", type=Path, default=Path("models/indoor/calibration.json"))
     parser.add_argument("--recorded", action="store_true", help="keep the recorded registered / confidence")
     args = parser.parse_args()
-    from service.runtime.verification import Calibration
+    from amr.runtime.verification import Calibration
 
     calibration = None if args.recorded else Calibration.load(args.calibration)
     groups = _merge(args.runs)
@@ -156,7 +156,7 @@ def main() -> None:
             if rotation is None:
                 row["_truth"] = pair.T_target_source.tolist()
             else:
-                from service.evaluation.runner import rotate_source
+                from amr.evaluation.runner import rotate_source
 
                 row["_truth"] = rotate_source(pair.load_source(), pair.T_target_source, rotation)[1].tolist()
             info = row.get("info") or {}

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.geometry import relative_rotation_error, relative_translation_error
+from amr.geometry import relative_rotation_error, relative_translation_error
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 FRAMES = REPO_ROOT.parent / "shared" / "data" / "real" / "7scenes_redkitchen_kinect_frames" / "rgbd-frames"
@@ -76,7 +76,7 @@ def icp_reference(frames: Path, camera, source: str, target: str) -> np.ndarray:
     """(4, 4) open3d point-to-plane ICP of the pair from the identity (1 cm voxels, 5 cm gate)."""
     import open3d as o3d
 
-    from service.io import read_point_cloud
+    from amr.io import read_point_cloud
 
     def prepared(name: str):
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(read_point_cloud(frames / name, camera=camera)))
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rows = pair_errors(args.results, args.frames)
     if args.icp:
-        from service.io import camera_from_argument
+        from amr.io import camera_from_argument
 
         camera = camera_from_argument(str(args.intrinsics), "7scenes")
         for row in rows:

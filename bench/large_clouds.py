@@ -30,7 +30,7 @@ from memory import peak_rss_mib  # noqa: E402  (bench/memory.py: the process's V
 
 
 def floor_pair(root: Path, scenes: list[str], fragments: dict, points: int, seed: int):
-    from service.geometry import apply, grid_subsample, invert, random_transform
+    from amr.geometry import apply, grid_subsample, invert, random_transform
 
     src_parts, tgt_parts, offset = [], [], 0.0
     for scene in scenes:
@@ -56,9 +56,9 @@ def floor_pair(root: Path, scenes: list[str], fragments: dict, points: int, seed
 
 
 def run_child(args) -> dict:
-    from service.geometry import registration_rmse, relative_rotation_error
-    from service.io.pairsets import load_pair_set
-    from service.runtime.runtime import Runtime
+    from amr.geometry import registration_rmse, relative_rotation_error
+    from amr.io.pairsets import load_pair_set
+    from amr.runtime.runtime import Runtime
 
     pair_set = load_pair_set(args.pairs)
     fragments = json.loads((pair_set.root / "fragments.json").read_text())

@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service.evaluation.methods import MethodOptions, build_method
-from service.geometry import apply, compose, grid_subsample, invert, registration_rmse
-from service.io.pairsets import load_pair_set
+from amr.evaluation.methods import MethodOptions, build_method
+from amr.geometry import apply, compose, grid_subsample, invert, registration_rmse
+from amr.io.pairsets import load_pair_set
 
 
 def merged_fragment(root: Path, path: Path, partner: Path, fragments: dict, voxel: float) -> np.ndarray:
@@ -80,10 +80,10 @@ def profile_default_chain(bundle: Path, threads: int, clouds: list[tuple[np.ndar
         profiling_session_factory,
     )
 
-    import service.runtime.onnx_networks as onnx_networks
-    from service.io.npy import decode_npy, encode_npy
-    from service.options import RegistrationOptions
-    from service.runtime.runtime import Runtime
+    import amr.runtime.onnx_networks as onnx_networks
+    from amr.io.npy import decode_npy, encode_npy
+    from amr.options import RegistrationOptions
+    from amr.runtime.runtime import Runtime
 
     with tempfile.TemporaryDirectory() as profile_dir:
         make_session = onnx_networks.make_session

@@ -19,8 +19,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.geometry import apply, grid_subsample, invert, overlap_ratio  # noqa: E402
-from service.io.pairsets import save_cloud_npy, write_pair_set  # noqa: E402
+from amr.geometry import apply, grid_subsample, invert, overlap_ratio  # noqa: E402
+from amr.io.pairsets import save_cloud_npy, write_pair_set  # noqa: E402
 
 KINECT = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "7scenes_redkitchen_kinect_frames"
 OVERLAP_RADIUS = 0.0375  # 1.5 voxels of 2.5 cm, as the benchmarks measure it

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.geometry import invert, relative_rotation_error  # noqa: E402
+from amr.geometry import invert, relative_rotation_error  # noqa: E402
 
 
 def _rigid(matrix: np.ndarray) -> np.ndarray:

@@ -64,7 +64,7 @@ def scan_pair(num_points: int, size: tuple[float, float, float], seed: int = 0):
     its width, the target moved by a known rigid transform; returns (src, tgt, transform)."""
     from scipy.spatial.transform import Rotation
 
-    from service.geometry import make_transform
+    from amr.geometry import make_transform
 
     room = room_scan(int(num_points / 0.6), size, seed)
     x = room[:, 0] / size[0]
@@ -75,7 +75,7 @@ def scan_pair(num_points: int, size: tuple[float, float, float], seed: int = 0):
 
 
 def superpoints_of(points: np.ndarray, manifest) -> int:
-    from service.geometry import prepare_cloud
+    from amr.geometry import prepare_cloud
 
     return len(prepare_cloud(points - points.mean(axis=0), manifest.preprocess).points_c)
 
@@ -93,8 +93,8 @@ def room_at_superpoints(manifest, num_points: int, target: int) -> tuple[float, 
 
 
 def run_case(case: str, bundle: Path, threads: int) -> dict:
-    from service.io.errors import InvalidPointCloudError
-    from service.runtime.runtime import Runtime
+    from amr.io.errors import InvalidPointCloudError
+    from amr.runtime.runtime import Runtime
 
     runtime = Runtime.load(bundle, threads=threads)
     limits = runtime.manifest.limits
@@ -113,7 +113,7 @@ def run_case(case: str, bundle: Path, threads: int) -> dict:
     start = time.perf_counter()
     try:
         result = runtime.register(src, tgt)
-        from service.geometry import relative_rotation_error
+        from amr.geometry import relative_rotation_error
 
         row |= {"ok": True, "rre_deg": round(float(relative_rotation_error(result.transform, truth)), 3),
                 "steps": len(result.chain.steps) - 1}

@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from service.evaluation.runner import score_estimate
-from service.geometry import grid_subsample
-from service.geometry.metrics import DEFAULT_FAMILIES
-from service.io.pairsets import load_pair_set
+from amr.evaluation.runner import score_estimate
+from amr.geometry import grid_subsample
+from amr.geometry.metrics import DEFAULT_FAMILIES
+from amr.io.pairsets import load_pair_set
 
 OVERLAP_BINS = (0.1, 0.2, 0.3, 0.5, 0.9)
 

@@ -34,12 +34,12 @@ import numpy as np
 import onnxruntime as ort
 from latency import merged_fragment
 
-from service.geometry import extract_patch_correspondences, local_to_global_registration
-from service.geometry.frames import REFERENCE_VOXEL
-from service.io.pairsets import load_pair_set
-from service.runtime.bundle import load_manifest
-from service.runtime.chain import encode_cloud, precompute_structure_codes, step_anchors
-from service.runtime.onnx_networks import OnnxStepNetworks, SessionSettings, cloud_feed
+from amr.geometry import extract_patch_correspondences, local_to_global_registration
+from amr.geometry.frames import REFERENCE_VOXEL
+from amr.io.pairsets import load_pair_set
+from amr.runtime.bundle import load_manifest
+from amr.runtime.chain import encode_cloud, precompute_structure_codes, step_anchors
+from amr.runtime.onnx_networks import OnnxStepNetworks, SessionSettings, cloud_feed
 
 SETTINGS = {
     "default (all, no arena, mem pattern)": SessionSettings(),
@@ -204,8 +204,8 @@ def settings_work(networks: OnnxStepNetworks, src, tgt, anchors) -> list[np.ndar
 
 
 def _backbone_feed(networks: OnnxStepNetworks, cloud) -> dict[str, np.ndarray]:
-    from service.geometry import PreparedCloud
-    from service.runtime.onnx_networks import backbone_feed
+    from amr.geometry import PreparedCloud
+    from amr.runtime.onnx_networks import backbone_feed
 
     return backbone_feed(PreparedCloud(cloud.pyramid, cloud.patches, 0), networks.backbone_inputs)
 

@@ -127,7 +127,7 @@ def split_kernel_distances(model: onnx.ModelProto) -> int:
 
 
 def backbone_outputs(path: Path, clouds, manifest) -> list[np.ndarray]:
-    from service.runtime.onnx_networks import backbone_feed, make_session
+    from amr.runtime.onnx_networks import backbone_feed, make_session
 
     session = make_session(path, 1)
     return [array for prepared in clouds
@@ -144,10 +144,10 @@ def main() -> None:
 
     import dataclasses
 
-    from service.geometry import prepare_cloud
-    from service.geometry.frames import ScaledFrame
-    from service.io.pairsets import load_cloud, load_pair_set
-    from service.runtime.bundle import load_manifest, write_manifest
+    from amr.geometry import prepare_cloud
+    from amr.geometry.frames import ScaledFrame
+    from amr.io.pairsets import load_cloud, load_pair_set
+    from amr.runtime.bundle import load_manifest, write_manifest
 
     manifest = load_manifest(args.bundle)
     model = onnx.load(str(args.bundle / manifest.backbone.file))
@@ -173,7 +173,7 @@ def main() -> None:
         shutil.rmtree(args.out)
         raise SystemExit(f"the rewritten backbone differs (max |difference| {max(differences):.3g}); nothing written")
 
-    from service.runtime.bundle import sha256_of
+    from amr.runtime.bundle import sha256_of
 
     provenance = {**manifest.provenance, "split_kpconv_distances": {
         "from": str(args.bundle), "rewritten": count, "original_backbone_sha256": manifest.files[manifest.backbone.file],

@@ -24,21 +24,21 @@ import onnxruntime as ort
 # (stage, module, attribute): the functions whose time makes each stage. A name imported into
 # several modules is wrapped in each (a call goes through the importing module's global).
 WRAPPED_FUNCTIONS = (
-    ("validate", "service.runtime.runtime", "validate_points"),
-    ("scale choice", "service.runtime.runtime", "choose_voxel"),
-    ("voxel grid", "service.geometry.preprocess", "grid_subsample"),
-    ("voxel grid", "service.geometry.pyramid", "grid_subsample"),
-    ("neighbours (KD-trees, radius search)", "service.geometry.pyramid", "cKDTree"),
-    ("neighbours (KD-trees, radius search)", "service.geometry.pyramid", "radius_neighbors"),
-    ("patches", "service.geometry.preprocess", "point_to_node_partition"),
-    ("KD-tree of the fine points", "service.runtime.chain", "cKDTree"),
-    ("structure codes", "service.runtime.chain", "structure_codes"),
-    ("anchors", "service.runtime.chain", "compute_anchors"),
-    ("LGR", "service.runtime.chain", "extract_patch_correspondences"),
-    ("LGR", "service.runtime.chain", "local_to_global_registration"),
-    ("overlap estimate", "service.runtime.chain", "matched_point_mask"),
-    ("verification", "service.runtime.hypotheses", "verification_features"),
-    ("refinement (ICP/VGICP)", "service.runtime.runtime", "refine_transform"),
+    ("validate", "amr.runtime.runtime", "validate_points"),
+    ("scale choice", "amr.runtime.runtime", "choose_voxel"),
+    ("voxel grid", "amr.geometry.preprocess", "grid_subsample"),
+    ("voxel grid", "amr.geometry.pyramid", "grid_subsample"),
+    ("neighbours (KD-trees, radius search)", "amr.geometry.pyramid", "cKDTree"),
+    ("neighbours (KD-trees, radius search)", "amr.geometry.pyramid", "radius_neighbors"),
+    ("patches", "amr.geometry.preprocess", "point_to_node_partition"),
+    ("KD-tree of the fine points", "amr.runtime.chain", "cKDTree"),
+    ("structure codes", "amr.runtime.chain", "structure_codes"),
+    ("anchors", "amr.runtime.chain", "compute_anchors"),
+    ("LGR", "amr.runtime.chain", "extract_patch_correspondences"),
+    ("LGR", "amr.runtime.chain", "local_to_global_registration"),
+    ("overlap estimate", "amr.runtime.chain", "matched_point_mask"),
+    ("verification", "amr.runtime.hypotheses", "verification_features"),
+    ("refinement (ICP/VGICP)", "amr.runtime.runtime", "refine_transform"),
 )
 
 # the parts of a graph, by the prefix of its exported node names (export/onnx_export.py)
@@ -110,7 +110,7 @@ def profiled(runtime, timer: StageTimer) -> Iterator[None]:
 
 def profiling_session_factory(prefix: Path) -> Callable:
     """A drop-in for onnx_networks.make_session that also turns onnxruntime's profiler on."""
-    from service.runtime import onnx_networks
+    from amr.runtime import onnx_networks
 
     def make(path: Path, threads: int, settings: onnx_networks.SessionSettings | None = None) -> ort.InferenceSession:
         settings = settings or onnx_networks.SessionSettings()

@@ -33,13 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from service.evaluation.report import summarise
-from service.evaluation.runner import PairResult, score_estimate
-from service.geometry import grid_subsample
-from service.geometry.frames import REFERENCE_VOXEL
-from service.geometry.metrics import DEFAULT_FAMILIES
-from service.io.pairsets import load_pair_set
-from service.runtime.chain import transform_change
+from amr.evaluation.report import summarise
+from amr.evaluation.runner import PairResult, score_estimate
+from amr.geometry import grid_subsample
+from amr.geometry.frames import REFERENCE_VOXEL
+from amr.geometry.metrics import DEFAULT_FAMILIES
+from amr.io.pairsets import load_pair_set
+from amr.runtime.chain import transform_change
 
 
 def stop_step(transforms: list, step: int, stop: tuple[float, float], scale: float) -> int:

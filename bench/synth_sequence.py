@@ -23,12 +23,12 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from export.data.synth.config import SynthConfig  # noqa: E402
-from export.data.synth.scene import build_scene  # noqa: E402
-from export.data.synth.seeds import scene_streams  # noqa: E402
-from export.data.synth.sensor import render_fragment  # noqa: E402
-from export.data.synth.trajectory import handheld_walk  # noqa: E402
-from service.geometry import apply, invert  # noqa: E402
+from amr.export.data.synth.config import SynthConfig  # noqa: E402
+from amr.export.data.synth.scene import build_scene  # noqa: E402
+from amr.export.data.synth.seeds import scene_streams  # noqa: E402
+from amr.export.data.synth.sensor import render_fragment  # noqa: E402
+from amr.export.data.synth.trajectory import handheld_walk  # noqa: E402
+from amr.geometry import apply, invert  # noqa: E402
 
 OVERLAP_RADIUS = 0.0375
 

@@ -17,12 +17,12 @@ import time
 
 import torch
 
-from export.nn.matching import LearnableLogOptimalTransport, patch_match_scores
-from export.nn.model import CloudTensors, gather_patches
-from export.nn.transformer import GeometricTransformer
-from export.train.base import BaseTrainer
-from export.train.config import ExperimentConfig
-from service.io.pairsets import load_pair_set
+from amr.export.nn.matching import LearnableLogOptimalTransport, patch_match_scores
+from amr.export.nn.model import CloudTensors, gather_patches
+from amr.export.nn.transformer import GeometricTransformer
+from amr.export.train.base import BaseTrainer
+from amr.export.train.config import ExperimentConfig
+from amr.io.pairsets import load_pair_set
 
 
 def step_times(trainer: BaseTrainer, samples) -> float:

@@ -36,7 +36,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from service.baselines import (  # noqa: E402
+from amr.baselines import (  # noqa: E402
     GICP_AVAILABLE,
     ClassicalConfig,
     Features,
@@ -46,8 +46,8 @@ from service.baselines import (  # noqa: E402
     icp_refine,
     preprocess,
 )
-from service.geometry.metrics import relative_rotation_error, relative_translation_error  # noqa: E402
-from service.geometry.transforms import invert, make_transform, random_rotation  # noqa: E402
+from amr.geometry.metrics import relative_rotation_error, relative_translation_error  # noqa: E402
+from amr.geometry.transforms import invert, make_transform, random_rotation  # noqa: E402
 
 DATA_ROOT = REPO_ROOT.parent / "shared" / "data" / "real"
 

@@ -19,14 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from service.geometry import (
+from amr.geometry import (
     LGRConfig,
     prepare_cloud,
     relative_rotation_error,
     relative_translation_error,
 )
-from service.io.pairsets import load_pair_set
-from service.runtime.bundle import (
+from amr.io.pairsets import load_pair_set
+from amr.runtime.bundle import (
     MANIFEST_NAME,
     GraphSpec,
     Limits,
@@ -35,8 +35,8 @@ from service.runtime.bundle import (
     sha256_of,
     write_manifest,
 )
-from service.runtime.chain import ChainConfig, encode_cloud, register_pair
-from service.runtime.onnx_networks import OnnxStepNetworks
+from amr.runtime.chain import ChainConfig, encode_cloud, register_pair
+from amr.runtime.onnx_networks import OnnxStepNetworks
 
 from .networks import TorchStepNetworks, head_inputs
 from .nn.model import CloudTensors
@@ -207,14 +207,14 @@ def rewrite_model_card(directory: Path, results: Path) -> int:
 
 
 def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
-    """The card's section on the bundle's calibration (see service.runtime.verification)."""
+    """The card's section on the bundle's calibration (see amr.runtime.verification)."""
     lines = ["", "## Verification, `registered` and scale", ""]
     if manifest.calibration is None or directory is None:
         return lines + ["No calibration: `registered` and `confidence` are null, scale is metres unless given,"
                         " and one chain runs per pair. Fit one on validation pairs with"
                         " `bench/fit_verification.py` (collect, fit, install); it must be refitted after every"
                         " re-export, since its features come from this model."]
-    from service.runtime.verification import Calibration
+    from amr.runtime.verification import Calibration
 
     c = Calibration.load(Path(directory) / manifest.calibration)
     p = c.provenance

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.evaluation.methods import MethodOptions, MethodResult
+from amr.evaluation.methods import MethodOptions, MethodResult
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_BASE_CHECKPOINT = CHECKPOINTS / "base" / "latest.pt"
@@ -22,8 +22,8 @@ def build_base_method(options: MethodOptions):
 def _chain_method(options: MethodOptions, mode: str):
     import torch
 
-    from service.geometry import LGRConfig
-    from service.runtime.chain import ChainConfig, register_pair
+    from amr.geometry import LGRConfig
+    from amr.runtime.chain import ChainConfig, register_pair
 
     from .networks import TorchStepNetworks
     from .train.steps import file_sha256, load_base, load_step_heads
@@ -55,7 +55,7 @@ def _chain_method(options: MethodOptions, mode: str):
         raise ValueError(f"prior must be base, identity or fpfh, got {prior!r}")
     fpfh = None
     if prior == "fpfh":
-        from service.evaluation.methods import build_method
+        from amr.evaluation.methods import build_method
 
         fpfh = build_method("fpfh-ransac", MethodOptions(options.sampling_voxel, options.seed))
 

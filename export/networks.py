@@ -1,4 +1,4 @@
-"""The torch models behind `service.runtime.chain.StepNetworks`: the base model and its step heads.
+"""The torch models behind `amr.runtime.chain.StepNetworks`: the base model and its step heads.
 
 The ONNX bundle implements the same protocol in service/, so the chain that validation,
 evaluation and serving run is one piece of code.
@@ -11,8 +11,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from service.geometry import PreparedCloud
-from service.runtime.chain import EncodedCloud, PatchMatches, cloud_structure_codes
+from amr.geometry import PreparedCloud
+from amr.runtime.chain import EncodedCloud, PatchMatches, cloud_structure_codes
 
 from .nn.model import CloudTensors, MatchingHead, RegistrationModel, matching_to_numpy
 

@@ -6,7 +6,7 @@ backbone.onnx: FlatInputKPConvFPN's inputs (feats, points_i, neighbors_i, subsam
     upsampling_i) -> feats_c (S_last, C_c), feats_f (S_fine, C_f).
 step_k.onnx (k = 0 the base head, 1..K the step heads; step index baked in):
     src_/tgt_ codes (M, M, c) f32 (the weight-free structure-embedding codes, computed once per
-    cloud in numpy by `service.geometry.structure.structure_codes`: every head folds its own
+    cloud in numpy by `amr.geometry.structure.structure_codes`: every head folds its own
     projection of them into attention, so no graph computes the N^2 k sinusoids), feats_c (M, C_c) f32, points_f (N, 3) f32,
     feats_f (N, C_f) f32, node_knn_indices (M, K) i64 (shadow N), node_knn_masks (M, K) bool,
     node_masks (M,) bool, and for k >= 1 anchor_mask (M,) bool

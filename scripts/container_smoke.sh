@@ -135,7 +135,7 @@ curl -s -X POST "$url/v1/register/files" -F source=@examples/bunny/source.npy \
 "$PY" - "$WORK/smoke_result.json" examples/bunny/T_target_source.txt <<'EOF'
 import json, sys
 import numpy as np
-from service.geometry import relative_rotation_error, relative_translation_error
+from amr.geometry import relative_rotation_error, relative_translation_error
 result = json.load(open(sys.argv[1]))
 if "error" in result:
     sys.exit(f"registration failed: {result['error']}")

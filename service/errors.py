@@ -1,12 +1,12 @@
 """The one error hierarchy of the package: every error it raises on purpose is an `AmrError`.
 
     AmrError
-    ├── InputError        the clouds or files given cannot be used (service.io.errors refines it)
+    ├── InputError        the clouds or files given cannot be used (amr.io.errors refines it)
     ├── OptionsError      a registration option is out of range or contradicts another
     ├── BundleError       the model bundle is missing, corrupt or inconsistent
     └── RegistrationError valid input that the computation still cannot register
 
-Each layer raises its own subclass; only the HTTP API (service.api.errors) maps them to
+Each layer raises its own subclass; only the HTTP API (amr.api.errors) maps them to
 statuses, and the CLI to exit code 2. Anything else that escapes is a bug: a 500 with a request
 id, never advice about units. InputError and OptionsError are also ValueErrors, so that
 pydantic validators can raise them and callers that only know "bad value" still catch them.

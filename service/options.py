@@ -8,6 +8,7 @@ step models it has) are checked by the runtime against that bundle.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -15,14 +16,16 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from service.errors import OptionsError
-from service.geometry.transforms import check_rigid
+from amr.errors import OptionsError
+from amr.geometry.transforms import check_rigid
 
 # A chain converges in a few steps; an unbounded count would let one request allocate without limit.
 MAX_STEPS = 32
 # The octahedral group: 24 rotations cover every turn of the source to within 62.8 degrees.
 MAX_HYPOTHESES = 24
 REFINE_METHODS = ("icp", "gicp")
+# the optional library each refinement needs, and the extra that installs it
+REFINE_LIBRARIES = {"icp": ("open3d", "classical"), "gicp": ("small_gicp", "gicp")}
 
 Matrix4 = Annotated[list[list[float]], Field(min_length=4, max_length=4,
                                              description="4x4, row-major (rows of the matrix)")]
@@ -35,7 +38,7 @@ class RegistrationOptions(BaseModel):
     voxel_size: the data's equivalent of the model's reference voxel (2.5 cm for the shipped
         bundle), in the data's units; or unit_scale: metres per data unit (0.001 for
         millimetres). At most one; neither: automatic scale from the clouds
-        (`service.runtime.scale`).
+        (`amr.runtime.scale`).
     init: (4, 4) rigid initial transform (source into target) used as X_0 instead of the base
         model's estimate.
     refine: None, "icp" (open3d point-to-plane) or "gicp" (small_gicp VGICP) after the chain.
@@ -130,6 +133,21 @@ class RegistrationOptions(BaseModel):
             # a scale given as a flag replaces the file's, whichever of the two each names
             data = {k: v for k, v in data.items() if k not in ("voxel_size", "unit_scale")}
         return cls(**{**data, **{k: v for k, v in overrides.items() if v is not None}})
+
+
+def missing_library(module: str, extra: str, what: str) -> str | None:
+    """Why `what` cannot run here (its optional library `module` is not installed), or None."""
+    if importlib.util.find_spec(module) is not None:
+        return None
+    return f"{what} needs {module}, which is not installed here (pip install 'amr-registration[{extra}]')"
+
+
+def missing_refine_library(method: str | None) -> str | None:
+    """Why `refine=method` cannot run here, or None."""
+    if method is None:
+        return None
+    module, extra = REFINE_LIBRARIES[method]
+    return missing_library(module, extra, f"refine={method!r}")
 
 
 def describe_errors(exc: ValidationError) -> str:

@@ -9,11 +9,11 @@ import torch
 from test_nn_transformer import transformer_inputs
 from tiny import make_tiny_pair_set, tiny_config
 
-from export.networks import TorchStepNetworks
-from export.nn.config import TransformerConfig
-from export.nn.transformer import GeometricTransformer
-from export.train.base import BaseTrainer
-from export.train.degradation import (
+from amr.export.networks import TorchStepNetworks
+from amr.export.nn.config import TransformerConfig
+from amr.export.nn.transformer import GeometricTransformer
+from amr.export.train.base import BaseTrainer
+from amr.export.train.degradation import (
     accuracy_group,
     degrade,
     fixed_level,
@@ -21,7 +21,7 @@ from export.train.degradation import (
     model_levels,
     sample_level,
 )
-from export.train.steps import (
+from amr.export.train.steps import (
     FeatureStore,
     PriorStore,
     StepExperimentConfig,
@@ -32,8 +32,8 @@ from export.train.steps import (
     load_base,
     step_head_config,
 )
-from service.geometry import LGRConfig, compose, is_rigid, random_transform, rotation_error_deg
-from service.runtime.chain import ChainConfig, register_pair, run_chain
+from amr.geometry import LGRConfig, compose, is_rigid, random_transform, rotation_error_deg
+from amr.runtime.chain import ChainConfig, register_pair, run_chain
 
 ONE_WAY_CONFIG = TransformerConfig(input_dim=16, hidden_dim=32, output_dim=32, num_heads=2, blocks=("cross",),
                                    reduction="mean", sinusoid_dim=8, one_way=("self", "cross"))
@@ -266,8 +266,8 @@ def test_step_training_resumes_exactly_and_encodes_each_scan_once(tiny_base, tmp
 
 
 def test_train_steps_command_and_the_amr_and_peal_methods(tiny_base, tmp_path):
-    from service.cli import main
-    from service.evaluation.methods import MethodOptions, build_method
+    from amr.cli import main
+    from amr.evaluation.methods import MethodOptions, build_method
 
     pairs = str(tiny_base.pair_set.root)
     common = ["train", "steps", "--base", str(tiny_base.path), "--data", pairs, "--val", pairs,

@@ -24,11 +24,11 @@ import uvicorn
 from conftest import REPO_ROOT
 from prometheus_client.parser import text_string_to_metric_families
 
-from service.api import ApiSettings, create_app
-from service.geometry import quaternion_to_matrix
-from service.io import encode_npy, encode_pcd, encode_ply, encode_xyz
-from service.runtime.bundle import load_manifest
-from service.runtime.runtime import RegistrationOptions, Runtime
+from amr.api import ApiSettings, create_app
+from amr.geometry import quaternion_to_matrix
+from amr.io import encode_npy, encode_pcd, encode_ply, encode_xyz
+from amr.runtime.bundle import load_manifest
+from amr.runtime.runtime import RegistrationOptions, Runtime
 
 pytest.importorskip("onnx")
 
@@ -50,8 +50,8 @@ def pair():
     target (M, 3) float32 metres, and the truth (4, 4)."""
     from conftest import SHARED_DATA
 
-    from service.geometry import grid_subsample
-    from service.io.pairsets import load_pair_set
+    from amr.geometry import grid_subsample
+    from amr.io.pairsets import load_pair_set
 
     if not SHARED_DATA.is_dir():
         pytest.skip(f"needs the project's real scans in {SHARED_DATA}, absent beside this clone")
@@ -95,7 +95,7 @@ def amr_serve(bundle, log_path, **settings: str):
            "OMP_NUM_THREADS": "1"}
     env.pop("AMR_API_KEY", None)
     with open(log_path, "w") as log:
-        process = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port),
+        process = subprocess.Popen([sys.executable, "-m", "amr.cli", "serve", "--port", str(port),
                                     "--bundle", str(bundle)], cwd=REPO_ROOT, env=env, stdout=log,
                                    stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
@@ -571,7 +571,7 @@ def test_past_the_queue_503_with_retry_after_and_past_the_timeout_504(tiny, pair
 def test_the_shipped_bundle_over_http_says_registered_and_how(tmp_path):
     """The verdict, the hypotheses and the scale reach an HTTP client: the real bundle, real HTTP,
     a committed real bunny pair the single chain gets upside down, with no options."""
-    from service.geometry import relative_rotation_error
+    from amr.geometry import relative_rotation_error
 
     folder = REPO_ROOT / "examples" / "bunny_flip"
     truth = np.loadtxt(folder / "T_target_source.txt")
@@ -855,3 +855,29 @@ def test_every_openapi_example_is_a_request_the_server_accepts(server):
         response = server.client.post("/v1/register/files", files=files,
                                       data={key: str(value) for key, value in fields.items()})
         assert response.status_code == 200, (name, response.text[:500])
+
+
+def test_an_internal_error_is_a_500_with_the_request_id_not_advice_about_units(tiny, monkeypatch, caplog):
+    """A bug deep in the runtime (here a ValueError raised where the chain runs) must not read as
+    the client's fault: 500 internal_error with the request id, the traceback in the log."""
+    import amr.runtime.runtime as runtime_module
+
+    def broken(*args, **kwargs):
+        raise ValueError("an index went out of step (a deliberate bug)")
+
+    source = tiny.pair_set.pairs[0]
+    body = {"source": b64(source.load_source()), "target": b64(source.load_target())}
+    with serving(ApiSettings(bundle=tiny.dir)) as client:
+        _wait_ready(str(client.base_url).rstrip("/"))
+        monkeypatch.setattr(runtime_module, "search_hypotheses", broken)
+        response = client.post("/v1/register", json=body, headers={"X-Request-ID": "bug-hunt-1"})
+        error = assert_error(response, 500, "internal_error", "logged with its request id")
+        assert error["request_id"] == "bug-hunt-1"
+        assert "units" not in error["message"] and "deliberate" not in error["message"]  # no internals either
+        assert response.headers["x-request-id"] == "bug-hunt-1"
+        assert client.get("/v2/health/live").status_code == 200
+        # the package's own errors keep their statuses: an option the bundle cannot honour is a 422
+        monkeypatch.undo()
+        assert_error(client.post("/v1/register", json={**body, "options": {"steps": 9}}), 422, "invalid_options",
+                     "step models")
+    assert any("bug-hunt-1" in record.getMessage() and record.exc_info for record in caplog.records)  # the traceback

@@ -39,7 +39,8 @@ def test_dockerfile_is_multi_stage_non_root_healthchecked_and_torch_free():
     assert re.search(r"^HEALTHCHECK .*\n?.*/v2/health/ready", text, re.M)
     assert re.search(r"^EXPOSE 8000$", text, re.M)
     assert "torch" not in re.sub(r"#.*", "", text) and "[train]" not in text
-    for library in ("libegl1", "libgl1", "libgomp1", "libusb-1.0-0"):
-        assert library in text
+    # the runtime needs no open3d, so neither its pip package nor the system libraries it loads
+    assert "open3d" not in re.sub(r"#.*", "", text) and "libgl1" not in text
     ignored = (REPO_ROOT / ".dockerignore").read_text().splitlines()
-    assert ignored[ignored.index("*") + 1:] and "!service/" in ignored and "!models/" in ignored
+    assert ignored[ignored.index("*") + 1:]
+    assert {"!service/", "!export/", "!models/", "export/checkpoints/"} <= set(ignored)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA
 
-from service.baselines import (
+from amr.baselines import (
     GICP_AVAILABLE,
     ClassicalConfig,
     ClassicalPipeline,
@@ -24,8 +24,8 @@ from service.baselines import (
     preprocess,
     register_classical,
 )
-from service.geometry.metrics import relative_rotation_error, relative_translation_error
-from service.geometry.transforms import apply, compose, invert, make_transform, random_rotation
+from amr.geometry.metrics import relative_rotation_error, relative_translation_error
+from amr.geometry.transforms import apply, compose, invert, make_transform, random_rotation
 
 VOXEL = 0.08
 BUNNY = SHARED_DATA / "stanford_bunny_scans"
@@ -298,7 +298,7 @@ def test_config_distances_scale_with_the_voxel():
 
 
 def test_config_from_method_options():
-    from service.evaluation.methods import MethodOptions
+    from amr.evaluation.methods import MethodOptions
 
     options = MethodOptions(
         voxel_size=0.003, seed=9, extra={"feature_radius_factor": 7.5, "steps": 3}

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import structured_cloud
 
-from service.cli import main
-from service.geometry import apply, invert, random_transform
-from service.io import read_point_cloud
-from service.runtime.batch import (
+from amr.cli import main
+from amr.geometry import apply, invert, random_transform
+from amr.io import read_point_cloud
+from amr.runtime.batch import (
     PlannedPair,
     chain_to_first_frame,
     discover_scans,
@@ -19,7 +19,7 @@ from service.runtime.batch import (
     plan_pairs,
     run_batch,
 )
-from service.runtime.runtime import RegistrationOptions
+from amr.runtime.runtime import RegistrationOptions
 
 pytest.importorskip("onnx")
 
@@ -241,7 +241,7 @@ def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_
     import psutil
 
     out = tmp_path / "killed.jsonl"
-    batch = subprocess.Popen([sys.executable, "-m", "service.cli", "batch", str(scan_dir), "--out", str(out),
+    batch = subprocess.Popen([sys.executable, "-m", "amr.cli", "batch", str(scan_dir), "--out", str(out),
                               "--pairs", "all", "--bundle", str(tiny_bundle.dir), "--workers", "2", "--quiet",
                               "--hypotheses", "24"],  # enough work that the batch is still running when hit
                              stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})

@@ -7,12 +7,12 @@ import sys
 import numpy as np
 import pytest
 
-from export.networks import TorchStepNetworks
-from export.train.steps import load_base, load_step_heads
-from service.runtime.bundle import BundleError, load_manifest
-from service.runtime.chain import encode_cloud, register_pair
-from service.runtime.onnx_networks import OnnxStepNetworks
-from service.runtime.runtime import RegistrationOptions, Runtime
+from amr.export.networks import TorchStepNetworks
+from amr.export.train.steps import load_base, load_step_heads
+from amr.runtime.bundle import BundleError, load_manifest
+from amr.runtime.chain import encode_cloud, register_pair
+from amr.runtime.onnx_networks import OnnxStepNetworks
+from amr.runtime.runtime import RegistrationOptions, Runtime
 
 pytest.importorskip("onnx")
 
@@ -23,7 +23,7 @@ def tiny_bundle(shared_tiny_bundle):
 
 
 def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bundle, monkeypatch):
-    import service.runtime.chain as chain
+    import amr.runtime.chain as chain
 
     manifest = load_manifest(tiny_bundle.dir)
     networks = OnnxStepNetworks(tiny_bundle.dir, manifest)
@@ -42,8 +42,8 @@ def test_structure_codes_are_computed_once_per_cloud_not_once_per_step(tiny_bund
 
 
 def test_both_clouds_codes_in_two_threads_equal_the_serial_ones(tiny_bundle):
-    from service.geometry.structure import structure_codes
-    from service.runtime.chain import cloud_structure_codes, precompute_structure_codes
+    from amr.geometry.structure import structure_codes
+    from amr.runtime.chain import cloud_structure_codes, precompute_structure_codes
 
     manifest = load_manifest(tiny_bundle.dir)
     networks = OnnxStepNetworks(tiny_bundle.dir, manifest)
@@ -91,7 +91,7 @@ def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):
     payload = result.to_dict()
     assert np.allclose(np.array(payload["transform"]), result.transform)
     assert payload["model"] == {"name": "tiny", "version": "test"}
-    from service.runtime.verification import FEATURE_NAMES
+    from amr.runtime.verification import FEATURE_NAMES
 
     assert set(payload["quality"]) == {"inlier_ratio", "estimated_overlap", "num_inliers", *FEATURE_NAMES}
     # a bundle without a calibration gives no verdict rather than a made-up one
@@ -121,7 +121,7 @@ def test_the_manifests_reference_voxel_is_the_one_source_of_the_models_scale(tin
     import dataclasses
     import shutil
 
-    from service.runtime.bundle import seal_bundle, write_manifest
+    from amr.runtime.bundle import seal_bundle, write_manifest
 
     copy = tmp_path / "coarser"
     shutil.copytree(tiny_bundle.dir, copy)
@@ -182,8 +182,8 @@ def test_the_runtime_never_imports_torch(tiny_bundle):
     pair = tiny_bundle.pair_set.pairs[0]
     code = f"""
 import sys, numpy as np
-from service.runtime.runtime import Runtime
-from service.cli import build_parser
+from amr.runtime.runtime import Runtime
+from amr.cli import build_parser
 runtime = Runtime.load({str(tiny_bundle.dir)!r})
 result = runtime.register(np.load({str(pair.source)!r}), np.load({str(pair.target)!r}))
 assert result.transform.shape == (4, 4)
@@ -197,7 +197,7 @@ print("ok")
 
 
 def test_amr_register_runs_the_bundle_and_amr_onnx_k_through_eval(tiny_bundle, tmp_path, capsys):
-    from service.cli import main
+    from amr.cli import main
 
     pair = tiny_bundle.pair_set.pairs[0]
     truth = tmp_path / "truth.txt"
@@ -217,7 +217,7 @@ def test_amr_register_runs_the_bundle_and_amr_onnx_k_through_eval(tiny_bundle, t
 def test_amr_export_card_only_rewrites_the_card_and_keeps_the_graphs(tiny_bundle, tmp_path):
     import shutil
 
-    from service.cli import main
+    from amr.cli import main
 
     bundle = tmp_path / "bundle"
     shutil.copytree(tiny_bundle.dir, bundle)
@@ -235,8 +235,8 @@ def test_amr_export_card_only_rewrites_the_card_and_keeps_the_graphs(tiny_bundle
 def test_a_peal_bundle_applies_its_one_step_model_every_step_like_torch(tiny_bundle, tmp_path):
     import types
 
-    from export.bundle import export_bundle
-    from service.cli import main
+    from amr.cli import main
+    from amr.export.bundle import export_bundle
 
     pairs = str(tiny_bundle.pair_set.root)
     assert main(["train", "steps", "--base", str(tiny_bundle.base_path), "--data", pairs, "--iterations", "1",
@@ -268,7 +268,7 @@ def test_a_peal_bundle_applies_its_one_step_model_every_step_like_torch(tiny_bun
 
 
 def test_a_step_whose_anchors_were_seen_replays_its_output_instead_of_running_the_head(tiny_bundle, monkeypatch):
-    import service.runtime.chain as chain
+    import amr.runtime.chain as chain
 
     manifest = load_manifest(tiny_bundle.dir)
     networks = OnnxStepNetworks(tiny_bundle.dir, manifest)
@@ -295,8 +295,8 @@ def test_kpconv_distances_split_by_coordinate_give_the_same_backbone_bit_for_bit
 
     import onnx
 
-    from service.geometry import prepare_cloud
-    from service.runtime.onnx_networks import backbone_feed, make_session
+    from amr.geometry import prepare_cloud
+    from amr.runtime.onnx_networks import backbone_feed, make_session
 
     script = Path(__file__).resolve().parents[1] / "bench" / "split_kpconv_distances.py"
     spec = importlib.util.spec_from_file_location("split_kpconv_distances", script)

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT
 
-from service.cli import main
-from service.evaluation.methods import MethodOptions, MethodResult, available_methods, build_method
-from service.evaluation.report import summarise, summary_line
-from service.evaluation.runner import evaluate_pair_set, rotate_source
-from service.geometry import DEFAULT_FAMILIES, apply, random_rotation
-from service.io.pairsets import load_pair_set
+from amr.cli import main
+from amr.evaluation.methods import MethodOptions, MethodResult, available_methods, build_method
+from amr.evaluation.report import summarise, summary_line
+from amr.evaluation.runner import evaluate_pair_set, rotate_source
+from amr.geometry import DEFAULT_FAMILIES, apply, random_rotation
+from amr.io.pairsets import load_pair_set
 
 FIXTURES = REPO_ROOT / "tests" / "fixtures"
 EXAMPLE = REPO_ROOT / "examples" / "bunny"
@@ -111,8 +111,8 @@ def test_amr_register_refuses_a_bad_file(tmp_path, capsys):
 
 
 def test_amr_eval_out_keeps_the_rows_of_a_run_that_stops(tmp_path, monkeypatch):
-    import service.cli as cli
-    import service.evaluation.runner as runner
+    import amr.cli as cli
+    import amr.evaluation.runner as runner
 
     pair_set = load_pair_set(FIXTURES / "threedmatch_tiny")
     assert len(pair_set.pairs) >= 2

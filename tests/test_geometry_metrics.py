@@ -1,6 +1,6 @@
 import numpy as np
 
-from service.geometry import (
+from amr.geometry import (
     KITTI_RRE_RTE,
     THREEDMATCH_RMSE,
     THREEDMATCH_RRE_RTE,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from service.geometry import (
+from amr.geometry import (
     PyramidConfig,
     build_pyramid,
     calibrate_limit,

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from service.geometry import (
+from amr.geometry import (
     Correspondences,
     LGRConfig,
     apply,
@@ -18,7 +18,7 @@ from service.geometry import (
     weighted_kabsch,
     weighted_kabsch_batch,
 )
-from service.geometry.transforms import make_transform
+from amr.geometry.transforms import make_transform
 
 
 def test_kabsch_recovers_a_random_transform_exactly(rng):
@@ -171,7 +171,7 @@ def test_overlap_ratio(rng, scene):
 
 
 def test_node_correspondences_match_a_brute_force_count(rng, scene):
-    from service.geometry.supervision import node_correspondences
+    from amr.geometry.supervision import node_correspondences
 
     points = grid_subsample(scene, 0.05)
     src = points[points[:, 0] < 2.0]
@@ -200,7 +200,7 @@ def test_node_correspondences_match_a_brute_force_count(rng, scene):
 
 
 def test_anchors_take_points_within_the_radius_and_not_beyond():
-    from service.geometry import compute_anchors, point_to_node_partition
+    from amr.geometry import compute_anchors, point_to_node_partition
 
     radius = 0.0375
     src = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.geometry import random_rotation
-from service.geometry.structure import (
+from amr.geometry import random_rotation
+from amr.geometry.structure import (
     StructureConfig,
     sinusoids,
     structure_codes,

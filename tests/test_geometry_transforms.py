@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.geometry import (
+from amr.geometry import (
     apply,
     compose,
     interpolate_transform,

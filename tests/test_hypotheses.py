@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from service.errors import OptionsError
-from service.geometry import apply
-from service.geometry.frames import ScaledFrame, transform_to_data_units, transform_to_model_units
-from service.geometry.transforms import make_transform
-from service.runtime.bundle import BundleError, load_manifest, sha256_of, write_manifest
-from service.runtime.chain import rotate_encoded_cloud, run_chain
-from service.runtime.hypotheses import rotation_hypotheses
-from service.runtime.runtime import RegistrationOptions, Runtime
-from service.runtime.scale import ScaleError, choose_voxel
-from service.runtime.verification import (
+from amr.errors import OptionsError
+from amr.geometry import apply
+from amr.geometry.frames import ScaledFrame, transform_to_data_units, transform_to_model_units
+from amr.geometry.transforms import make_transform
+from amr.runtime.bundle import BundleError, load_manifest, sha256_of, write_manifest
+from amr.runtime.chain import rotate_encoded_cloud, run_chain
+from amr.runtime.hypotheses import rotation_hypotheses
+from amr.runtime.runtime import RegistrationOptions, Runtime
+from amr.runtime.scale import ScaleError, choose_voxel
+from amr.runtime.verification import (
     FEATURE_NAMES,
     Calibration,
     CalibrationError,

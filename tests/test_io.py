@@ -1,4 +1,4 @@
-"""Point cloud file formats and validation (service.io)."""
+"""Point cloud file formats and validation (amr.io)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA, requires_shared
 
-from service.io import (
+from amr.io import (
     SUPPORTED_FORMATS,
     InvalidPointCloudError,
     PointCloudDecodeError,
@@ -22,7 +22,7 @@ from service.io import (
     validate_points,
     write_point_cloud,
 )
-from service.io.pcd import lzf_decompress
+from amr.io.pcd import lzf_decompress
 
 REAL = SHARED_DATA
 BUNNY = REAL / "stanford_bunny_scans"
@@ -356,7 +356,7 @@ def test_nan_points_are_counted_in_the_message(points):
     with pytest.raises(InvalidPointCloudError) as raised:
         decode_point_cloud(encode_ply(bad), "ply", name="source.ply")
     assert str(raised.value) == "source.ply: 3 of 50 points are NaN or infinite"
-    assert raised.value.code == "invalid_point_cloud" and raised.value.http_status == 422
+    assert raised.value.code == "invalid_point_cloud"
 
 
 def test_pcd_infinite_values_are_not_dropped(points):
@@ -428,7 +428,7 @@ def test_unknown_extension(tmp_path, points):
         read_point_cloud(path)
     with pytest.raises(UnsupportedFormatError) as raised:
         decode_point_cloud(b"data", "obj")
-    assert raised.value.code == "unsupported_format" and raised.value.http_status == 415
+    assert raised.value.code == "unsupported_format"
     with pytest.raises(UnsupportedFormatError, match="cannot write '.csv'"):
         write_point_cloud(tmp_path / "out.csv", points)
 
@@ -474,17 +474,21 @@ def test_validate_normalises_layout_and_dtype(points):
 
 
 def test_errors_are_value_errors_with_codes():
+    from amr.api.errors import status_of
+    from amr.errors import InputError
+
     for error, code, status in [
         (UnsupportedFormatError, "unsupported_format", 415),
         (PointCloudDecodeError, "decode_error", 422),
         (InvalidPointCloudError, "invalid_point_cloud", 422),
     ]:
         assert issubclass(error, PointCloudError) and issubclass(error, ValueError)
-        assert (error.code, error.http_status) == (code, status)
+        assert issubclass(error, InputError) and error.code == code
+        assert status_of(error("x")) == status  # the API's mapping, the one place that knows HTTP
 
 
 def test_georeferenced_float64_scans_are_not_called_lines_but_float32_noise_is_tolerated(rng):
-    from service.io import validate_points
+    from amr.io import validate_points
 
     local = rng.uniform(0, 1, (500, 3)) * [0.9, 0.7, 0.5]  # a small patch of a survey
     far = local + [6.2e5, 5.1e6, 300.0]  # UTM-like coordinates in float64
@@ -528,7 +532,7 @@ def test_an_npy_whose_shape_overflows_is_a_decode_error():
 
 
 def test_text_tables_are_read_in_blocks_and_stop_at_the_point_limit(monkeypatch):
-    from service.io import encode_xyz, text
+    from amr.io import encode_xyz, text
 
     monkeypatch.setattr(text, "BLOCK_BYTES", 64)  # many blocks from a small table
     rows = np.arange(300, dtype=np.float64).reshape(100, 3)

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA, requires_shared
 
-from service.cli import main
-from service.io import (
+from amr.api.errors import status_of
+from amr.cli import main
+from amr.io import (
     DepthCamera,
     DepthCameraError,
     FormatLibraryMissingError,
@@ -120,7 +121,7 @@ def test_missing_laspy_names_the_extra(monkeypatch, local_points):
     monkeypatch.setitem(sys.modules, "laspy", None)  # import laspy now raises ImportError
     with pytest.raises(FormatLibraryMissingError, match=r"amr-registration\[las\]") as caught:
         decode_point_cloud(b"LASF", "las")
-    assert caught.value.http_status == 415
+    assert caught.value.code == "format_library_missing" and status_of(caught.value) == 415
 
 
 # --- E57 ---------------------------------------------------------------------------------------
@@ -209,7 +210,7 @@ def test_depth_png_written_by_pillow_back_projects_in_metres(depth_image):
 def test_depth_png_needs_intrinsics_and_16_bits(depth_image):
     with pytest.raises(MissingIntrinsicsError, match="intrinsics") as caught:
         decode_point_cloud(png_bytes(depth_image), "png")
-    assert caught.value.http_status == 422
+    assert status_of(caught.value) == 422
     with pytest.raises(UnsupportedFormatError, match="16-bit"):
         decode_point_cloud(png_bytes((depth_image // 256).astype(np.uint8)), "png", camera=KINECT)
     with pytest.raises(UnsupportedFormatError, match="16-bit"):
@@ -255,7 +256,7 @@ def test_intrinsics_from_numbers_and_files(tmp_path):
 def test_bad_intrinsics_are_typed_errors(intrinsics, depth_scale, message):
     with pytest.raises(DepthCameraError, match=message) as caught:
         camera_from_text(intrinsics, depth_scale)
-    assert caught.value.http_status == 422
+    assert status_of(caught.value) == 422
 
 
 def test_intrinsics_argument_that_is_neither_file_nor_numbers(tmp_path):
@@ -358,7 +359,7 @@ def test_cli_register_exit_code_2_for_format_errors(tmp_path, depth_image, local
 
 @needs_laspy
 def test_cli_register_las_and_kitti_bin(tmp_path, shared_tiny_bundle, scene, capsys):
-    from service.geometry import apply, random_transform
+    from amr.geometry import apply, random_transform
 
     rng = np.random.default_rng(3)
     moved = apply(random_transform(rng, 20, 0.2), scene)
@@ -378,8 +379,8 @@ def test_georeferenced_pair_gives_the_local_transform_moved_to_its_frame(shared_
     """The frame convention: a pair read in its CRS (coordinates of 5e6) registers to the transform
     of the same pair near the origin, conjugated by the offset (p_geo -> T_local (p_geo - o) + o):
     each cloud is centred in float64 inside the runtime, so no offset has to be undone by the caller."""
-    from service.geometry import apply, random_transform
-    from service.runtime.runtime import RegistrationOptions, Runtime
+    from amr.geometry import apply, random_transform
+    from amr.runtime.runtime import RegistrationOptions, Runtime
 
     rng = np.random.default_rng(5)
     source = apply(random_transform(rng, 25, 0.3), scene)
@@ -397,9 +398,9 @@ def test_georeferenced_pair_gives_the_local_transform_moved_to_its_frame(shared_
 
 
 def test_batch_of_depth_images_with_sidecar_texts_writes_both_trajectories(tmp_path, shared_tiny_bundle, rng):
-    from service.geometry import invert
-    from service.runtime.batch import discover_scans, run_batch
-    from service.runtime.runtime import RegistrationOptions
+    from amr.geometry import invert
+    from amr.runtime.batch import discover_scans, run_batch
+    from amr.runtime.runtime import RegistrationOptions
 
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -443,7 +444,7 @@ def test_batch_of_depth_images_with_sidecar_texts_writes_both_trajectories(tmp_p
 
 
 def test_tum_timestamps_from_numeric_names(tmp_path):
-    from service.runtime.batch import tum_timestamp
+    from amr.runtime.batch import tum_timestamp
 
     assert tum_timestamp(tmp_path / "1305031102.175304.png", 4) == "1305031102.175304"
     assert tum_timestamp(tmp_path / "frame-000008.depth.png", 4) == "4"
@@ -456,7 +457,7 @@ def test_tum_timestamps_from_numeric_names(tmp_path):
 def client(shared_tiny_bundle):
     from fastapi.testclient import TestClient
 
-    from service.api import ApiSettings, create_app
+    from amr.api import ApiSettings, create_app
 
     with TestClient(create_app(ApiSettings(bundle=shared_tiny_bundle.dir, warmup=False))) as test_client:
         deadline = time.monotonic() + 60  # the model loads in the background

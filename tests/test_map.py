@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA, requires_shared, structured_cloud
 
-from service.batch.map import run_map
-from service.geometry import apply, invert, random_transform
-from service.io import DepthCamera, read_point_cloud
-from service.options import RegistrationOptions
+from amr.batch.map import run_map
+from amr.geometry import apply, invert, random_transform
+from amr.io import DepthCamera, read_point_cloud
+from amr.options import RegistrationOptions
 
 pytest.importorskip("open3d")
 
@@ -38,7 +38,7 @@ def scan_dir(tmp_path_factory):
 
 def test_a_killed_map_run_resumes_with_every_edge_once(shared_tiny_bundle, scan_dir, tmp_path):
     out = tmp_path / "map"
-    command = [sys.executable, "-m", "service.cli", "batch", str(scan_dir), "--map", str(out), "--bundle",
+    command = [sys.executable, "-m", "amr.cli", "batch", str(scan_dir), "--map", str(out), "--bundle",
                str(shared_tiny_bundle.dir), "--steps", "1", "--hypotheses", "24", "--workers", "1", "--quiet"]
     run = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     pairs = out / "pairs.jsonl"
@@ -67,7 +67,7 @@ def test_a_killed_map_run_resumes_with_every_edge_once(shared_tiny_bundle, scan_
 
 
 def test_the_map_may_not_overwrite_the_scan_folder(shared_tiny_bundle, scan_dir):
-    from service.errors import OptionsError
+    from amr.errors import OptionsError
 
     with pytest.raises(OptionsError, match="outside the scan folder"):
         run_map(scan_dir, scan_dir, shared_tiny_bundle.dir, OPTIONS)

@@ -9,12 +9,12 @@ import pytest
 import torch
 from conftest import structured_cloud
 
-from export.nn.backbone import FlatInputKPConvFPN, KPConvFPN, count_parameters
-from export.nn.blocks import GroupNormPoints, ResidualBlock, maxpool, nearest_upsample
-from export.nn.config import BackboneConfig
-from export.nn.inputs import PyramidTensors
-from export.nn.kpconv import KERNEL_EXTENT_RATIO, KPConv, kernel_points
-from service.geometry import PyramidConfig, build_pyramid, calibrate_neighbor_limits, grid_subsample
+from amr.export.nn.backbone import FlatInputKPConvFPN, KPConvFPN, count_parameters
+from amr.export.nn.blocks import GroupNormPoints, ResidualBlock, maxpool, nearest_upsample
+from amr.export.nn.config import BackboneConfig
+from amr.export.nn.inputs import PyramidTensors
+from amr.export.nn.kpconv import KERNEL_EXTENT_RATIO, KPConv, kernel_points
+from amr.geometry import PyramidConfig, build_pyramid, calibrate_neighbor_limits, grid_subsample
 
 VOXEL = 0.05
 # Narrow widths keep the tests fast; the structure is the one of the defaults.

@@ -9,13 +9,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export.nn.config import LossConfig  # noqa: E402
-from export.nn.losses import (  # noqa: E402
+from amr.export.nn.config import LossConfig  # noqa: E402
+from amr.export.nn.losses import (  # noqa: E402
     OverlapAwareCircleLoss,
     PointMatchingLoss,
     fine_matching_labels,
 )
-from export.nn.matching import (  # noqa: E402
+from amr.export.nn.matching import (  # noqa: E402
     LearnableLogOptimalTransport,
     SuperPointMatching,
     pairwise_sq_distance,
@@ -146,7 +146,7 @@ def test_sinkhorn_gradients_are_finite_with_padding():
 def test_scaling_sinkhorn_of_the_export_equals_the_log_domain_loop(monkeypatch, scale):
     """The exported graph runs Sinkhorn in the scaling domain; its log assignment must be the
     log-domain one, padded entries included, over score spans up to about 50."""
-    import export.nn.matching as matching
+    import amr.export.nn.matching as matching
 
     scores, src_masks, tgt_masks = padded_problem(4)
     scores = scores * scale

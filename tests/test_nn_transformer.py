@@ -11,22 +11,22 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export.nn.attention import (  # noqa: E402
+from amr.export.nn.attention import (  # noqa: E402
     MASK_VALUE,
     MultiHeadAttention,
     RPEMultiHeadAttention,
     RPETransformerLayer,
     TransformerLayer,
 )
-from export.nn.config import TransformerConfig  # noqa: E402
-from export.nn.embedding import GeometricStructureEmbedding  # noqa: E402
-from export.nn.transformer import (  # noqa: E402
+from amr.export.nn.config import TransformerConfig  # noqa: E402
+from amr.export.nn.embedding import GeometricStructureEmbedding  # noqa: E402
+from amr.export.nn.transformer import (  # noqa: E402
     BLOCK_KINDS,
     GeometricTransformer,
     TransformerBlock,
     register_block_kind,
 )
-from service.geometry.structure import sinusoids  # noqa: E402
+from amr.geometry.structure import sinusoids  # noqa: E402
 
 torch.set_num_threads(1)
 

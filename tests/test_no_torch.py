@@ -18,14 +18,14 @@ PROBE = textwrap.dedent(
             return None
 
     sys.meta_path.insert(0, BlockTorch())
-    import service
-    for module in pkgutil.walk_packages(service.__path__, "service."):
+    import amr
+    for module in pkgutil.walk_packages(amr.__path__, "amr."):
         importlib.import_module(module.name)
 
     import numpy as np
-    from service.cli import main
-    from service.geometry import PyramidConfig, build_pyramid, grid_subsample, random_transform
-    from service.evaluation.methods import available_methods
+    from amr.cli import main
+    from amr.geometry import PyramidConfig, build_pyramid, grid_subsample, random_transform
+    from amr.evaluation.methods import available_methods
 
     rng = np.random.default_rng(0)
     points = grid_subsample(rng.uniform(0, 1, (2000, 3)), 0.05)

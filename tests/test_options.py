@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from service.errors import AmrError, OptionsError
-from service.evaluation.methods import MethodOptions, build_method
-from service.geometry import NotRigidError, check_rigid, make_transform, random_rotation
-from service.options import RegistrationOptions
+from amr.errors import AmrError, OptionsError
+from amr.evaluation.methods import MethodOptions, build_method
+from amr.geometry import NotRigidError, check_rigid, make_transform, random_rotation
+from amr.options import RegistrationOptions
 
 
 def test_options_are_validated_once_with_every_problem_named():
@@ -98,7 +98,7 @@ def test_the_cli_reads_options_from_a_file_and_flags_win(tmp_path):
     example = Path(__file__).resolve().parents[1] / "examples" / "bunny"
     config = tmp_path / "options.yaml"
     config.write_text("steps: 2\nhypotheses: 1\nvoxel_size: 0.002\n")
-    command = [sys.executable, "-m", "service.cli", "register", str(example / "source.npy"),
+    command = [sys.executable, "-m", "amr.cli", "register", str(example / "source.npy"),
                str(example / "target.npy"), "--config", str(config)]
     done = subprocess.run([*command, "--steps", "1"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr

@@ -1,4 +1,4 @@
-"""Evaluation pair sets: pairs.json, 3DMatch and KITTI layouts (service.io.pairsets)."""
+"""Evaluation pair sets: pairs.json, 3DMatch and KITTI layouts (amr.io.pairsets)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from conftest import SHARED_DATA, requires_shared
 from scipy.spatial import cKDTree
 
-from service.io import (
+from amr.io import (
     CONVENTION,
     Pair,
     kitti_distance_pairs,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from service.batch.posegraph import (
+from amr.batch.posegraph import (
     Edge,
     candidate_edges,
     chained_poses,
@@ -13,7 +13,7 @@ from service.batch.posegraph import (
     trajectory_kitti,
     trajectory_tum,
 )
-from service.geometry import apply, invert, make_transform, random_rotation, rotation_error_deg
+from amr.geometry import apply, invert, make_transform, random_rotation, rotation_error_deg
 
 pytest.importorskip("open3d")
 

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.geometry import relative_rotation_error, relative_translation_error
-from service.io.errors import InvalidPointCloudError
-from service.runtime.bundle import DEFAULT_BUNDLE, load_manifest
-from service.runtime.runtime import RegistrationOptions, Runtime
-from service.runtime.scale import ScaleError
+from amr.geometry import relative_rotation_error, relative_translation_error
+from amr.io.errors import InvalidPointCloudError
+from amr.runtime.bundle import DEFAULT_BUNDLE, load_manifest
+from amr.runtime.runtime import RegistrationOptions, Runtime
+from amr.runtime.scale import ScaleError
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -123,8 +123,8 @@ def test_a_cloud_above_the_superpoint_cap_is_registered_within_the_memory_bound(
     script.write_text(
         "import json, resource, sys\n"
         "import numpy as np\n"
-        "from service.runtime.runtime import Runtime\n"
-        "from service.geometry import relative_rotation_error\n"
+        "from amr.runtime.runtime import Runtime\n"
+        "from amr.geometry import relative_rotation_error\n"
         f"folder = {str(EXAMPLES / 'synth_room')!r}\n"
         "src, tgt = np.load(folder + '/source.npy'), np.load(folder + '/target.npy')\n"
         "truth = np.loadtxt(folder + '/T_target_source.txt')\n"
@@ -158,8 +158,8 @@ def test_the_verdict_reaches_the_cli_json_and_the_batch_summary(tmp_path):
     import json
     import shutil
 
-    from service.cli import main
-    from service.runtime.batch import run_batch
+    from amr.cli import main
+    from amr.runtime.batch import run_batch
 
     folder = EXAMPLES / "bunny_flip"
     out = tmp_path / "result.json"
@@ -202,7 +202,7 @@ def test_the_shipped_pairs_overlap_and_early_stop_are_pinned(runtime):
     rule shows: the steps move 0.63 and then 0.05 deg, and the 0.25 deg tolerance stops after two."""
     import dataclasses
 
-    from service.runtime.chain import run_chain
+    from amr.runtime.chain import run_chain
 
     src, tgt, _ = load_example("synth_room")
     result = runtime.register(src, tgt, RegistrationOptions(hypotheses=1))

@@ -14,20 +14,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.data.synth import cli
-from export.data.synth.config import (
+from amr.export.data.synth import cli
+from amr.export.data.synth.config import (
     FragmentConfig,
     PairConfig,
     SensorConfig,
     SynthConfig,
     TrajectoryConfig,
 )
-from export.data.synth.generate import generate_pair_set, scene_fragments
-from export.data.synth.pairs import OverlapBins, relative_transform
-from export.data.synth.scene import build_scene
-from export.data.synth.seeds import SPLIT_CODES, scene_id, scene_key, scene_streams
-from service.geometry import make_transform, overlap_ratio
-from service.io.pairsets import load_pair_set
+from amr.export.data.synth.generate import generate_pair_set, scene_fragments
+from amr.export.data.synth.pairs import OverlapBins, relative_transform
+from amr.export.data.synth.scene import build_scene
+from amr.export.data.synth.seeds import SPLIT_CODES, scene_id, scene_key, scene_streams
+from amr.geometry import make_transform, overlap_ratio
+from amr.io.pairsets import load_pair_set
 
 SMALL = SynthConfig(
     sensor=SensorConfig(width=80, height=60),
@@ -170,6 +170,6 @@ def test_cli_refuses_bad_requests(tmp_path, capsys):
 
 def test_generator_does_not_import_torch():
     code = ("import sys, export; before = 'torch' in sys.modules; "
-            "import export.data.synth.generate, export.data.synth.cli; "
+            "import amr.export.data.synth.generate, amr.export.data.synth.cli; "
             "assert before or 'torch' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])

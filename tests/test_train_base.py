@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from tiny import make_tiny_pair_set, tiny_config
 
-from export.data.samples import PairSampleSource
-from export.networks import TorchStepNetworks
-from export.train.base import BaseTrainer
-from export.train.config import ExperimentConfig
-from service.geometry import apply
-from service.runtime.chain import ChainConfig, register_pair
+from amr.export.data.samples import PairSampleSource
+from amr.export.networks import TorchStepNetworks
+from amr.export.train.base import BaseTrainer
+from amr.export.train.config import ExperimentConfig
+from amr.geometry import apply
+from amr.runtime.chain import ChainConfig, register_pair
 
 
 @pytest.fixture
@@ -84,7 +84,7 @@ def test_config_round_trips_through_json():
 
 
 def test_amr_base_method_runs_a_checkpoint_through_the_registry(tiny_pair_set, tmp_path):
-    from service.evaluation.methods import MethodOptions, available_methods, build_method
+    from amr.evaluation.methods import MethodOptions, available_methods, build_method
 
     assert "amr-base" in available_methods()
     trainer = BaseTrainer(tiny_config(), tiny_pair_set, None, tmp_path / "run")
@@ -98,9 +98,9 @@ def test_amr_base_method_runs_a_checkpoint_through_the_registry(tiny_pair_set, t
 
 
 def test_ground_truth_match_ratios_separate_the_truth_from_a_wrong_transform(tiny_pair_set):
-    from export.train.validation import ground_truth_match_ratios
-    from service.geometry import Correspondences, node_correspondences, prepare_cloud
-    from service.geometry.frames import ScaledFrame, transform_to_model_units
+    from amr.export.train.validation import ground_truth_match_ratios
+    from amr.geometry import Correspondences, node_correspondences, prepare_cloud
+    from amr.geometry.frames import ScaledFrame, transform_to_model_units
 
     config = tiny_config().with_neighbor_limits((30, 30, 30))
     pair = tiny_pair_set.pairs[0]
@@ -139,7 +139,7 @@ def test_optim_override_on_resume_changes_the_learning_rate_and_is_logged(tiny_p
 
 
 def test_parameter_order_is_backbone_first_as_checkpoints_expect():
-    from export.nn.model import RegistrationModel
+    from amr.export.nn.model import RegistrationModel
 
     names = [name for name, _ in RegistrationModel(tiny_config().model).named_parameters()]
     assert names[0].startswith("backbone.") and names[-1].startswith("optimal_transport.")

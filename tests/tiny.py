@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 from conftest import structured_cloud
 
-from export.data.samples import AugmentConfig
-from export.nn.config import BackboneConfig, MatchingConfig, ModelConfig, TransformerConfig
-from export.train.config import ExperimentConfig, OptimConfig
-from service.geometry import PreprocessConfig, apply, invert, random_transform
-from service.io.pairsets import load_pair_set, save_cloud_npy, write_pair_set
+from amr.export.data.samples import AugmentConfig
+from amr.export.nn.config import BackboneConfig, MatchingConfig, ModelConfig, TransformerConfig
+from amr.export.train.config import ExperimentConfig, OptimConfig
+from amr.geometry import PreprocessConfig, apply, invert, random_transform
+from amr.io.pairsets import load_pair_set, save_cloud_npy, write_pair_set
 
 
 def tiny_config(**optim) -> ExperimentConfig:
@@ -49,9 +49,9 @@ def build_tiny_bundle(root: Path, num_steps: int = 2):
     Returns a namespace with dir (the bundle), pair_set, base_path and steps (the step folder).
     Real graphs of the real code, small enough to build in about a minute.
     """
-    from export.bundle import export_bundle
-    from export.train.base import BaseTrainer
-    from service.cli import main
+    from amr.cli import main
+    from amr.export.bundle import export_bundle
+    from amr.export.train.base import BaseTrainer
 
     root = Path(root)
     pair_set = make_tiny_pair_set(root / "pairs", np.random.default_rng(1234))

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry import (
+from amr.geometry import (
     NodeCorrespondences,
     PreparedCloud,
     PreprocessConfig,
@@ -22,7 +22,7 @@ from service.geometry import (
     prepare_cloud,
     random_rotation,
 )
-from service.io.pairsets import Pair, PairSet
+from amr.io.pairsets import Pair, PairSet
 
 
 @dataclass(frozen=True)

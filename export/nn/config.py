@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 
 @dataclass(frozen=True)
 class BackboneConfig:
-    """KPConv-FPN over a `service.geometry.Pyramid` of `num_stages` stages.
+    """KPConv-FPN over a `amr.geometry.Pyramid` of `num_stages` stages.
 
     Stage i runs at voxel_size * 2**i; kernel radius and sigma at stage i are
     (radius_factor, sigma_factor) * voxel_size * 2**i, as GeoTransformer

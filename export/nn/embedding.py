@@ -1,5 +1,5 @@
 """Geometric structure embedding of the superpoints of one cloud (GeoTransformer, section 3.2):
-the learned projections over the weight-free geometry of `service.geometry.structure`.
+the learned projections over the weight-free geometry of `amr.geometry.structure`.
 
     r_ij = proj_d(sin(d_ij / sigma_d)) + reduce_k proj_a(sin(angle_ijk / sigma_a))
 
@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from service.geometry.structure import (
+from amr.geometry.structure import (
     StructureConfig,
     sinusoids,
     structure_codes,
@@ -58,7 +58,7 @@ def _points_array(points: Tensor) -> np.ndarray:
 class LinearPositionEmbedding:
     """A structure embedding kept in factored form: r_ij = weight @ codes_ij + bias.
 
-    codes: (N, M, c) weight-free codes (`service.geometry.structure.structure_codes`);
+    codes: (N, M, c) weight-free codes (`amr.geometry.structure.structure_codes`);
     weight: (d, c); bias: (d,). Attention folds `weight` into its queries, so the (N, M, d)
     embedding is never built, and the codes, which depend on the geometry alone, can be
     computed once per scan and shared by every model that reads them.
@@ -161,7 +161,7 @@ class GeometricStructureEmbedding(nn.Module):
 
     def codes(self, points: Tensor, row_indices: Tensor | None = None) -> Tensor:
         """(N, 3) superpoints -> (R, N, 2 s + 1) weight-free codes of the rows row_indices (R,)
-        long (default all), "mean" reduction only; see `service.geometry.structure`."""
+        long (default all), "mean" reduction only; see `amr.geometry.structure`."""
         if not self.linear:
             raise ValueError("only the mean reduction is linear in its codes")
         rows = None if row_indices is None else row_indices.detach().cpu().numpy()

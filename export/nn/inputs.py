@@ -1,4 +1,4 @@
-"""Torch view of one cloud's `service.geometry.Pyramid`: the index arrays the backbone reads."""
+"""Torch view of one cloud's `amr.geometry.Pyramid`: the index arrays the backbone reads."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from service.geometry import Pyramid
+from amr.geometry import Pyramid
 
 
 def _as_tensor(array: np.ndarray, dtype: np.dtype) -> Tensor:

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from service.geometry import Patches, PreparedCloud
+from amr.geometry import Patches, PreparedCloud
 
 from .backbone import KPConvFPN
 from .config import ModelConfig

@@ -174,7 +174,7 @@ class GeometricTransformer(nn.Module):
             one-way attention options, step conditioning).
         one_way: overrides config.one_way when given (must be in ONE_WAY_KINDS).
         embedding_chunk_size: rows per chunk of the angular embedding (None: unchunked); see
-            `export.nn.embedding` for the memory formula.
+            `amr.export.nn.embedding` for the memory formula.
     """
 
     def __init__(

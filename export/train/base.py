@@ -7,13 +7,13 @@ from pathlib import Path
 
 import torch
 
-from service.geometry import (
+from amr.geometry import (
     LGRConfig,
     calibrate_neighbor_limits,
     voxelise,
 )
-from service.io.pairsets import PairSet, load_pair_set, load_pair_sets
-from service.runtime.chain import ChainConfig, encode_cloud
+from amr.io.pairsets import PairSet, load_pair_set, load_pair_sets
+from amr.runtime.chain import ChainConfig, encode_cloud
 
 from ..data.samples import PairSampleSource, TrainingSample
 from ..networks import TorchStepNetworks

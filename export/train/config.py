@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from service.geometry import PreprocessConfig
+from amr.geometry import PreprocessConfig
 
 from ..data.samples import AugmentConfig
 from ..nn.config import ModelConfig

@@ -26,7 +26,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from service.geometry import compose, interpolate_transform, make_transform, rotation_error_deg
+from amr.geometry import compose, interpolate_transform, make_transform, rotation_error_deg
 
 DEGRADATION_KINDS = ("slerp", "noise", "prior")
 LEVEL_SCHEDULES = ("groups", "fixed")

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from service.geometry import NodeCorrespondences
+from amr.geometry import NodeCorrespondences
 
 CHECKPOINT_NAME = "latest.pt"
 

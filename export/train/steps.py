@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from service.geometry import (
+from amr.geometry import (
     LGRConfig,
     NodeCorrespondences,
     PreprocessConfig,
@@ -31,11 +31,11 @@ from service.geometry import (
     node_correspondences,
     patch_anchor_mask,
 )
-from service.geometry.frames import transform_to_model_units
-from service.io import write_atomically
-from service.io.pairsets import Pair, PairSet, load_pair_set, load_pair_sets
-from service.runtime.bundle import sha256_of
-from service.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, run_chain
+from amr.geometry.frames import transform_to_model_units
+from amr.io import write_atomically
+from amr.io.pairsets import Pair, PairSet, load_pair_set, load_pair_sets
+from amr.runtime.bundle import sha256_of
+from amr.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, run_chain
 
 from ..networks import TorchStepNetworks, head_inputs, step_index_for
 from ..nn.config import ModelConfig

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry import (
+from amr.geometry import (
     Correspondences,
     Patches,
     apply,
@@ -17,9 +17,9 @@ from service.geometry import (
     relative_rotation_error,
     relative_translation_error,
 )
-from service.geometry.frames import transform_to_data_units, transform_to_model_units
-from service.io.pairsets import Pair
-from service.runtime.chain import ChainConfig, EncodedCloud, StepNetworks, register_step
+from amr.geometry.frames import transform_to_data_units, transform_to_model_units
+from amr.io.pairsets import Pair
+from amr.runtime.chain import ChainConfig, EncodedCloud, StepNetworks, register_step
 
 # RMSE below which a registration counts as a success in the training log (3DMatch's 0.2 m).
 SUCCESS_RMSE = 0.2

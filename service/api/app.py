@@ -2,7 +2,7 @@
 metadata, Prometheus metrics.
 
 `create_app()` reads its settings from the environment (see settings.py); uvicorn runs it as a
-factory: `uvicorn --factory service.api.app:create_app`, or `amr serve`.
+factory: `uvicorn --factory amr.api.app:create_app`, or `amr serve`.
 """
 
 from __future__ import annotations
@@ -20,10 +20,9 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 from pydantic.json_schema import models_json_schema
 
-from service import __version__
-from service.io import SUPPORTED_FORMATS, camera_from_text
-from service.io.errors import PointCloudError
-from service.runtime.runtime import RegistrationOptions, Runtime
+from amr import __version__
+from amr.io import SUPPORTED_FORMATS, camera_from_text
+from amr.runtime.runtime import RegistrationOptions, Runtime
 
 from .errors import ApiError, install_error_handlers, request_id_of
 from .examples import (
@@ -241,17 +240,7 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
                          decode: Callable[[], tuple[np.ndarray, np.ndarray, RegistrationOptions]]) -> dict:
         # From the request's arrival, so server_s includes reading and parsing the body.
         started = request.scope.get(STARTED_KEY, time.perf_counter())
-        try:
-            result, src, tgt, stage_timings = await state.register(decode)
-        except PointCloudError:
-            raise
-        except ValueError as exc:
-            # Options were checked above, so what the computation refuses is the data itself.
-            raise ApiError(422, "registration_failed", f"these clouds cannot be registered ({exc}); check "
-                                                       "their units (voxel_size or unit_scale) and extent") from exc
-        if not np.all(np.isfinite(result.transform)):
-            raise ApiError(422, "registration_failed", "the registration gave a non-finite transform; check "
-                                                       "the clouds' units (voxel_size or unit_scale)")
+        result, src, tgt, stage_timings = await state.register(decode)
         payload = result.to_dict()
         payload["timings"] = {**stage_timings, **payload["timings"], "server_s": time.perf_counter() - started}
         payload["num_points"] = {"source": len(src), "target": len(tgt)}

@@ -1,8 +1,10 @@
 """Every error the API returns has one shape: `{"error": {"code", "message", "request_id"}}`
 (plus `details` for request validation), with the request id also in `X-Request-ID`.
 
-Point cloud errors carry their own code and status (service.io.errors); the handlers here map
-FastAPI's and Starlette's own errors onto the same shape, so no input yields a bare 500.
+The package's own errors (`amr.errors.AmrError` and its subclasses) carry a stable `code`; their
+HTTP status is decided here alone (STATUS_BY_ERROR). FastAPI's and Starlette's errors get the same
+shape. Anything else is a bug: the request middleware answers it with a 500 `internal_error` and
+the request id (the traceback goes to the log under it), never advice about the client's data.
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.io.errors import PointCloudError
+from amr.errors import AmrError, BundleError, InputError, OptionsError, RegistrationError
+from amr.io.errors import UnsupportedFormatError
 
 log = logging.getLogger("amr.api")
 
@@ -30,6 +33,19 @@ CODES_BY_STATUS = {
     408: "body_timeout", 413: "payload_too_large", 415: "unsupported_media_type", 422: "invalid_request",
     503: "unavailable", 504: "timeout",
 }
+
+
+# The status of each kind of package error, by its nearest class (see status_of).
+STATUS_BY_ERROR: dict[type[AmrError], int] = {
+    UnsupportedFormatError: 415, InputError: 422, OptionsError: 422, RegistrationError: 422, BundleError: 503,
+}
+
+
+def status_of(error: AmrError) -> int:
+    for kind in type(error).__mro__:
+        if kind in STATUS_BY_ERROR:
+            return STATUS_BY_ERROR[kind]
+    return 500  # an AmrError of no known kind is a bug of this table
 
 
 class InvalidJsonBody(Exception):
@@ -105,9 +121,9 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
         return error_response(request, exc.status, exc.code, exc.message, exc.headers)
 
-    @app.exception_handler(PointCloudError)
-    async def _point_cloud_error(request: Request, exc: PointCloudError) -> JSONResponse:
-        return error_response(request, exc.http_status, exc.code, str(exc))
+    @app.exception_handler(AmrError)
+    async def _amr_error(request: Request, exc: AmrError) -> JSONResponse:
+        return error_response(request, status_of(exc), exc.code, str(exc))
 
     @app.exception_handler(InvalidJsonBody)
     async def _invalid_json(request: Request, exc: InvalidJsonBody) -> JSONResponse:
@@ -135,8 +151,3 @@ def install_error_handlers(app: FastAPI) -> None:
         elif exc.status_code == 405:
             message = f"{request.method} is not allowed on {request.url.path}"
         return error_response(request, exc.status_code, code, message, headers=getattr(exc, "headers", None))
-
-    @app.exception_handler(ValueError)
-    async def _value_error(request: Request, exc: ValueError) -> JSONResponse:
-        # The runtime raises ValueError for options it refuses (steps, for one).
-        return error_response(request, 422, "invalid_options", str(exc))

@@ -1,7 +1,7 @@
-"""From request payloads to validated (N, 3) float64 point arrays, through service.io.
+"""From request payloads to validated (N, 3) float64 point arrays, through amr.io.
 
 JSON clouds come as rows or as base64 of little-endian float32/float64 with a shape; uploads
-are files decoded by their extension (or an explicit format). Validation is service.io's
+are files decoded by their extension (or an explicit format). Validation is amr.io's
 `validate_points`, under the server's limits.
 
 A JSON body is read as a stream of parser events (ijson, on yajl), never as one Python
@@ -25,15 +25,15 @@ import numpy as np
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
-from service.io import (
+from amr.io import (
     DepthCamera,
     decode_point_cloud,
     format_from_path,
     normalize_format,
     validate_points,
 )
-from service.io.errors import InvalidPointCloudError, PointCloudDecodeError
-from service.options import RegistrationOptions
+from amr.io.errors import InvalidPointCloudError, PointCloudDecodeError
+from amr.options import RegistrationOptions
 
 from .errors import InvalidJsonBody
 from .schemas import EncodedPoints, RegisterRequest
@@ -225,7 +225,7 @@ def _first_line(error: Exception) -> str:
 
 def points_from_upload(data: bytes, filename: str | None, file_format: str | None, name: str,
                        limits: CloudLimits, camera: DepthCamera | None = None) -> np.ndarray:
-    """An uploaded file (any format of service.io) as validated (N, 3) float64 in its units.
+    """An uploaded file (any format of amr.io) as validated (N, 3) float64 in its units.
 
     file_format: overrides the format the file name's extension gives. camera: the intrinsics
     and depth scale of a depth image (its points come out in metres).

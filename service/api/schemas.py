@@ -16,8 +16,8 @@ from pydantic import (
     field_validator,
 )
 
-from service.geometry.transforms import check_rigid
-from service.options import Matrix4, RegistrationOptions
+from amr.geometry.transforms import check_rigid
+from amr.options import Matrix4, RegistrationOptions
 
 CONVENTION = ("row-major 4x4 that maps source points into the target frame: p_target = R @ p_source + t, "
               "translation in the clouds' units")

@@ -15,8 +15,8 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 from .errors import error_content
 from .settings import ApiSettings
 
-APP_FACTORY = "service.api.app:create_app"
-HTTP_PROTOCOL = "service.api.server:JsonErrorH11Protocol"
+APP_FACTORY = "amr.api.app:create_app"
+HTTP_PROTOCOL = "amr.api.server:JsonErrorH11Protocol"
 
 
 class JsonErrorH11Protocol(H11Protocol):

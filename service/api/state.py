@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from service.io.errors import PointCloudError
-from service.runtime.bundle import BundleError
-from service.runtime.runtime import RegistrationOptions, RegistrationResult, Runtime
+from amr.io.errors import PointCloudError
+from amr.runtime.bundle import BundleError
+from amr.runtime.runtime import RegistrationOptions, RegistrationResult, Runtime
 
 from .errors import ApiError
 from .metrics import ApiMetrics
@@ -118,18 +118,7 @@ class ModelState:
 
     def check_options(self, options: RegistrationOptions) -> None:
         """Refuses, before any work, options this bundle or this installation cannot honour."""
-        manifest = self.require_runtime().manifest
-        if options.steps is not None:
-            try:
-                manifest.schedule(options.steps)
-            except ValueError as exc:  # it names the bundle's number of step models
-                raise ApiError(422, "invalid_options", str(exc)) from None
-        if options.refine == "gicp":
-            from service.baselines.classical import GICP_AVAILABLE
-
-            if not GICP_AVAILABLE:
-                raise ApiError(422, "invalid_options", "refine 'gicp' needs small_gicp, which this server "
-                                                       "does not have; use refine 'icp'")
+        self.require_runtime().check_options(options)  # OptionsError: a 422 invalid_options
 
     # registration slots
 

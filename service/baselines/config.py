@@ -191,7 +191,7 @@ class ClassicalConfig:
 
     @classmethod
     def from_options(cls, options: Any) -> ClassicalConfig:
-        """From a `service.evaluation.methods.MethodOptions`-like object.
+        """From a `amr.evaluation.methods.MethodOptions`-like object.
 
         Takes `voxel_size` and `seed`, then any key of `options.extra` that names a
         field of this config (for example `feature_radius_factor`); other extra keys

@@ -8,7 +8,7 @@ encoding a file of its cache, as in any batch):
 2. loop-closure candidates: the `loop_candidates` scans most similar to each scan outside its
    window, by a descriptor pooled from its cached encoding, are registered too;
 3. the pose graph over the trusted edges is optimised with a line process, which prunes the
-   edges that disagree with the rest (service.batch.posegraph);
+   edges that disagree with the rest (amr.batch.posegraph);
 4. OUTDIR gets poses.json, trajectory.kitti.txt, trajectory.tum.txt, edges.jsonl and map.ply.
 
 Scans no kept edge connects to scan 0 are listed as unconnected, never placed by a guess.
@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import OptionsError
 from ..geometry import apply, grid_subsample
 from ..io import DepthCamera, read_point_cloud, write_atomically, write_point_cloud
-from ..options import RegistrationOptions
+from ..options import RegistrationOptions, missing_library
 from ..runtime.batch import (
     PlannedPair,
     discover_scans,
@@ -89,6 +89,9 @@ def run_map(scan_dir: Path, map_dir: Path, bundle: Path | str | None = None,
     """Registers the candidate edges of the scans in scan_dir and writes their optimised map to
     map_dir (see the module docstring); a rerun resumes from what map_dir holds."""
     start = time.perf_counter()
+    missing = missing_library("open3d", "classical", "amr batch --map (its pose graph)")
+    if missing is not None:
+        raise OptionsError(missing)
     map_dir = Path(map_dir)
     if map_dir.resolve() == Path(scan_dir).resolve():
         raise OptionsError("write the map outside the scan folder: a rerun would take map.ply for a scan")

@@ -85,7 +85,7 @@ _PLUGINS_LOADED = False
 def _load_builtin_methods() -> None:
     """Imports the built-in methods and the `amr.methods` entry points (the torch models of export/).
 
-    Lazy, so `import service` stays light; a plugin that fails to import is
+    Lazy, so `import amr` stays light; a plugin that fails to import is
     listed with the reason instead of breaking the registry.
     """
     global _PLUGINS_LOADED

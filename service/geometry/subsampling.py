@@ -4,6 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from amr.errors import RegistrationError
+
+# Voxel coordinates must stay well inside int64 (the cast wraps silently above 2**63).
+MAX_VOXEL_COORDINATE = 2.0**62
+
+
+class GridRangeError(RegistrationError):
+    """The points span more voxels than a 64-bit grid coordinate can count: finite coordinates,
+    but far too large (or a voxel far too small) for any grid."""
+
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Integer voxel coordinates (N, 3) int64 of points (N, 3) on a grid anchored at floor(min / voxel)."""
@@ -11,7 +21,11 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
     points = np.asarray(points, dtype=np.float64)
     origin = np.floor(points.min(axis=0) / voxel_size) * voxel_size
-    return np.floor((points - origin) / voxel_size).astype(np.int64)
+    cells = np.floor((points - origin) / voxel_size)
+    if not np.all(cells < MAX_VOXEL_COORDINATE):
+        raise GridRangeError(f"these clouds cannot be registered: they span {float(np.max(cells)):.3g} voxels of "
+                             f"{voxel_size:.3g}, beyond any grid; check their units (voxel_size or unit_scale)")
+    return cells.astype(np.int64)
 
 
 def grid_subsample(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from service.errors import AmrError
+from amr.errors import AmrError
 
 
 def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Point cloud I/O without torch: file formats, validation and evaluation pair sets.
 
 Readers return (N, 3) float64 arrays in the file's unit; errors derive from
-`PointCloudError` and carry an API `code` and `http_status`.
+`PointCloudError` (an `amr.errors.InputError`) and carry a stable `code`.
 """
 
 from .clouds import (

@@ -1,4 +1,4 @@
-"""Reading and writing point clouds by file type: the entry points of service.io.
+"""Reading and writing point clouds by file type: the entry points of amr.io.
 
 All readers return (N, 3) float64 arrays in the file's own unit and frame (the service
 rescales later, see ARCHITECTURE.md), validated by `validate_points`. Depth images are the

@@ -1,7 +1,7 @@
 """Decompression of the codecs the readers meet.
 
 LZF (PCD's binary_compressed) goes through python-lzf, liblzf's own C code (the library PCL
-writes with), measured 35x faster than the pure-Python decoder of service.io.pcd. python-lzf
+writes with), measured 35x faster than the pure-Python decoder of amr.io.pcd. python-lzf
 ships no wheels (pip compiles it, which needs a C compiler), so it is in the optional `formats`
 extra rather than a core dependency; without it the pure-Python decoder reads the same files.
 """

@@ -1,42 +1,38 @@
 """Errors raised while reading and checking point clouds.
 
-Each error carries a stable machine-readable `code` and the HTTP status the
-API should answer with, so the web layer can map any of them to a response
-without a lookup table of its own. They derive from ValueError so callers
-that only know "bad input" can still catch them in one place.
+They are `amr.errors.InputError`s with a stable machine-readable `code`; the
+HTTP status each kind gets is the API's business (amr/api/errors.py). Like every
+InputError they are ValueErrors too, so callers that only know "bad input" can
+still catch them in one place.
 """
 
 from __future__ import annotations
 
-from service.errors import InputError
+from amr.errors import InputError
 
 
 class PointCloudError(InputError):
     """Base class: the input is not a usable point cloud."""
 
     code: str = "point_cloud_error"
-    http_status: int = 400
 
 
 class UnsupportedFormatError(PointCloudError):
     """The file type or a variant of it (encoding, layout) is not supported."""
 
     code = "unsupported_format"
-    http_status = 415
 
 
 class PointCloudDecodeError(PointCloudError):
     """The file claims a supported format but is corrupt or truncated."""
 
     code = "decode_error"
-    http_status = 422
 
 
 class InvalidPointCloudError(PointCloudError):
     """The file decoded, but the points are unusable (NaN, too few, degenerate...)."""
 
     code = "invalid_point_cloud"
-    http_status = 422
 
 
 class PairSetError(InputError):
@@ -49,14 +45,12 @@ class FormatLibraryMissingError(UnsupportedFormatError):
     """The format is read through an optional library that is not installed here."""
 
     code = "format_library_missing"
-    http_status = 415
 
 
 class DepthCameraError(PointCloudError):
     """A depth image cannot be turned into points: intrinsics or depth scale missing or invalid."""
 
     code = "invalid_depth_camera"
-    http_status = 422
 
 
 class MissingIntrinsicsError(DepthCameraError):

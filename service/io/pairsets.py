@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from service.geometry.transforms import NotRigidError, check_rigid
+from amr.geometry.transforms import NotRigidError, check_rigid
 
 from .clouds import read_point_cloud, read_velodyne_bin
 from .errors import PairSetError
@@ -196,7 +196,7 @@ def _pair_from_entry(entry: Any, index: int, root: Path, where: Path) -> Pair:
 
 def check_transform(matrix: Any, where: str) -> np.ndarray:
     """Returns a pair's `T_target_source` as a (4, 4) float64 rigid transform (see
-    `service.geometry.check_rigid`), or PairSetError saying where it is wrong."""
+    `amr.geometry.check_rigid`), or PairSetError saying where it is wrong."""
     try:
         return check_rigid(matrix, f"{where}: T_target_source")
     except NotRigidError as exc:

@@ -1,6 +1,6 @@
 """PCD (Point Cloud Library) reading and writing: numpy, and python-lzf for LZF where installed.
 
-Reads DATA ascii, binary and binary_compressed (LZF, see service.io.compression), any
+Reads DATA ascii, binary and binary_compressed (LZF, see amr.io.compression), any
 field layout: x, y, z are picked out of FIELDS wherever they are, other
 fields (intensity, rgb, padding "_") are skipped.
 

@@ -44,9 +44,9 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
-from service.errors import InputError, OptionsError
-from service.geometry import apply, grid_subsample, invert
-from service.io import (
+from amr.errors import InputError, OptionsError
+from amr.geometry import apply, grid_subsample, invert
+from amr.io import (
     SUPPORTED_FORMATS,
     DepthCamera,
     MissingIntrinsicsError,
@@ -458,7 +458,7 @@ class BatchSummary:
 def batch_scale(runtime: Runtime, options: RegistrationOptions, scan_by_name: dict[str, Path],
                 plan: list[PlannedPair], camera: DepthCamera | None = None) -> ScaleChoice:
     """One voxel for the whole folder (each scan is encoded once and reused in every pair): the
-    scale the runtime chooses for the first planned pair (see service.runtime.scale)."""
+    scale the runtime chooses for the first planned pair (see amr.runtime.scale)."""
     if not plan:
         return ScaleChoice(options.voxel_size or runtime.manifest.reference_voxel, "given", (0, 0))
     limits = runtime.manifest.limits

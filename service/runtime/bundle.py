@@ -25,23 +25,25 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from service.errors import BundleError, OptionsError
-from service.geometry import LGRConfig, PreprocessConfig
-from service.geometry.structure import StructureConfig
-from service.options import MAX_STEPS
+from amr.errors import BundleError, OptionsError
+from amr.geometry import LGRConfig, PreprocessConfig
+from amr.geometry.structure import StructureConfig
+from amr.options import MAX_STEPS
 
+from .. import models as _shipped_models
 from .chain import ChainConfig
 
 # 2: the heads read the structure-embedding codes (codes.onnx, once per cloud) instead of
 # recomputing them from points_c in every step.
-# 3: the codes come from numpy (service.geometry.structure, settings under "structure"), about
+# 3: the codes come from numpy (amr.geometry.structure, settings under "structure"), about
 # 4x faster than codes.onnx; the graph is gone.
 FORMAT_VERSION = 3
 MANIFEST_NAME = "manifest.json"
 # sha256 of every file of the bundle, the manifest included (sha256sum's format), rewritten with
 # the manifest: an edited manifest (limits, chain settings) is refused like an edited graph
 CHECKSUMS_NAME = "bundle.sha256"
-DEFAULT_BUNDLE = Path(__file__).resolve().parents[2] / "models" / "indoor"
+# The shipped bundle: package data of amr.models (the checkout's models/ in an editable install).
+DEFAULT_BUNDLE = Path(_shipped_models.__file__).resolve().parent / "indoor"
 
 
 def sha256_of(path: Path) -> str:
@@ -183,7 +185,7 @@ def verify_seal(directory: Path) -> None:
     path = Path(directory) / CHECKSUMS_NAME
     if not path.is_file():
         raise BundleError(f"no {CHECKSUMS_NAME} in {directory}: the bundle is not sealed; re-export it, or seal it "
-                          "with `python -c \"from service.runtime.bundle import seal_bundle; seal_bundle('DIR')\"` "
+                          "with `python -c \"from amr.runtime.bundle import seal_bundle; seal_bundle('DIR')\"` "
                           "if its files are known good")
     entries = {}
     for line in path.read_text().splitlines():

@@ -6,7 +6,7 @@ models of export/ (validation, evaluation, parity) and the ONNX graphs of a bund
 written once, here.
 
 Units: the chain works in model units (each cloud centred on its centroid and scaled by
-reference_voxel / voxel_size, see `service.geometry.frames`); what it returns is in the
+reference_voxel / voxel_size, see `amr.geometry.frames`); what it returns is in the
 caller's units.
 """
 
@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.geometry import (
+from amr.geometry import (
     Correspondences,
     LGRConfig,
     LGRResult,
@@ -36,13 +36,13 @@ from service.geometry import (
     prepare_cloud,
     rotation_error_deg,
 )
-from service.geometry.frames import (
+from amr.geometry.frames import (
     REFERENCE_VOXEL,
     ScaledFrame,
     transform_to_data_units,
     transform_to_model_units,
 )
-from service.geometry.structure import StructureConfig, structure_codes
+from amr.geometry.structure import StructureConfig, structure_codes
 
 
 @dataclass

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from service.errors import OptionsError
-from service.geometry.frames import transform_to_model_units
-from service.options import MAX_HYPOTHESES
+from amr.errors import OptionsError
+from amr.geometry.frames import transform_to_model_units
+from amr.options import MAX_HYPOTHESES
 
 from .chain import (
     ChainConfig,

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from service.geometry import PreparedCloud
+from amr.geometry import PreparedCloud
 
 from .bundle import BundleError, Manifest
 from .chain import EncodedCloud, PatchMatches, cloud_structure_codes, precompute_structure_codes

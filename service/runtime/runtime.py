@@ -16,11 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import OptionsError
-from service.geometry import matrix_to_quaternion
-from service.io.errors import InvalidPointCloudError
-from service.io.validate import validate_points
-from service.options import REFINE_METHODS, RegistrationOptions
+from amr.errors import OptionsError, RegistrationError
+from amr.geometry import matrix_to_quaternion
+from amr.io.errors import InvalidPointCloudError
+from amr.io.validate import validate_points
+from amr.options import REFINE_METHODS, RegistrationOptions, missing_refine_library
 
 from .bundle import DEFAULT_BUNDLE, BundleError, Manifest, load_manifest
 from .chain import ChainResult, EncodedCloud, encode_cloud, transform_change
@@ -110,7 +110,7 @@ class Runtime:
 
     def choose_scale(self, src_points: np.ndarray, tgt_points: np.ndarray,
                      options: RegistrationOptions) -> ScaleChoice:
-        """The voxel the pair is registered at (see service.runtime.scale), both clouds (N, 3)
+        """The voxel the pair is registered at (see amr.runtime.scale), both clouds (N, 3)
         validated and in the caller's units."""
         return choose_voxel(src_points, tgt_points, self.manifest.preprocess, self.manifest.limits.max_superpoints,
                             None if self.calibration is None else self.calibration.scale_range,
@@ -123,6 +123,16 @@ class Runtime:
     def check_cloud(self, points: np.ndarray, name: str) -> np.ndarray:
         limits = self.manifest.limits
         return validate_points(points, name, min_points=limits.min_points, max_points=limits.max_points)
+
+    def check_options(self, options: RegistrationOptions) -> tuple[int, ...]:
+        """What RegistrationOptions cannot check alone, against this bundle and this install:
+        the step schedule (returned) and the refinement's library. Raises OptionsError."""
+        steps = self.manifest.default_steps if options.steps is None else int(options.steps)
+        schedule = self.manifest.schedule(steps)
+        missing = missing_refine_library(options.refine)
+        if missing is not None:
+            raise OptionsError(missing)
+        return schedule
 
     def encode(self, points: np.ndarray, voxel_size: float, name: str = "cloud",
                validated: bool = False) -> EncodedCloud:
@@ -149,17 +159,23 @@ class Runtime:
         """Runs the hypothesis search and its chains on two encoded clouds (refinement needs the
         raw points too). exhaustive: refine every hypothesis (measuring the oracle; slow)."""
         manifest = self.manifest
-        steps = manifest.default_steps if options.steps is None else int(options.steps)
-        schedule = manifest.schedule(steps)
+        schedule = self.check_options(options)
         prior: str | np.ndarray = "base"
         if options.init is not None:
             prior = options.init_matrix  # validated rigid by RegistrationOptions
         hypotheses = self.default_hypotheses() if options.hypotheses is None else int(options.hypotheses)
         refine_top = 2 if self.calibration is None else int(self.calibration.search.get("refine_top", 2))
         start = time.perf_counter()
-        search = search_hypotheses(self.networks, manifest.chain, src, tgt, schedule, prior, hypotheses,
-                                   refine_top, self.calibration, manifest.preprocess.fine_stage, exhaustive)
+        try:
+            search = search_hypotheses(self.networks, manifest.chain, src, tgt, schedule, prior, hypotheses,
+                                       refine_top, self.calibration, manifest.preprocess.fine_stage, exhaustive)
+        except np.linalg.LinAlgError as exc:  # an SVD or solve that the clouds' geometry defeats
+            raise RegistrationError(f"these clouds cannot be registered ({exc}); check their units "
+                                    "(voxel_size or unit_scale) and extent") from exc
         chain = search.best.chain
+        if not np.all(np.isfinite(chain.transform)):
+            raise RegistrationError("the registration gave a non-finite transform; check the clouds' units "
+                                    "(voxel_size or unit_scale)")
         timings = {**(timings or {}), "chain_s": time.perf_counter() - start,
                    **{f"hypotheses_{k}": v for k, v in search.timings.items()}}
         transform, refinement = chain.transform, {}
@@ -186,6 +202,7 @@ class Runtime:
         """Registers source (N, 3) onto target (M, 3), both in the caller's units."""
         start = time.perf_counter()
         options = options or RegistrationOptions()
+        self.check_options(options)  # before any work: a refused option costs nothing
         src_points = self.check_cloud(src_points, "source")
         tgt_points = self.check_cloud(tgt_points, "target")
         scale = self.choose_scale(src_points, tgt_points, options)
@@ -220,8 +237,8 @@ def load_calibration(directory: Path, manifest: Manifest) -> Calibration | None:
 def refine_transform(src_points: np.ndarray, tgt_points: np.ndarray, init: np.ndarray, method: str,
                      voxel_size: float) -> tuple[np.ndarray, dict]:
     """Classical local refinement from init (4, 4) at the data's voxel: ICP or VGICP."""
-    from service.baselines import ClassicalConfig
-    from service.baselines.classical import gicp_refine, icp_refine
+    from amr.baselines import ClassicalConfig
+    from amr.baselines.classical import gicp_refine, icp_refine
 
     config = ClassicalConfig(voxel_size=voxel_size)
     refine = icp_refine if method == "icp" else gicp_refine

@@ -26,10 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.errors import OptionsError
-from service.geometry import PreprocessConfig, stage_points
-from service.geometry.subsampling import grid_subsample
-from service.io.errors import InvalidPointCloudError
+from amr.errors import OptionsError
+from amr.geometry import PreprocessConfig, stage_points
+from amr.geometry.subsampling import grid_subsample
+from amr.io.errors import InvalidPointCloudError
 
 from .verification import ScaleRange
 

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import BundleError
+from amr.errors import BundleError
 
 from .chain import ChainResult, EncodedCloud, StepResult
 

@@ -5,10 +5,10 @@ furniture, clutter; an open3d ray-casting mesh) -> `trajectory.handheld_walk`
 (a hand-held scanning walk) -> `sensor.render_fragment` (ray-cast depth frames
 with Kinect noise and missing returns, TSDF-fused into a fragment in its
 first camera's frame, 2.5 cm) -> `generate.generate_pair_set` (pairs whose
-overlap fills equal bins, written with service.io.pairsets). Everything is
+overlap fills equal bins, written with amr.io.pairsets). Everything is
 seeded per scene (seeds.py). No torch here.
 
-    from export.data.synth import generate_pair_set, build_benchmark
+    from amr.export.data.synth import generate_pair_set, build_benchmark
     generate_pair_set("data/synth/train", "train", n_pairs=1000, seed=0)
     build_benchmark("synth-match", "data/benchmarks", "test")
 

@@ -1,4 +1,4 @@
-"""`python -m export.data.synth --out DIR --split train --pairs N --seed S` (see cli.py)."""
+"""`python -m amr.export.data.synth --out DIR --split train --pairs N --seed S` (see cli.py)."""
 
 import sys
 

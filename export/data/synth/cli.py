@@ -1,4 +1,4 @@
-"""Command line of the generator: `amr synth ...` and `python -m export.data.synth ...`.
+"""Command line of the generator: `amr synth ...` and `python -m amr.export.data.synth ...`.
 
     amr synth --out DIR --split train --pairs N --seed S [--min-overlap A --max-overlap B] [--workers W]
     amr synth --benchmark synth-match --split test --out data/benchmarks   # -> data/benchmarks/synth-match/test
@@ -85,13 +85,13 @@ def run_synth(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["benchmark"]:  # `python -m export.data.synth benchmark NAME ...` style
+    if argv[:1] == ["benchmark"]:  # `python -m amr.export.data.synth benchmark NAME ...` style
         if len(argv) < 2:
-            print("usage: python -m export.data.synth benchmark NAME|all --out DIR [--split test|val]",
+            print("usage: python -m amr.export.data.synth benchmark NAME|all --out DIR [--split test|val]",
                   file=sys.stderr)
             return 2
         argv = ["--benchmark", argv[1]] + argv[2:]
-    parser = argparse.ArgumentParser(prog="python -m export.data.synth",
+    parser = argparse.ArgumentParser(prog="python -m amr.export.data.synth",
                                      description="Synthetic indoor scan pairs in the pair-set format.")
     add_synth_arguments(parser)
     return run_synth(parser.parse_args(argv))

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.io.pairsets import save_cloud_npy, write_pair_set
+from amr.io.pairsets import save_cloud_npy, write_pair_set
 
 from .config import SynthConfig
 from .pairs import OverlapBins, estimate_candidates, exact_overlaps, relative_transform
@@ -232,7 +232,7 @@ def generate_pair_set(
     write_pair_set(root, accepted, set_name)
     manifest = {
         "format_version": FORMAT_VERSION,
-        "generator": "export.data.synth",
+        "generator": "amr.export.data.synth",
         "set": set_name,
         "split": split,
         "seed": seed,

@@ -2,7 +2,7 @@
 
 Overlap follows Predator / GeoTransformer on 3DMatch: the share of source
 points (2.5 cm fragments) that, moved by the ground truth, have a target
-point within 3.75 cm (`service.geometry.overlap_ratio`). It is not
+point within 3.75 cm (`amr.geometry.overlap_ratio`). It is not
 symmetric; both directions are stored ("overlap" is the source's).
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.geometry import invert, overlap_ratio
+from amr.geometry import invert, overlap_ratio
 
 
 def relative_transform(pose_source: np.ndarray, pose_target: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Statistics table and pictures for docs/DATA.md, from a generated pair set and the real Kinect frames.
 
-    python -m export.data.synth.report --set data/benchmarks/synth-match/val --img docs/img
+    python -m amr.export.data.synth.report --set data/benchmarks/synth-match/val --img docs/img
 
 prints a markdown table (synthetic fragments of the set, the real 7-Scenes
 Kinect frames one by one, the same frames fused the 3DMatch way) and writes
@@ -150,7 +150,7 @@ def pictures(set_dirs: list[Path], img_dir: Path, real_dir: Path = REAL_DIR) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m export.data.synth.report", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m amr.export.data.synth.report", description=__doc__.split("\n")[0])
     parser.add_argument("--set", type=Path, action="append", required=True,
                         help="a generated pair set folder (repeat for several; scenes are drawn from the first)")
     parser.add_argument("--img", type=Path, default=Path("docs/img"), help="where the PNGs go")

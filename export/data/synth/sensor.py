@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.geometry import grid_subsample
+from amr.geometry import grid_subsample
 
 from .config import FragmentConfig, SensorConfig
 from .mesh import TriMesh

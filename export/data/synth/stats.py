@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.geometry import grid_subsample
+from amr.geometry import grid_subsample
 
 K_NEIGHBOURS = 20
 PLANAR = 0.02
