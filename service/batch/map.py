@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import OptionsError
+from ..errors import InputError, OptionsError
 from ..geometry import apply, grid_subsample
 from ..io import DepthCamera, read_point_cloud, write_atomically, write_point_cloud
 from ..options import RegistrationOptions, missing_library
@@ -118,9 +118,14 @@ def run_map(scan_dir: Path, map_dir: Path, bundle: Path | str | None = None,
         descriptors = []
         for scan in scans:
             path = encoding_cache_path(cache, scan, runtime, voxel, camera)
-            # a scan that failed to encode has no descriptor; a zero one matches nothing
-            descriptors.append(scan_descriptor(load_encoding(path).feats_c) if path.is_file() else None)
-        width = next(len(d) for d in descriptors if d is not None)
+            try:
+                # the window stage's cache; a resumed run whose pairs were all done encoded none
+                feats_c = (load_encoding(path) if path.is_file()
+                           else runtime.encode(read_point_cloud(scan, camera=camera), voxel, scan.name)).feats_c
+                descriptors.append(scan_descriptor(feats_c))
+            except InputError:
+                descriptors.append(None)  # a scan that cannot be encoded matches nothing
+        width = next((len(d) for d in descriptors if d is not None), 1)
         table = np.stack([d if d is not None else np.zeros(width) for d in descriptors])
         planned = candidate_edges(len(scans), window, table, loop_candidates, all_pairs_up_to)
         if len(planned) > len(window_edges):

@@ -63,6 +63,9 @@ from .scale import ScaleChoice
 
 PAIR_MODES = ("consecutive", "all")
 ENCODING_CACHE_SUFFIX = ".encodings"
+# Part of every cache key: a pickle names the classes it holds by module, so the files of another
+# layout of the package (2: `service.*` became `amr.*`) are not read, they are re-encoded.
+ENCODING_CACHE_FORMAT = 2
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -330,7 +333,7 @@ def load_encoding(path: Path) -> EncodedCloud:
     try:
         with open(path, "rb") as f:
             encoded = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError) as exc:
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
         raise InputError(f"cannot read the cached encoding {path.name} ({exc}); delete it to re-encode") from exc
     if not isinstance(encoded, EncodedCloud):
         raise InputError(f"{path.name} does not hold an encoded cloud; delete it to re-encode")
@@ -350,7 +353,7 @@ def encoding_cache_path(folder: Path, scan: Path, runtime: Runtime, voxel: float
     camera that back-projects it."""
     manifest = runtime.manifest
     stat = scan.stat()
-    parts = [scan.resolve(), stat.st_size, stat.st_mtime_ns, manifest.name, manifest.version,
+    parts = [ENCODING_CACHE_FORMAT, scan.resolve(), stat.st_size, stat.st_mtime_ns, manifest.name, manifest.version,
              manifest.files[manifest.backbone.file], repr(float(voxel))]
     if scan.suffix.lower().lstrip(".") in DEPTH_IMAGE_FORMATS:
         parts.append(repr(camera))
