@@ -320,7 +320,7 @@ def _run_batch(args) -> int:
                              "leave out --out, --pairs and --merged")
         summary = run_map(args.scans, args.map, _bundle_dir(args), options, workers=workers, threads=args.threads,
                           window=args.window, loop_candidates=args.loops, quiet=args.quiet,
-                          camera=_depth_camera(args))
+                          camera=_depth_camera(args), retry_errors=args.retry_errors)
         print(json.dumps(summary.to_dict(), indent=1))
         return 0
     if args.out is None:
