@@ -34,6 +34,19 @@ def structured_cloud(rng: np.random.Generator, n: int = 3000) -> np.ndarray:
     return np.concatenate(parts)
 
 
+def write_sliding_scans(folder: Path, seed: int, count: int) -> Path:
+    """`count` overlapping crops of one 1.5 m room sliding along x, each moved by its own random
+    pose, written as folder/scan_NN.npy: a small scan folder for batch and map tests."""
+    from amr.geometry import apply, random_transform
+
+    rng = np.random.default_rng(seed)
+    scene = structured_cloud(rng, 12000) * 0.5
+    for i in range(count):
+        crop = scene[(scene[:, 0] >= 0.15 * i) & (scene[:, 0] < 0.15 * i + 0.9)]
+        np.save(folder / f"scan_{i:02d}.npy", apply(random_transform(rng, 30, 0.3), crop))
+    return folder
+
+
 @pytest.fixture
 def scene(rng) -> np.ndarray:
     """A structured scene (3000, 3) in metres."""

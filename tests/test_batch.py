@@ -6,10 +6,10 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import structured_cloud
+from conftest import write_sliding_scans
 
 from amr.cli import main
-from amr.geometry import apply, invert, random_transform
+from amr.geometry import invert, random_transform
 from amr.io import read_point_cloud
 from amr.runtime.batch import (
     PlannedPair,
@@ -35,14 +35,7 @@ def tiny_bundle(shared_tiny_bundle):
 @pytest.fixture(scope="module")
 def scan_dir(tmp_path_factory):
     """Five overlapping crops of one 1.5 m room, sliding along x, each moved by its own pose."""
-    rng = np.random.default_rng(7)
-    scene = structured_cloud(rng, 12000) * 0.5
-    folder = tmp_path_factory.mktemp("scans")
-    for i in range(NUM_SCANS):
-        start = 0.15 * i
-        crop = scene[(scene[:, 0] >= start) & (scene[:, 0] < start + 0.9)]
-        np.save(folder / f"scan_{i:02d}.npy", apply(random_transform(rng, 30, 0.3), crop))
-    return folder
+    return write_sliding_scans(tmp_path_factory.mktemp("scans"), seed=7, count=NUM_SCANS)
 
 
 def read_lines(path):

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA, requires_shared, structured_cloud
+from conftest import SHARED_DATA, requires_shared, write_sliding_scans
 
 from amr.batch.map import run_map
-from amr.geometry import apply, invert, random_transform
+from amr.geometry import invert
 from amr.io import DepthCamera, read_point_cloud
 from amr.options import RegistrationOptions
 
@@ -27,13 +27,7 @@ KINECT = SHARED_DATA / "7scenes_redkitchen_kinect_frames"
 
 @pytest.fixture(scope="module")
 def scan_dir(tmp_path_factory):
-    rng = np.random.default_rng(11)
-    scene = structured_cloud(rng, 12000) * 0.5
-    folder = tmp_path_factory.mktemp("map_scans")
-    for i in range(NUM_SCANS):
-        crop = scene[(scene[:, 0] >= 0.15 * i) & (scene[:, 0] < 0.15 * i + 0.9)]
-        np.save(folder / f"scan_{i:02d}.npy", apply(random_transform(rng, 30, 0.3), crop))
-    return folder
+    return write_sliding_scans(tmp_path_factory.mktemp("map_scans"), seed=11, count=NUM_SCANS)
 
 
 def test_a_killed_map_run_resumes_with_every_edge_once(shared_tiny_bundle, scan_dir, tmp_path):
