@@ -202,7 +202,7 @@ def test_the_process_pool_gives_the_serial_transforms(tiny_bundle, scan_dir, tmp
         assert np.allclose(transform, transforms[2][pair_id], atol=1e-9)
 
 
-def test_the_command_line(tiny_bundle, scan_dir, tmp_path, capsys):
+def test_the_command_line(tiny_bundle, scan_dir, tmp_path, capsys, monkeypatch):
     listed = tmp_path / "pairs.txt"
     listed.write_text("scan_00.npy scan_02.npy\nscan_03.npy scan_01.npy\n")
     out = tmp_path / "listed.jsonl"
@@ -211,9 +211,18 @@ def test_the_command_line(tiny_bundle, scan_dir, tmp_path, capsys):
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
     assert (summary["pairs"], summary["done"], summary["backbone_runs"]) == (2, 2, 4)
-    assert "register [2/2]" in captured.err
+    assert "\r" not in captured.err and "register" not in captured.err  # not a terminal: no progress bar
     assert [r["id"] for r in read_lines(out)] == ["scan_00.npy->scan_02.npy", "scan_03.npy->scan_01.npy"]
     assert all(len(r["steps"]) == 1 for r in read_lines(out))
+    # on a terminal the phases show tqdm bars
+    import sys
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert main(["batch", str(scan_dir), "--out", str(tmp_path / "tty.jsonl"), "--pairs", str(listed), "--bundle",
+                 str(tiny_bundle.dir), "--workers", "1", "--steps", "0"]) == 0
+    err = capsys.readouterr().err
+    assert "encode" in err and "register" in err and "2/2" in err
+    monkeypatch.undo()
 
     assert main(["batch", str(scan_dir), "--out", str(out), "--bundle", str(tmp_path / "no-bundle"),
                  "--quiet"]) == 2

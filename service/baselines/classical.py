@@ -22,12 +22,14 @@ import open3d as o3d
 
 from ..geometry.subsampling import grid_subsample
 from ..geometry.transforms import check_rigid
+from ..options import REFINE_METHODS as RUNTIME_REFINE_METHODS
 from .config import ClassicalConfig
 
 _reg = o3d.pipelines.registration
 
 GLOBAL_METHODS = ("ransac", "fgr")
-REFINE_METHODS = (None, "icp", "gicp")
+# the classical pipeline refines like the runtime does (amr.options.REFINE_METHODS), or not at all
+REFINE_METHODS = (None, *RUNTIME_REFINE_METHODS)
 
 # small_gicp is optional (`pip install small-gicp`, the project's extra "gicp"); imported only when used.
 GICP_AVAILABLE = importlib.util.find_spec("small_gicp") is not None

@@ -396,26 +396,25 @@ def read_results(out: Path, retry_errors: bool = False) -> dict[str, dict]:
 
 
 class ProgressLine:
-    """`\\r<phase> [done/total] <rate> <unit>/s` on stderr, rewritten in place; silent when quiet."""
+    """A tqdm bar of one phase on stderr, shown only on a terminal (a log file or a pipe gets no
+    carriage-return noise) and never when quiet; counts the failures in its postfix."""
 
     def __init__(self, total: int, phase: str, unit: str, quiet: bool) -> None:
-        self.total, self.phase, self.unit, self.quiet = total, phase, unit, quiet
+        from tqdm import tqdm
+
         self.done = self.failed = 0
-        self.start = time.perf_counter()
+        self.bar = tqdm(total=total, desc=phase, unit=f" {unit}", file=sys.stderr, leave=True,
+                        disable=quiet or not sys.stderr.isatty())
 
     def advance(self, failed: bool = False) -> None:
         self.done += 1
         self.failed += failed
-        if self.quiet:
-            return
-        rate = self.done / max(time.perf_counter() - self.start, 1e-9)
-        failures = f", {self.failed} failed" if self.failed else ""
-        print(f"\r{self.phase} [{self.done}/{self.total}] {rate:.2f} {self.unit}/s{failures}   ", end="", file=sys.stderr,
-              flush=True)
+        if failed:
+            self.bar.set_postfix(failed=self.failed, refresh=False)
+        self.bar.update()
 
     def finish(self) -> None:
-        if not self.quiet and self.done:
-            print(file=sys.stderr, flush=True)
+        self.bar.close()
 
 
 # --- the batch -------------------------------------------------------------------------------------
