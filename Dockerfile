@@ -15,7 +15,7 @@ ARG PIP_NO_INDEX=1
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python3 -m venv /opt/venv
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md container-constraints.txt ./
 # The wheel holds all three folders (imported as amr, amr.export and amr.models); export/ is
 # code only (nothing the service runs imports torch), models/ the shipped bundles.
 COPY service ./service
@@ -24,7 +24,7 @@ COPY models ./models
 # The core dependencies and the small `las` extra (laspy, lazrs: 3 MB) for LAS/LAZ uploads; not the
 # train extra (no torch) nor the e57 one (pye57 brings 60 MB of libE57Format and Xerces).
 RUN --mount=type=bind,source=build/container/wheels,target=/wheels \
-    /opt/venv/bin/pip install --no-cache-dir --find-links /wheels "/src[las]"
+    /opt/venv/bin/pip install --no-cache-dir --find-links /wheels -c /src/container-constraints.txt "/src[las]"
 
 FROM ${BASE_IMAGE}
 # No system libraries: open3d (which loads libGL, libEGL, libusb) is not in the image.

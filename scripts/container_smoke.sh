@@ -80,7 +80,9 @@ project = tomllib.load(open("pyproject.toml", "rb"))["project"]
 # what the Dockerfile installs: the core dependencies and the las extra
 print("\n".join(project["dependencies"] + project["optional-dependencies"]["las"]))
 EOF
-"$PY" -m pip download -q --only-binary=:all: -d "$WORK/wheels" -r "$WORK/requirements.txt" "setuptools>=68" wheel
+# at the image's locked versions (container-constraints.txt), as the Dockerfile installs them
+"$PY" -m pip download -q --only-binary=:all: -d "$WORK/wheels" -r "$WORK/requirements.txt" \
+    -c container-constraints.txt "setuptools>=68" wheel
 du -sh "$WORK/wheels" | cut -f1
 
 bundle=models/indoor

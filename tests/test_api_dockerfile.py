@@ -43,4 +43,23 @@ def test_dockerfile_is_multi_stage_non_root_healthchecked_and_torch_free():
     assert "open3d" not in re.sub(r"#.*", "", text) and "libgl1" not in text
     ignored = (REPO_ROOT / ".dockerignore").read_text().splitlines()
     assert ignored[ignored.index("*") + 1:]
-    assert {"!service/", "!export/", "!models/", "export/checkpoints/"} <= set(ignored)
+    assert {"!service/", "!export/", "!models/", "export/checkpoints/", "!container-constraints.txt"} <= set(ignored)
+
+
+def test_the_image_installs_locked_versions_of_every_runtime_dependency():
+    import tomllib
+
+    from packaging.requirements import Requirement
+
+    assert "-c /src/container-constraints.txt" in DOCKERFILE.read_text()
+    locked = {}
+    for line in (REPO_ROOT / "container-constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            locked[name.lower().replace("_", "-")] = version
+    project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
+    for text in project["dependencies"] + project["optional-dependencies"]["las"]:
+        requirement = Requirement(text)
+        name = requirement.name.lower().replace("_", "-")
+        assert name in locked, f"{name} is not locked in container-constraints.txt"
+        assert requirement.specifier.contains(locked[name]), f"{name}=={locked[name]} breaks {requirement}"
