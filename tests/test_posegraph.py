@@ -81,7 +81,8 @@ def test_a_scan_without_a_trusted_edge_is_reported_not_placed():
     information = [np.eye(6) * 100 for _ in edges]
     result = optimise_pose_graph(6, edges, information, max_correspondence_distance=0.1)
     assert result.unconnected == [4, 5]  # 5 is registered to 4 only, and 4 to nothing trusted
-    assert chained_poses(6, edges)[4] is None
+    chained = chained_poses(6, edges)  # the chain, as --merged does, places them on the untrusted link
+    assert chained[4] is not None and chained[5] is not None
 
 
 def test_candidate_edges_window_loops_and_small_folders():

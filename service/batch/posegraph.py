@@ -7,7 +7,7 @@ a line process, Choi et al. 2015): loop-closure edges are "uncertain", and the l
 drops the ones that disagree with the rest of the graph.
 
 Stages, each a function here: `candidate_edges` (which pairs to register), `initial_poses` (a
-spanning tree over the trusted edges, odometry first), `optimise_pose_graph` (the
+spanning tree over the trusted edges, consecutive pairs first), `optimise_pose_graph` (the
 optimisation and the pruning), and the trajectory writers.
 """
 
@@ -99,10 +99,12 @@ def scan_descriptor(feats_c: np.ndarray) -> np.ndarray:
     return descriptor / max(float(np.linalg.norm(descriptor)), 1e-12)
 
 
-# The spanning tree takes odometry first: a sequence's neighbours overlap most and are the
-# likeliest right, while a loop closure, however confident, is the edge kind most often wrong
-# (a similar-looking place); loops join the tree only to reach scans odometry cannot.
-TREE_PREFERENCE = {"consecutive": 2, "window": 1}
+# The spanning tree takes consecutive pairs first (a sequence's neighbours overlap most and are
+# the likeliest right), then the others by confidence; its edges are certain for the line process,
+# so a wrong one there cannot be pruned. Measured on a synthetic 31-scan walk (docs/RESULTS.md,
+# "Issue 20"): preferring window edges over loops as well put a confident wrong window edge in the
+# tree (ATE 0.60 m); ranking them by confidence gave 0.045 m.
+TREE_PREFERENCE = {"consecutive": 1}
 
 
 def _edge_score(edge: Edge) -> tuple[int, float]:
@@ -137,13 +139,14 @@ def initial_poses(num_scans: int, edges: Sequence[Edge]) -> list[np.ndarray | No
 
 
 def chained_poses(num_scans: int, edges: Sequence[Edge]) -> list[np.ndarray | None]:
-    """The consecutive transforms chained from scan 0, as `amr batch --merged` does: the
-    baseline a map must beat. A missing or untrusted link leaves every later scan None."""
-    by_pair = {(e.source, e.target): e for e in edges if e.kind == "consecutive" or e.target == e.source + 1}
+    """The consecutive transforms chained from scan 0, as `amr batch --merged` does (whatever
+    their verdict): the baseline a map must beat. A missing consecutive pair (not registered, or
+    failed) leaves every later scan None."""
+    by_pair = {(e.source, e.target): e for e in edges if e.target == e.source + 1}
     poses: list[np.ndarray | None] = [np.eye(4)] + [None] * (num_scans - 1)
     for i in range(1, num_scans):
         edge = by_pair.get((i - 1, i))
-        if edge is None or not edge.trusted or poses[i - 1] is None:
+        if edge is None or poses[i - 1] is None:
             break
         poses[i] = poses[i - 1] @ invert(edge.transform)
     return poses
