@@ -154,7 +154,11 @@ def _run_methods(args) -> int:
 
 def _add_runtime_options(p, noun: str, threads_help: str) -> None:
     """The options every command that runs the bundle takes (register, batch)."""
-    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
+    which.add_argument("--model", metavar="NAME",
+                       help="the bundle of the model repository called NAME (the repository: $AMR_MODEL_REPOSITORY, "
+                            "default the shipped models/ folder; the default model is indoor)")
     p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
     units = p.add_mutually_exclusive_group()
     units.add_argument("--voxel-size", type=float,
@@ -303,6 +307,11 @@ def _add_batch(subparsers) -> None:
 
 
 def _bundle_dir(args) -> Path | None:
+    if getattr(args, "model", None):
+        from .runtime.repository import bundle_named
+
+        repository = os.environ.get("AMR_MODEL_REPOSITORY")
+        return bundle_named(args.model, Path(repository) if repository else None)  # BundleError: unknown name
     return args.bundle or (Path(os.environ["AMR_BUNDLE"]) if os.environ.get("AMR_BUNDLE") else None)
 
 
@@ -340,8 +349,14 @@ def _add_serve(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run the HTTP API (settings: AMR_* variables, see docs/API.md)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
-    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes, each with the model")
-    p.add_argument("--bundle", type=Path, help="model bundle folder (default: models/indoor, or $AMR_BUNDLE)")
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes, each with every model")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--model-repository", type=Path, metavar="DIR",
+                       help="serve every bundle (subfolder with a manifest.json) of DIR, each under its manifest's "
+                            "name (default: the shipped models/ folder, or $AMR_MODEL_REPOSITORY); a request that "
+                            "names no model gets indoor, or the first model when indoor is not served")
+    which.add_argument("--bundle", type=Path, help="serve this one bundle folder instead (or $AMR_BUNDLE)")
+    p.add_argument("--models", metavar="A,B", help="serve only these models of the repository (or $AMR_MODELS)")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     p.set_defaults(func=_run_serve)
 
@@ -349,7 +364,9 @@ def _add_serve(subparsers) -> None:
 def _run_serve(args) -> int:
     from .api.server import serve
 
-    return serve(args.host, args.port, args.workers, args.bundle, args.log_level)
+    if args.bundle is not None and args.models:
+        raise SystemExit("amr serve: --models chooses among a repository's bundles; --bundle serves one")
+    return serve(args.host, args.port, args.workers, args.bundle, args.log_level, args.model_repository, args.models)
 
 
 def _add_plugin_commands(subparsers) -> None:

@@ -262,12 +262,13 @@ def test_metrics_increase(server, pair):
     assert gain("amr_http_request_body_bytes_sum", route=route) >= len(body)
     assert gain("amr_http_request_duration_seconds_count", route=route) == 2
     for stage in ("decode", "queue", "encode", "chain", "total", "server"):
-        assert gain("amr_registration_stage_seconds_count", stage=stage) == 1, stage
+        assert gain("amr_registration_stage_seconds_count", model="tiny", stage=stage) == 1, stage
     for step in steps:
-        assert gain("amr_registration_step_seconds_count", step=step) == 1, step
-    assert gain("amr_registration_points_count", cloud="source") == 1
+        assert gain("amr_registration_step_seconds_count", model="tiny", step=step) == 1, step
+    assert gain("amr_registration_points_count", model="tiny", cloud="source") == 1
+    assert gain("amr_registrations_total", model="tiny", outcome="ok") == 1
     assert after[("amr_http_requests_in_flight", frozenset())] == 1  # the scrape itself
-    assert after[("amr_model_ready", frozenset())] == 1
+    assert after[("amr_model_ready", frozenset({("model", "tiny")}))] == 1
 
 
 def test_openapi_has_examples_everywhere_and_states_the_convention(server):
@@ -406,8 +407,8 @@ def bad_requests(p) -> list[tuple[str, str, str, dict, int, str, str]]:
          "payload_too_large", "limit"),
         ("GET on register", "GET", R, {}, 405, "method_not_allowed", "GET"),
         ("unknown route", "GET", "/v1/align", {}, 404, "not_found", "/v1/align"),
-        ("unknown model", "GET", "/v2/models/outdoor", {}, 404, "not_found", "outdoor"),
-        ("unknown model version", "GET", "/v2/models/tiny/versions/9", {}, 404, "not_found", "'9'"),
+        ("unknown model", "GET", "/v2/models/outdoor", {}, 404, "model_not_found", "outdoor"),
+        ("unknown model version", "GET", "/v2/models/tiny/versions/9", {}, 404, "model_not_found", "'9'"),
         ("files: no target", "POST", F, {"files": {"source": files["source"]}}, 422, "invalid_request", "target"),
         ("files: .obj", "POST", F, upload(source=("scan.obj", b"v 0 0 0\n")), 415, "unsupported_format", ".obj"),
         ("files: no extension", "POST", F, upload(source=("scan", b"1 2 3\n")), 415, "unsupported_format",

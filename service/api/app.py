@@ -14,7 +14,6 @@ from collections.abc import Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-import numpy as np
 from fastapi import APIRouter, FastAPI, Form, Request, Response
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
@@ -22,21 +21,27 @@ from pydantic.json_schema import models_json_schema
 
 from amr import __version__
 from amr.io import SUPPORTED_FORMATS, camera_from_text
-from amr.runtime.runtime import RegistrationOptions, Runtime
+from amr.runtime.runtime import Runtime
 
 from .errors import ApiError, install_error_handlers, request_id_of
 from .examples import (
+    INFER_EXAMPLES,
+    INFER_RESPONSE_EXAMPLE,
     REGISTER_FORM_EXAMPLES,
     REGISTER_JSON_EXAMPLES,
     REGISTER_RESPONSE_EXAMPLE,
     error_responses,
 )
+from .inference import INFER_INPUTS, infer_outputs, infer_response, parse_infer_body
 from .metrics import ApiMetrics
 from .middleware import PUBLIC_PREFIX, STARTED_KEY, ApiGuard
 from .payloads import parse_register_body, points_from_upload
 from .schemas import (
+    InferenceRequest,
+    InferenceResponse,
     InputContract,
     Liveness,
+    ModelList,
     ModelMetadata,
     ModelReadiness,
     Readiness,
@@ -47,7 +52,7 @@ from .schemas import (
     TensorSpec,
 )
 from .settings import ApiSettings
-from .state import ModelState, RuntimeLoader
+from .state import DecodedPair, ModelState, RuntimeLoader, ServedModels
 
 SERVER_NAME = "amr-registration"
 
@@ -57,9 +62,13 @@ on onnxruntime). A registration returns the 4x4 transform that maps **source** p
 **target** frame, row-major: `p_target = R @ p_source + t`, with `t` in the clouds' units.
 
 - `POST /v1/register`: JSON, clouds as (N, 3) rows or base64 float32 with a shape.
+- `POST /v2/models/{name}/infer`: Open Inference Protocol inference, inputs SOURCE and TARGET
+  ([N, 3] FP32 or FP64), options as parameters, outputs TRANSFORM, REGISTERED, CONFIDENCE.
 - `POST /v1/register/files`: multipart upload of two cloud files (PLY, PCD, XYZ, NPY, KITTI .bin,
   LAS/LAZ, E57, or 16-bit depth PNG with the `intrinsics` field).
-- Health and metadata follow the Open Inference Protocol (`/v2/health/*`, `/v2/models/{name}`).
+- Health and metadata follow the Open Inference Protocol (`/v2/health/*`, `/v2/models`,
+  `/v2/models/{name}`); a server serves every bundle of its model repository, and a registration
+  picks one with `model` (default `indoor`, or the only one served).
 
 Errors are `{"error": {"code", "message", "request_id"}}`; every response carries `X-Request-ID`.
 When the server sets `AMR_API_KEY`, every route but `/v2/health/*` needs `X-API-Key: KEY` or
@@ -68,8 +77,9 @@ When the server sets `AMR_API_KEY`, every route but `/v2/health/*` needs `X-API-
 
 TAGS = [
     {"name": "registration", "description": "register a source cloud onto a target cloud"},
+    {"name": "inference", "description": "registration as Open Inference Protocol (KServe v2) inference"},
     {"name": "health", "description": "liveness and readiness, never behind the API key"},
-    {"name": "metadata", "description": "the server and its model (Open Inference Protocol style)"},
+    {"name": "metadata", "description": "the server and its models (Open Inference Protocol style)"},
     {"name": "monitoring", "description": "Prometheus metrics"},
 ]
 
@@ -121,37 +131,41 @@ def _finite_or_none(value: Any) -> Any:
 
 def create_app(settings: ApiSettings | None = None, runtime_loader: RuntimeLoader = Runtime.load) -> FastAPI:
     """The app for these settings (default: from the environment). runtime_loader(bundle, threads=,
-    verify=) returns the Runtime; it runs in a background thread at start-up."""
+    verify=) returns a model's Runtime; it runs in a background thread at start-up, model after model.
+
+    Raises BundleError when the settings' model repository has no bundle or not a chosen model.
+    """
     settings = settings or ApiSettings()
     metrics = ApiMetrics()
-    state = ModelState(settings, metrics, runtime_loader)
+    state = ServedModels(settings, metrics, runtime_loader)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
-        threading.Thread(target=state.load, name="amr-load-bundle", daemon=True).start()
+        threading.Thread(target=state.load_all, name="amr-load-bundles", daemon=True).start()
         yield
         state.shutdown()
 
     app = FastAPI(title="AMR point cloud registration", version=__version__, description=DESCRIPTION,
                   openapi_tags=TAGS, lifespan=lifespan)
-    app.state.settings, app.state.metrics, app.state.model = settings, metrics, state
+    app.state.settings, app.state.metrics, app.state.models = settings, metrics, state
     install_error_handlers(app)
     app.add_middleware(ApiGuard, settings=settings, metrics=metrics, state=state)
     _add_health_routes(app, state)
     _add_metadata_routes(app, state, settings)
     _add_registration_routes(app, state, metrics)
+    _add_inference_routes(app, state, metrics)
     _document_auth(app, settings)
     return app
 
 
-def _add_health_routes(app: FastAPI, state: ModelState) -> None:
+def _add_health_routes(app: FastAPI, state: ServedModels) -> None:
     @app.get("/v2/health/live", response_model=Liveness, tags=["health"], summary="The process is up",
              responses={200: _example({"live": True})})
     async def live() -> dict:
         return {"live": True}
 
     @app.get("/v2/health/ready", response_model=Readiness, tags=["health"],
-             summary="The model is loaded and warmed (503 until then, or if it failed to load)",
+             summary="Every model is loaded and warmed (503 until then, or if one failed to load)",
              responses={200: _example({"ready": True}), **error_responses(503)})
     async def ready() -> dict:
         if not state.ready:
@@ -159,20 +173,20 @@ def _add_health_routes(app: FastAPI, state: ModelState) -> None:
         return {"ready": True}
 
 
-def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings) -> None:
-    def runtime_named(name: str, version: str | None = None) -> Runtime:
-        runtime = state.require_runtime()
-        manifest = runtime.manifest
-        if name != manifest.name:
-            raise ApiError(404, "not_found", f"no model {name!r}; this server has {manifest.name!r}")
-        if version is not None and version != manifest.version:
-            raise ApiError(404, "not_found", f"model {name!r} has no version {version!r}; it has "
-                                             f"{manifest.version!r}")
-        return runtime
+def _add_metadata_routes(app: FastAPI, state: ServedModels, settings: ApiSettings) -> None:
+    def model_named(name: str, version: str | None = None) -> ModelState:
+        """The loaded model (404 model_not_found, 503 while loading), of that version when given."""
+        model = state.get(name)
+        runtime = model.require_runtime()
+        if version is not None and version != runtime.manifest.version:
+            raise ApiError(404, "model_not_found", f"model {name!r} has no version {version!r}; it has "
+                                                   f"{runtime.manifest.version!r}")
+        return model
 
-    def metadata(runtime: Runtime) -> dict:
-        manifest, limits = runtime.manifest, state.limits
-        cloud = "(N, 3) x, y, z in the data's units (scale chosen from the clouds unless voxel_size or unit_scale says)"
+    def metadata(model: ModelState) -> dict:
+        manifest, limits = model.require_runtime().manifest, model.limits
+        cloud = ("[N, 3] x, y, z in the data's units, row-major (scale chosen from the clouds unless voxel_size or "
+                 "unit_scale says); FP64 accepted")
         contract = InputContract(
             formats=list(SUPPORTED_FORMATS), encodings=["rows", "base64 float32", "base64 float64"],
             units="any: the scale is chosen from the clouds unless a request gives voxel_size or unit_scale",
@@ -181,10 +195,9 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
             max_body_bytes=settings.max_body_bytes)
         return ModelMetadata(
             name=manifest.name, versions=[manifest.version], platform="onnxruntime",
-            inputs=[TensorSpec(name="source", datatype="FP32", shape=[-1, 3], description=cloud),
-                    TensorSpec(name="target", datatype="FP32", shape=[-1, 3], description=cloud)],
-            outputs=[TensorSpec(name="transform", datatype="FP64", shape=[4, 4],
-                                description="row-major, maps source points into the target frame")],
+            inputs=[TensorSpec(name=name, datatype="FP32", shape=[-1, 3], description=cloud)
+                    for name in INFER_INPUTS],
+            outputs=infer_outputs(model.require_runtime().calibration is not None),
             mode=manifest.mode, default_steps=manifest.default_steps, num_step_models=manifest.num_step_models,
             model_voxel_size=manifest.preprocess.voxel_size, files=dict(manifest.files),
             verified=settings.verify_bundle,
@@ -193,10 +206,9 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
 
     metadata_example = {
         "name": "indoor", "versions": ["2026-12-14"], "platform": "onnxruntime",
-        "inputs": [{"name": "source", "datatype": "FP32", "shape": [-1, 3], "description": "(N, 3) x, y, z"},
-                   {"name": "target", "datatype": "FP32", "shape": [-1, 3], "description": "(N, 3) x, y, z"}],
-        "outputs": [{"name": "transform", "datatype": "FP64", "shape": [4, 4],
-                     "description": "row-major, maps source points into the target frame"}],
+        "inputs": [{"name": name, "datatype": "FP32", "shape": [-1, 3], "description": "[N, 3] x, y, z"}
+                   for name in INFER_INPUTS],
+        "outputs": [spec.model_dump() for spec in infer_outputs(True)],
         "mode": "amr", "default_steps": 2, "num_step_models": 2, "model_voxel_size": 0.025,
         "files": {"backbone.onnx": "9f2c...e1", "step_0.onnx": "51aa...07", "step_1.onnx": "c0de...42"}, "opset": None,
         "input_contract": {"formats": list(SUPPORTED_FORMATS), "encodings": ["rows", "base64 float32"],
@@ -213,39 +225,56 @@ def _add_metadata_routes(app: FastAPI, state: ModelState, settings: ApiSettings)
     async def server_metadata() -> dict:
         return {"name": SERVER_NAME, "version": __version__, "extensions": []}
 
+    @app.get("/v2/models", response_model=ModelList, tags=["metadata"],
+             summary="Every model served: name, versions, ready state; and the default model",
+             responses={200: _example({"default_model": "indoor", "models": [
+                 {"name": "indoor", "versions": ["2026-12-14"], "ready": True, "state": "ready"},
+                 {"name": "indoor-peal", "versions": ["2026-12-20"], "ready": False, "state": "loading"}]}),
+                 **error_responses(401)})
+    async def list_models() -> dict:
+        return {"default_model": state.default_name,
+                "models": [{"name": model.name, "versions": model.versions, "ready": model.ready,
+                            "state": model.phase} for model in state.models.values()]}
+
     @app.get("/v2/models/{name}", response_model=ModelMetadata, tags=["metadata"],
-             summary="The model: K, voxel size, input contract, sha256 of its files",
+             summary="A model: K, voxel size, input contract, sha256 of its files",
              responses={200: _example(metadata_example), **model_errors})
     async def model_metadata(name: str) -> dict:
-        return metadata(runtime_named(name))
+        return metadata(model_named(name))
 
     @app.get("/v2/models/{name}/versions/{version}", response_model=ModelMetadata, tags=["metadata"],
-             summary="One version of the model", responses={200: _example(metadata_example), **model_errors})
+             summary="One version of a model", responses={200: _example(metadata_example), **model_errors})
     async def model_version_metadata(name: str, version: str) -> dict:
-        return metadata(runtime_named(name, version))
+        return metadata(model_named(name, version))
+
+    ready_responses = {200: _example({"name": "indoor", "ready": True}), **model_errors}
 
     @app.get("/v2/models/{name}/ready", response_model=ModelReadiness, tags=["metadata"],
-             summary="The model is ready", responses={200: _example({"name": "indoor", "ready": True}),
-                                                      **model_errors})
+             summary="The model is ready (503 while it loads, or if it failed to)", responses=ready_responses)
     async def model_ready(name: str) -> dict:
-        runtime_named(name)
+        model_named(name)
+        return {"name": name, "ready": True}
+
+    @app.get("/v2/models/{name}/versions/{version}/ready", response_model=ModelReadiness, tags=["metadata"],
+             summary="That version of the model is ready", responses=ready_responses)
+    async def model_version_ready(name: str, version: str) -> dict:
+        model_named(name, version)
         return {"name": name, "ready": True}
 
 
-def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetrics) -> None:
+def _add_registration_routes(app: FastAPI, state: ServedModels, metrics: ApiMetrics) -> None:
     responses = {200: _example(REGISTER_RESPONSE_EXAMPLE),
                  **error_responses(400, 401, 408, 413, 415, 422, 503, 504)}
 
-    async def registered(request: Request,
-                         decode: Callable[[], tuple[np.ndarray, np.ndarray, RegistrationOptions]]) -> dict:
+    async def registered(request: Request, decode: Callable[[], DecodedPair], model_name: str | None = None) -> dict:
         # From the request's arrival, so server_s includes reading and parsing the body.
         started = request.scope.get(STARTED_KEY, time.perf_counter())
-        result, src, tgt, stage_timings = await state.register(decode)
+        result, model, pair, stage_timings = await state.register(decode, model_name)
         payload = result.to_dict()
         payload["timings"] = {**stage_timings, **payload["timings"], "server_s": time.perf_counter() - started}
-        payload["num_points"] = {"source": len(src), "target": len(tgt)}
+        payload["num_points"] = {"source": len(pair.source), "target": len(pair.target)}
         payload["request_id"] = request_id_of(request)
-        metrics.observe_registration(payload["timings"], payload["steps"], payload["num_points"])
+        metrics.observe_registration(model.name, payload["timings"], payload["steps"], payload["num_points"])
         return _finite_or_none(payload)
 
     json_routes = APIRouter(route_class=route_taking("application/json"))
@@ -264,12 +293,14 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
         # The body is read here and parsed in a worker thread by parse_register_body (not by
         # FastAPI on the event loop): see service/api/payloads.py. The schema is documented by
         # openapi_extra above.
-        limits = state.limits
+        # The body names its model, perhaps after the clouds: they are read under the loosest
+        # limits of the ready models, and the chosen model's are checked once it is known.
+        limits = state.parse_limits()
         body = await request.body()
 
-        def decode() -> tuple[np.ndarray, np.ndarray, RegistrationOptions]:
+        def decode() -> DecodedPair:
             payload = parse_register_body(body, limits)
-            return payload.source, payload.target, payload.options
+            return DecodedPair(payload.source, payload.target, payload.options, payload.model)
 
         return await registered(request, decode)
 
@@ -283,20 +314,19 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
                       responses=responses)
     async def register_files(request: Request, form: Annotated[RegisterFilesForm, Form(
             media_type="multipart/form-data", openapi_examples=REGISTER_FORM_EXAMPLES)]) -> dict:
-        limits = state.limits
+        limits = state.get(form.model).limits
         options = form.to_options()
         source_bytes, target_bytes = await form.source.read(), await form.target.read()
 
-        def decode() -> tuple[np.ndarray, np.ndarray, RegistrationOptions]:
+        def decode() -> DecodedPair:
             # malformed intrinsics are refused whatever the files are (a typed 422)
             camera = camera_from_text(form.intrinsics, form.depth_scale)
-            return (points_from_upload(source_bytes, form.source.filename, form.source_format, "source", limits,
-                                       camera),
-                    points_from_upload(target_bytes, form.target.filename, form.target_format, "target", limits,
-                                       camera),
-                    options)
+            return DecodedPair(
+                points_from_upload(source_bytes, form.source.filename, form.source_format, "source", limits, camera),
+                points_from_upload(target_bytes, form.target.filename, form.target_format, "target", limits, camera),
+                options)
 
-        return await registered(request, decode)
+        return await registered(request, decode, form.model or state.default_name)
 
     app.include_router(json_routes)
     app.include_router(form_routes)
@@ -311,6 +341,81 @@ def _add_registration_routes(app: FastAPI, state: ModelState, metrics: ApiMetric
         return Response(body, media_type=content_type)
 
 
+# The binary tensor extension: the JSON header's length, the tensors' bytes after it.
+HEADER_LENGTH = "inference-header-content-length"
+
+
+def check_infer_media_type(request: Request) -> int | None:
+    """JSON; or, with Inference-Header-Content-Length, a JSON header and binary tensors (sent as
+    application/octet-stream, application/json or with no type: clients differ); returns that
+    header's length."""
+    declared = request.headers.get(HEADER_LENGTH)
+    if declared is None:
+        check_media_type(request, "application/json")
+        return None
+    media_type = request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
+    if media_type not in ("", "application/json", "application/octet-stream"):
+        raise ApiError(415, "unsupported_media_type", f"{request.url.path} with {HEADER_LENGTH} takes Content-Type "
+                                                      f"application/octet-stream, got {media_type}")
+    encoding = request.headers.get("content-encoding", "identity").strip().lower()
+    if encoding != "identity":
+        raise ApiError(415, "unsupported_media_type",
+                       f"Content-Encoding {encoding} is not supported; send the body uncompressed")
+    if not declared.strip().isdigit():
+        raise ApiError(400, "bad_request", f"Inference-Header-Content-Length {declared!r} is not a byte count")
+    return int(declared)
+
+
+def _add_inference_routes(app: FastAPI, state: ServedModels, metrics: ApiMetrics) -> None:
+    responses = {200: _example(INFER_RESPONSE_EXAMPLE), **error_responses(400, 401, 404, 408, 413, 415, 422, 503,
+                                                                          504)}
+    description = ("Open Inference Protocol (KServe v2) inference. Inputs SOURCE and TARGET: [N, 3] FP32 or FP64, "
+                   "data row-major (flat or nested), or as binary tensors after a JSON header "
+                   "(Inference-Header-Content-Length, `binary_data_size`); the registration options as the "
+                   "request's `parameters` (unknown ones refused). Outputs TRANSFORM (FP64 [4, 4], row-major, "
+                   "maps source into target), REGISTERED (BOOL [1]) and CONFIDENCE (FP64 [1]) when the model is "
+                   "calibrated, INLIER_RATIO (FP64 [1]); steps, scale and timings as response parameters. "
+                   "Errors have this API's one shape.")
+    body_schema = {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/InferenceRequest"},
+                             "examples": INFER_EXAMPLES}}}}
+
+    async def infer(request: Request, name: str, version: str | None = None) -> dict:
+        header_length = check_infer_media_type(request)
+        started = request.scope.get(STARTED_KEY, time.perf_counter())
+        model = state.get(name)
+        runtime = model.require_runtime()
+        if version is not None and version != runtime.manifest.version:
+            raise ApiError(404, "model_not_found", f"model {name!r} has no version {version!r}; it has "
+                                                   f"{runtime.manifest.version!r}")
+        limits = model.limits
+        body = await request.body()
+        parsed = {}
+
+        def decode() -> DecodedPair:
+            parsed["payload"] = parse_infer_body(body, limits, header_length)
+            return parsed["payload"].pair
+
+        result, model, pair, stage_timings = await state.register(decode, name)
+        payload = result.to_dict()
+        timings = {**stage_timings, **payload["timings"], "server_s": time.perf_counter() - started}
+        metrics.observe_registration(model.name, timings, payload["steps"],
+                                     {"source": len(pair.source), "target": len(pair.target)})
+        return infer_response(result, parsed["payload"], timings, request_id_of(request))
+
+    @app.post("/v2/models/{name}/infer", response_model=InferenceResponse, tags=["inference"],
+              summary="Register two clouds: Open Inference Protocol inference", description=description,
+              responses=responses, openapi_extra=body_schema)
+    async def model_infer(request: Request, name: str) -> dict:
+        return await infer(request, name)
+
+    @app.post("/v2/models/{name}/versions/{version}/infer", response_model=InferenceResponse, tags=["inference"],
+              summary="Register two clouds on one version of a model", description=description,
+              responses=responses, openapi_extra=body_schema)
+    async def model_version_infer(request: Request, name: str, version: str) -> dict:
+        return await infer(request, name, version)
+
+
 def _document_auth(app: FastAPI, settings: ApiSettings) -> None:
     """Adds the API key schemes to the OpenAPI schema, required on every route but health when
     the server has a key."""
@@ -321,7 +426,8 @@ def _document_auth(app: FastAPI, settings: ApiSettings) -> None:
                                  routes=app.routes, tags=app.openapi_tags)
             # /v1/register parses its own body (off the event loop), so FastAPI does not see its
             # model: its schema is added here, from the same RegisterRequest that validates it.
-            _, request_schemas = models_json_schema([(RegisterRequest, "validation")],
+            _, request_schemas = models_json_schema([(RegisterRequest, "validation"),
+                                                     (InferenceRequest, "validation")],
                                                     ref_template="#/components/schemas/{model}")
             components = schema.setdefault("components", {})
             for name, definition in request_schemas["$defs"].items():

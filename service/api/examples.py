@@ -1,6 +1,6 @@
 """Examples for the OpenAPI schema: request bodies, and a response for every status a route gives.
 
-Every request example is one the server accepts (tests/test_api.py posts each): the JSON
+Every request example is one the server accepts (tests/test_api.py and tests/test_models_api.py post each): the JSON
 clouds are a small synthetic room corner of EXAMPLE_POINTS points (a model's `min_points`, see
 /v2/models/{name}, is 100), the target that corner turned 10 degrees and moved; the upload
 examples name the committed pair in examples/synth_room.
@@ -108,6 +108,40 @@ REGISTER_RESPONSE_EXAMPLE = {
 }
 
 
+def _tensor(name: str, points: np.ndarray) -> dict:
+    return {"name": name, "shape": list(points.shape), "datatype": "FP32", "data": points.reshape(-1).tolist()}
+
+
+# Open Inference Protocol requests: the same room corner, data flattened row-major.
+INFER_EXAMPLES = {
+    "tensors": {
+        "summary": "SOURCE and TARGET as FP32 [N, 3] in metres, the model's default steps",
+        "value": {"id": "pair-17", "inputs": [_tensor("SOURCE", _SOURCE), _tensor("TARGET", _TARGET)],
+                  "parameters": {"unit_scale": 1.0}},
+    },
+    "options and outputs": {
+        "summary": "one step from an initial transform (JSON text), one hypothesis, the transform alone back",
+        "value": {"inputs": [_tensor("SOURCE", _SOURCE), _tensor("TARGET", _TARGET)],
+                  "parameters": {"steps": 1, "unit_scale": 1.0, "hypotheses": 1,
+                                 "init": "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"},
+                  "outputs": [{"name": "TRANSFORM"}]},
+    },
+}
+
+INFER_RESPONSE_EXAMPLE = {
+    "model_name": "indoor", "model_version": "2026-12-14", "id": "pair-17",
+    "parameters": {"request_id": "4f1c2b9e8a7d4c3b9a1e2f3d4c5b6a79", "steps": 2, "stopped_early": False,
+                   "voxel_size": 0.025, "scale_strategy": "unit_scale", "decode_s": 0.001, "queue_s": 0.0001,
+                   "encode_s": 0.07, "chain_s": 0.09, "total_s": 0.16, "server_s": 0.165},
+    "outputs": [
+        {"name": "TRANSFORM", "datatype": "FP64", "shape": [4, 4], "data": [v for row in _TRANSFORM for v in row]},
+        {"name": "REGISTERED", "datatype": "BOOL", "shape": [1], "data": [True]},
+        {"name": "CONFIDENCE", "datatype": "FP64", "shape": [1], "data": [0.997]},
+        {"name": "INLIER_RATIO", "datatype": "FP64", "shape": [1], "data": [0.55]},
+    ],
+}
+
+
 def error_example(code: str, message: str) -> dict:
     return {"error": {"code": code, "message": message, "request_id": "4f1c2b9e8a7d4c3b9a1e2f3d4c5b6a79"}}
 
@@ -123,7 +157,8 @@ def error_responses(*statuses: int) -> dict:
             "body_timeout", "no part of the request body arrived for 30 s (AMR_BODY_TIMEOUT_S)")),
         401: ("missing or wrong API key", error_example(
             "unauthorized", "this server needs an API key: send `X-API-Key: KEY` or `Authorization: Bearer KEY`")),
-        404: ("no such model or route", error_example("not_found", "no model 'outdoor'; this server has 'indoor'")),
+        404: ("no such model, version or route", error_example(
+            "model_not_found", "no model 'outdoor'; this server has 'indoor', 'indoor-peal' (see /v2/models)")),
         413: ("body over the limit", error_example(
             "payload_too_large", "the request body exceeds the limit of 67108864 bytes (AMR_MAX_BODY_BYTES)")),
         415: ("unsupported content type or file format", error_example(

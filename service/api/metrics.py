@@ -37,30 +37,35 @@ class ApiMetrics:
         self.in_flight = Gauge("amr_http_requests_in_flight", "HTTP requests being handled", registry=registry)
         self.request_bytes = Histogram("amr_http_request_body_bytes", "request body sizes by route", ["route"],
                                        buckets=SIZE_BUCKETS, registry=registry)
+        # Figures of a registration carry the model that ran it: models differ in cost and quality.
         self.stage_seconds = Histogram("amr_registration_stage_seconds",
-                                       "registration latency per stage (decode, queue, encode, chain, refine, "
-                                       "total)", ["stage"], buckets=LATENCY_BUCKETS, registry=registry)
+                                       "registration latency per model and stage (decode, queue, encode, chain, "
+                                       "refine, total)", ["model", "stage"], buckets=LATENCY_BUCKETS,
+                                       registry=registry)
         self.step_seconds = Histogram("amr_registration_step_seconds",
-                                      "latency of each chain step (0: the prior, k: step model f_k)", ["step"],
-                                      buckets=LATENCY_BUCKETS, registry=registry)
-        self.cloud_points = Histogram("amr_registration_points", "points per cloud received",
-                                      ["cloud"], buckets=POINT_BUCKETS, registry=registry)
+                                      "latency of each chain step per model (0: the prior, k: step model f_k)",
+                                      ["model", "step"], buckets=LATENCY_BUCKETS, registry=registry)
+        self.cloud_points = Histogram("amr_registration_points", "points per cloud received, per model",
+                                      ["model", "cloud"], buckets=POINT_BUCKETS, registry=registry)
+        self.registrations = Counter("amr_registrations", "registrations per model that reached it, by outcome "
+                                     "(ok or the error code)", ["model", "outcome"], registry=registry)
         self.pending = Gauge("amr_registrations_pending", "registrations admitted and not finished (queued or "
                              "computing)", registry=registry)
         self.running = Gauge("amr_registrations_running", "registrations computing now", registry=registry)
         self.rejected = Counter("amr_registrations_rejected", "registrations refused because the queue was full",
                                 registry=registry)
-        self.ready = Gauge("amr_model_ready", "1 once the bundle is loaded and warmed", registry=registry)
+        self.ready = Gauge("amr_model_ready", "1 once the model's bundle is loaded and warmed", ["model"],
+                           registry=registry)
 
-    def observe_registration(self, timings: dict[str, float], steps: list[dict],
+    def observe_registration(self, model: str, timings: dict[str, float], steps: list[dict],
                              num_points: dict[str, int]) -> None:
-        """timings: stage name + "_s" -> seconds; steps: the response's per-step dicts."""
+        """model: its name; timings: stage name + "_s" -> seconds; steps: the response's per-step dicts."""
         for key, seconds in timings.items():
-            self.stage_seconds.labels(key.removesuffix("_s")).observe(seconds)
+            self.stage_seconds.labels(model, key.removesuffix("_s")).observe(seconds)
         for step in steps:
-            self.step_seconds.labels(str(step["step"])).observe(step["time_s"])
+            self.step_seconds.labels(model, str(step["step"])).observe(step["time_s"])
         for cloud, count in num_points.items():
-            self.cloud_points.labels(cloud).observe(count)
+            self.cloud_points.labels(model, cloud).observe(count)
 
     def render(self) -> tuple[bytes, str]:
         return generate_latest(self.registry), CONTENT_TYPE_LATEST

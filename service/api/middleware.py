@@ -40,11 +40,19 @@ def _header(scope: Scope, name: bytes) -> str | None:
 
 
 REGISTER_PREFIX = "/v1/register"
+MODELS_PREFIX = "/v2/models/"
+
+
+def is_registration(scope: Scope) -> bool:
+    """A request that takes a registration slot: the register routes and the models' infer routes."""
+    path = scope.get("path", "")
+    return scope.get("method") == "POST" and (path.startswith(REGISTER_PREFIX) or
+                                              (path.startswith(MODELS_PREFIX) and path.endswith("/infer")))
 
 
 class ApiGuard:
     def __init__(self, app: ASGIApp, settings: ApiSettings, metrics: ApiMetrics, state: Any = None) -> None:
-        # state: the app's ModelState, asked whether a registration would be refused as overloaded
+        # state: the app's ServedModels, asked whether a registration would be refused as overloaded
         self.app, self.settings, self.metrics, self.state = app, settings, metrics, state
         self.api_key = settings.api_key_value()
 
@@ -112,8 +120,7 @@ class ApiGuard:
             if not self._authorised(scope):
                 return (401, "unauthorized", "this server needs an API key: send `X-API-Key: KEY` or "
                         "`Authorization: Bearer KEY`", {"WWW-Authenticate": "Bearer"})
-        if (self.state is not None and scope.get("method") == "POST"
-                and scope.get("path", "").startswith(REGISTER_PREFIX)):
+        if self.state is not None and is_registration(scope):
             overloaded = self.state.overloaded_error()
             if overloaded is not None:
                 return overloaded.status, overloaded.code, overloaded.message, overloaded.headers

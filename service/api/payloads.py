@@ -63,11 +63,12 @@ class CloudLimits:
 @dataclass(frozen=True)
 class RegisterPayload:
     """A parsed /v1/register body: both clouds validated, (N, 3) and (M, 3) float64 in the
-    caller's units, and the options."""
+    caller's units, the options and the model it names (None: the default)."""
 
     source: np.ndarray
     target: np.ndarray
     options: RegistrationOptions
+    model: str | None = None
 
 
 def decode_encoded_points(cloud: EncodedPoints, name: str) -> np.ndarray:
@@ -107,7 +108,7 @@ def parse_register_body(body: bytes, limits: CloudLimits) -> RegisterPayload:
         cloud = getattr(request, name)
         points = decode_encoded_points(cloud, name) if isinstance(cloud, EncodedPoints) else rows[name]
         clouds.append(validate_points(points, name, min_points=limits.min_points, max_points=limits.max_points))
-    return RegisterPayload(source=clouds[0], target=clouds[1], options=request.options)
+    return RegisterPayload(source=clouds[0], target=clouds[1], options=request.options, model=request.model)
 
 
 class _JsonEvents:
@@ -174,6 +175,82 @@ class _JsonEvents:
         raise RequestValidationError([{"type": "too_long", "loc": ("body", *field),
                                        "msg": f"more than {MAX_VALUE_EVENTS} values; only a cloud's rows may be "
                                               "that long"}])
+
+    def infer_document(self, max_values: int) -> tuple[Any, list[np.ndarray | None]]:
+        """An inference request body as a JSON value in which each input's `data` array is
+        replaced by [] (so the model validates everything else), and those arrays' numbers as
+        flat float64, one per input in order (None where an input has no data array)."""
+        event, value = self.next()
+        if event != "start_map":
+            return self.value(event, value, depth=0, field=()), []
+        document: dict[str, Any] = {}
+        data: list[np.ndarray | None] = []
+        while True:
+            event, key = self.next()
+            if event == "end_map":
+                break
+            event, value = self.next()
+            if key == "inputs" and event == "start_array":
+                document[key] = self._tensors(data, max_values)
+            else:
+                document[key] = self.value(event, value, depth=1, field=(key,))
+        self.end()
+        return document, data
+
+    def _tensors(self, data: list[np.ndarray | None], max_values: int) -> list[Any]:
+        """After the "[" of `inputs`: its tensors, each data array read into `data`."""
+        tensors: list[Any] = []
+        while True:
+            event, value = self.next()
+            if event == "end_array":
+                return tensors
+            index = len(tensors)
+            if event != "start_map":
+                tensors.append(self.value(event, value, depth=2, field=("inputs", index)))
+                data.append(None)
+                continue
+            tensor: dict[str, Any] = {}
+            numbers = None
+            while True:
+                event, key = self.next()
+                if event == "end_map":
+                    break
+                event, value = self.next()
+                if key == "data" and event == "start_array":
+                    numbers, tensor[key] = self.numbers(("inputs", index, "data"), max_values), []
+                else:
+                    tensor[key] = self.value(event, value, depth=3, field=("inputs", index, key))
+            tensors.append(tensor)
+            data.append(numbers)
+
+    def numbers(self, field: tuple[Any, ...], max_values: int) -> np.ndarray:
+        """After a tensor's opening "[": its numbers, flat or nested (row-major either way), as
+        float64, at most max_values of them."""
+        blocks: list[np.ndarray] = []
+        numbers: list[float] = []
+        count, level = 0, 1
+        while level:
+            event, value = self.next()
+            if event == "start_array":
+                level += 1
+                if 3 + level > MAX_JSON_DEPTH:
+                    raise InvalidJsonBody(f"the body nests arrays and objects deeper than {MAX_JSON_DEPTH} levels")
+            elif event == "end_array":
+                level -= 1
+            elif event == "number":
+                if count == max_values:
+                    raise InvalidPointCloudError(f"{field[0]}[{field[1]}]: more than {max_values} values exceed the "
+                                                 f"limit of {max_values // 3} points of 3 coordinates")
+                numbers.append(value)
+                count += 1
+                if len(numbers) >= 3 * ROWS_PER_BLOCK:
+                    blocks.append(np.array(numbers, dtype=np.float64))
+                    numbers = []
+            else:  # true/false, a string, null or an object: an FP32/FP64 tensor holds numbers only
+                raise RequestValidationError([{"type": "float_type", "loc": ("body", *field, count),
+                                               "msg": "Input should be a valid number"}])
+        blocks.append(np.array(numbers, dtype=np.float64))
+        return np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
 
     def rows(self, name: str, max_points: int) -> np.ndarray:
         """After a cloud's opening "[": its [x, y, z] rows as (N, 3) float64, N <= max_points."""

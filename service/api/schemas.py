@@ -50,12 +50,18 @@ Cloud = Annotated[Annotated[PointRows, Tag("rows")] | Annotated[EncodedPoints, T
                   Field(description="a cloud: (N, 3) rows, or base64 with a shape")]
 
 
+MODEL_FIELD_DESCRIPTION = ("the model to register with, by name (see /v2/models); default `indoor`, or the only "
+                           "model when the server has one")
+ModelName = Annotated[str, Field(min_length=1, max_length=128, examples=["indoor"])]
+
+
 class RegisterRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     source: Cloud = Field(description="the cloud to move")
     target: Cloud = Field(description="the cloud to align it to")
     options: RegistrationOptions = Field(default_factory=RegistrationOptions)
+    model: ModelName | None = Field(None, description=MODEL_FIELD_DESCRIPTION)
 
 
 class RegisterFilesForm(RegistrationOptions):
@@ -64,6 +70,7 @@ class RegisterFilesForm(RegistrationOptions):
     source: UploadFile = Field(description="the cloud to move: .ply, .pcd, .xyz/.txt/.csv, .npy, KITTI .bin, "
                                            ".las/.laz, .e57 or a 16-bit depth .png (with `intrinsics`)")
     target: UploadFile = Field(description="the cloud to align it to, same formats")
+    model: ModelName | None = Field(None, description=MODEL_FIELD_DESCRIPTION)
     init: str | None = Field(None, description="initial transform X_0 as JSON of a row-major 4x4 rigid "
                                                "matrix (source into target)",
                              examples=["[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"])
@@ -245,6 +252,19 @@ class ModelReadiness(BaseModel):
     ready: bool
 
 
+class ModelStatus(BaseModel):
+    name: str
+    versions: list[str] = Field(description="the versions served (one per bundle); empty when its manifest "
+                                            "cannot be read")
+    ready: bool
+    state: str = Field(description="starting, loading, warming, ready or failed")
+
+
+class ModelList(BaseModel):
+    default_model: str = Field(description="the model of a request that names none")
+    models: list[ModelStatus]
+
+
 class ServerMetadata(BaseModel):
     name: str
     version: str
@@ -285,3 +305,88 @@ class ModelMetadata(BaseModel):
                                              "load (false only with AMR_VERIFY_BUNDLE=false)")
     opset: int | None = Field(None, description="ONNX opset, when the bundle records it")
     input_contract: InputContract
+
+
+# Open Inference Protocol (KServe v2) inference: POST /v2/models/{name}/infer
+
+# A parameter's value, as the protocol has it: a string, a number or a boolean.
+ParameterValue = Annotated[str, Strict()] | Annotated[bool, Strict()] | Annotated[int, Strict()] | float
+TENSOR_PARAMETERS_DESCRIPTION = ("`binary_data_size` on an input whose bytes follow the JSON header (the binary "
+                                 "tensor extension); nothing else")
+
+
+class InferInputTensor(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(description="SOURCE (the cloud to move) or TARGET (the cloud to align it to)",
+                      examples=["SOURCE"])
+    shape: Annotated[list[Annotated[int, Strict(), Field(ge=0)]], Field(
+        description="[N, 3]: N points of x, y, z", examples=[[120, 3]])]
+    datatype: str = Field(description="FP32 or FP64", examples=["FP32"])
+    parameters: dict[str, ParameterValue] | None = Field(None, description=TENSOR_PARAMETERS_DESCRIPTION)
+    data: list[Any] = Field(default_factory=list, description="the N x 3 numbers in row-major order, flat "
+                                                              "([x0, y0, z0, x1, ...]) or nested as the shape; "
+                                                              "absent with binary_data_size")
+
+
+class InferRequestedOutput(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(description="TRANSFORM, REGISTERED, CONFIDENCE or INLIER_RATIO")
+    parameters: dict[str, ParameterValue] | None = Field(
+        None, description="`binary_data` is accepted and the output comes back as JSON all the same")
+
+
+class InferParameters(RegistrationOptions):
+    """The registration options as the request's parameters (the protocol's values are scalars,
+    so `init` comes as JSON text of the 4x4 matrix)."""
+
+    init: Any = Field(None, description="initial transform X_0 as JSON text of a row-major 4x4 rigid matrix "
+                                        "(source into target)",
+                      examples=["[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"])
+    binary_data_output: bool | None = Field(None, description="accepted for stock clients; outputs always come "
+                                                              "back as JSON")
+
+    @field_validator("init", mode="before")
+    @classmethod
+    def _array_init(cls, value: Any) -> Any:
+        # Replaces RegistrationOptions' conversion: a parameter carries the matrix as JSON text.
+        return _matrix_json(value) if isinstance(value, str) else value
+
+    @field_validator("init")
+    @classmethod
+    def _rigid_init(cls, value: Any) -> Any:
+        if value is not None:
+            check_rigid(value, "init")
+        return value
+
+    def to_options(self) -> RegistrationOptions:
+        return RegistrationOptions(**self.model_dump(include=set(RegistrationOptions.model_fields)))
+
+
+class InferenceRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: str | None = Field(None, max_length=256, description="echoed in the response")
+    parameters: InferParameters = Field(default_factory=InferParameters,
+                                        description="the registration options (the fields of /v1/register's "
+                                                    "`options`); unknown ones are refused")
+    inputs: list[InferInputTensor] = Field(min_length=1, description="SOURCE and TARGET")
+    outputs: list[InferRequestedOutput] | None = Field(None, description="the outputs wanted; default all")
+
+
+class InferOutputTensor(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: str
+    data: list[Any] = Field(description="row-major, flat")
+
+
+class InferenceResponse(BaseModel):
+    model_name: str
+    model_version: str
+    id: str | None = Field(None, description="the request's id, when it gave one")
+    parameters: dict[str, ParameterValue] = Field(
+        description="request_id, steps (steps run after X_0), stopped_early, voxel_size, scale_strategy, and the "
+                    "timings in seconds (decode_s, queue_s, encode_s, chain_s, total_s, server_s, ...)")
+    outputs: list[InferOutputTensor]

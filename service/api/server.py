@@ -48,14 +48,29 @@ def log_config(level: str) -> dict:
     return config
 
 
-def serve(host: str, port: int, workers: int = 1, bundle: Path | None = None, log_level: str = "info") -> int:
+def serve(host: str, port: int, workers: int = 1, bundle: Path | None = None, log_level: str = "info",
+          model_repository: Path | None = None, models: str | None = None) -> int:
     """Runs the server until SIGINT/SIGTERM (in-flight requests are given the request timeout to
-    finish). Settings come from AMR_* variables; `bundle` sets AMR_BUNDLE for every worker."""
+    finish). Settings come from AMR_* variables; `bundle` (one bundle), or `model_repository`
+    and `models` (every bundle of a folder, or those named), set them for every worker."""
     import uvicorn
 
+    from amr.runtime.repository import discover_bundles, parse_model_list
+
+    # The flags say where the models are; a variable of the environment for the other way is dropped.
     if bundle is not None:
+        os.environ.pop("AMR_MODEL_REPOSITORY", None)
+        os.environ.pop("AMR_MODELS", None)
         os.environ["AMR_BUNDLE"] = str(Path(bundle).resolve())
+    if model_repository is not None or models is not None:
+        os.environ.pop("AMR_BUNDLE", None)
+    if model_repository is not None:
+        os.environ["AMR_MODEL_REPOSITORY"] = str(Path(model_repository).resolve())
+    if models is not None:
+        os.environ["AMR_MODELS"] = models
     settings = ApiSettings()  # fail here, once, with pydantic's message, rather than in each worker
+    if settings.bundle is None:  # a repository without a chosen model fails here too (BundleError)
+        discover_bundles(settings.model_repository, parse_model_list(settings.models))
     uvicorn.run(APP_FACTORY, factory=True, host=host, port=port, workers=workers, log_level=log_level,
                 log_config=log_config(log_level), http=HTTP_PROTOCOL,
                 timeout_graceful_shutdown=int(settings.request_timeout_s) + 1)

@@ -1,13 +1,14 @@
 """The HTTP service's settings, read from `AMR_*` environment variables (pydantic-settings).
 
-Every field is documented in docs/API.md; `amr serve --bundle` sets AMR_BUNDLE for its workers.
+Every field is documented in docs/API.md; `amr serve --bundle` sets AMR_BUNDLE for its workers,
+`--model-repository` and `--models` AMR_MODEL_REPOSITORY and AMR_MODELS.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MIB = 1 << 20
@@ -19,7 +20,12 @@ class ApiSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="AMR_", extra="ignore", frozen=True)
 
     bundle: Path | None = Field(
-        None, description="model bundle folder (AMR_BUNDLE); unset: models/indoor of the checkout")
+        None, description="serve this one bundle folder (AMR_BUNDLE) instead of a model repository")
+    model_repository: Path | None = Field(
+        None, description="folder whose subfolders are bundles, every one served (AMR_MODEL_REPOSITORY); unset: "
+                          "the shipped models/ folder (unless AMR_BUNDLE is set)")
+    models: str | None = Field(
+        None, description="comma-separated names of the repository's models to serve (AMR_MODELS); unset: all")
     api_key: SecretStr | None = Field(
         None, description="when set (AMR_API_KEY), every route but /v2/health/* needs it, as "
                           "`X-API-Key: KEY` or `Authorization: Bearer KEY`; empty means unset")
@@ -50,6 +56,13 @@ class ApiSettings(BaseSettings):
     def _empty_key_is_no_key(cls, value):
         # `AMR_API_KEY=` in a compose file or a unit means "no key", not "the empty key".
         return None if value in ("", None) else value
+
+    @model_validator(mode="after")
+    def _one_source_of_models(self):
+        if self.bundle is not None and (self.model_repository is not None or self.models):
+            raise ValueError("AMR_BUNDLE serves one bundle; it cannot be combined with AMR_MODEL_REPOSITORY or "
+                             "AMR_MODELS")
+        return self
 
     def api_key_value(self) -> str | None:
         return self.api_key.get_secret_value() if self.api_key is not None else None
