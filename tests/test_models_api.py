@@ -240,6 +240,9 @@ def test_infer_returns_the_transform_of_v1_register_on_the_same_model(server, pa
             assert {"decode_s", "total_s", "server_s", "voxel_size"} <= set(answer["parameters"])
         assert response.json().get("id") is None and server.post(
             f"/v2/models/{model}/infer", json=infer_body(pair, id="pair-1")).json()["id"] == "pair-1"
+    # protocol clients may send no Content-Type: the body is JSON all the same
+    untyped = server.post("/v2/models/twin/infer", content=json.dumps(infer_body(pair)).encode())
+    assert "TRANSFORM" in outputs_of(untyped)
     # the options as parameters, one output asked for, a version in the path
     response = server.post("/v2/models/indoor/versions/test/infer",
                            json=infer_body(pair, parameters={"steps": 0, "init": json.dumps(np.eye(4).tolist())},

@@ -95,6 +95,11 @@ def check_media_type(request: Request, expected: str) -> None:
     if media_type != expected:
         raise ApiError(415, "unsupported_media_type",
                        f"{request.url.path} takes Content-Type {expected}, got {declared or 'none'}")
+    check_media_type_encoding(request)
+
+
+def check_media_type_encoding(request: Request) -> None:
+    """Refuses any Content-Encoding but identity with 415."""
     encoding = request.headers.get("content-encoding", "identity").strip().lower()
     if encoding != "identity":
         raise ApiError(415, "unsupported_media_type",
@@ -346,21 +351,22 @@ HEADER_LENGTH = "inference-header-content-length"
 
 
 def check_infer_media_type(request: Request) -> int | None:
-    """JSON; or, with Inference-Header-Content-Length, a JSON header and binary tensors (sent as
-    application/octet-stream, application/json or with no type: clients differ); returns that
-    header's length."""
+    """JSON (application/json, or no Content-Type); or, with Inference-Header-Content-Length, a
+    JSON header and binary tensors (application/octet-stream, application/json or no type:
+    clients differ); returns that header's length."""
     declared = request.headers.get(HEADER_LENGTH)
     if declared is None:
-        check_media_type(request, "application/json")
+        # Protocol clients do not all send a Content-Type (Triton reads none): no type is JSON here.
+        if "content-type" in request.headers:
+            check_media_type(request, "application/json")
+        else:
+            check_media_type_encoding(request)
         return None
     media_type = request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
     if media_type not in ("", "application/json", "application/octet-stream"):
         raise ApiError(415, "unsupported_media_type", f"{request.url.path} with {HEADER_LENGTH} takes Content-Type "
                                                       f"application/octet-stream, got {media_type}")
-    encoding = request.headers.get("content-encoding", "identity").strip().lower()
-    if encoding != "identity":
-        raise ApiError(415, "unsupported_media_type",
-                       f"Content-Encoding {encoding} is not supported; send the body uncompressed")
+    check_media_type_encoding(request)
     if not declared.strip().isdigit():
         raise ApiError(400, "bad_request", f"Inference-Header-Content-Length {declared!r} is not a byte count")
     return int(declared)
