@@ -106,7 +106,7 @@ def test_consecutive_batch_encodes_each_scan_once_and_writes_the_merged_cloud(ti
         assert np.allclose(transform[:3, :3] @ transform[:3, :3].T, np.eye(3), atol=1e-6)
         assert len(record["steps"]) == 2 and "inlier_ratio" in record["quality"]
         assert {"load_s", "chain_s", "total_s"} <= set(record["timings"])
-    assert len(list(encoding_cache_folder(out).glob("*.pkl"))) == NUM_SCANS
+    assert len(list(encoding_cache_folder(out).glob("*.npz"))) == NUM_SCANS
 
     cloud = read_point_cloud(merged)
     assert summary.merged == {"path": str(merged), "scans": NUM_SCANS, "points": len(cloud), "skipped_scans": []}
@@ -265,3 +265,32 @@ def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_
     summary = run_batch(scan_dir, out, "all", tiny_bundle.dir, OPTIONS, workers=1)
     ids = [record["id"] for record in read_lines(out)]
     assert len(ids) == len(set(ids)) == summary.pairs == NUM_SCANS * (NUM_SCANS - 1) // 2
+
+
+def test_the_encoding_cache_is_portable_arrays_that_register_as_the_original(tiny_bundle, scan_dir, tmp_path):
+    import zipfile
+
+    from amr.runtime.encodings import encoding_bytes, load_encoding
+    from amr.runtime.runtime import Runtime
+
+    runtime = Runtime.load(tiny_bundle.dir)
+    clouds = [runtime.encode(read_point_cloud(scan_dir / f"scan_0{i}.npy"), 0.025, f"scan {i}") for i in (0, 1)]
+    paths = []
+    for i, cloud in enumerate(clouds):
+        paths.append(tmp_path / f"scan_{i}.npz")
+        paths[-1].write_bytes(encoding_bytes(cloud))
+        assert all(name.endswith(".npy") for name in zipfile.ZipFile(paths[-1]).namelist())  # arrays, no pickle
+    loaded = [load_encoding(path) for path in paths]
+    for original, copy in zip(clouds, loaded, strict=True):
+        for name in ("points_f", "points_c", "feats_c", "feats_f"):
+            assert np.array_equal(getattr(original, name), getattr(copy, name))
+        assert all(np.array_equal(a, b) for a, b in zip(original.pyramid.points, copy.pyramid.points, strict=True))
+    options = RegistrationOptions(steps=1, hypotheses=4)  # the search re-encodes turned copies from the pyramid
+    direct = runtime.register_encoded(clouds[0], clouds[1], options)
+    cached = runtime.register_encoded(loaded[0], loaded[1], options)
+    assert np.array_equal(direct.transform, cached.transform)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    from amr.errors import InputError
+
+    with pytest.raises(InputError, match="delete it to re-encode"):
+        load_encoding(tmp_path / "bad.npz")

@@ -34,11 +34,11 @@ from ..runtime.batch import (
     encoding_cache_folder,
     encoding_cache_path,
     load_bundle_runtime,
-    load_encoding,
     read_results,
     run_batch,
     tum_timestamp,
 )
+from ..runtime.encodings import load_encoding
 from .posegraph import (
     ALL_PAIRS_UP_TO,
     LOOP_CANDIDATES,

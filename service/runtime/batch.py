@@ -32,7 +32,6 @@ import hashlib
 import json
 import multiprocessing
 import os
-import pickle
 import signal
 import sys
 import threading
@@ -57,15 +56,14 @@ from amr.io import (
 )
 
 from .bundle import DEFAULT_BUNDLE, BundleError
-from .chain import EncodedCloud
+from .encodings import encoding_bytes, load_encoding
 from .runtime import RegistrationOptions, Runtime
 from .scale import ScaleChoice
 
 PAIR_MODES = ("consecutive", "all")
 ENCODING_CACHE_SUFFIX = ".encodings"
-# Part of every cache key: a pickle names the classes it holds by module, so the files of another
-# layout of the package (2: `service.*` became `amr.*`) are not read, they are re-encoded.
-ENCODING_CACHE_FORMAT = 2
+# Part of every cache key (3: portable .npz files, amr.runtime.encodings; 1-2 were pickles).
+ENCODING_CACHE_FORMAT = 3
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -254,7 +252,7 @@ def error_info(exc: BaseException) -> dict[str, str]:
 
 @dataclass(frozen=True)
 class EncodeTask:
-    """Encode one scan (file at path) at voxel (data units) and pickle it to cache_path."""
+    """Encode one scan (file at path) at voxel (data units) and write it to cache_path (.npz)."""
 
     name: str
     path: str
@@ -283,7 +281,7 @@ def encode_scan(task: EncodeTask) -> EncodeOutcome:
                                   camera=task.camera)
         backbone_ran = True
         encoded = runtime.encode(points, task.voxel, task.name, validated=True)
-        write_atomically(Path(task.cache_path), pickle.dumps(encoded, protocol=pickle.HIGHEST_PROTOCOL))
+        write_atomically(Path(task.cache_path), encoding_bytes(encoded))
     except Exception as exc:  # a bad scan fails its pairs, never the batch
         return EncodeOutcome(task.name, backbone_ran, error_info(exc))
     return EncodeOutcome(task.name, backbone_ran)
@@ -329,17 +327,6 @@ def pair_error_record(pair: PlannedPair, error: dict[str, str]) -> dict[str, Any
 # --- the encoding cache ----------------------------------------------------------------------------
 
 
-def load_encoding(path: Path) -> EncodedCloud:
-    try:
-        with open(path, "rb") as f:
-            encoded = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
-        raise InputError(f"cannot read the cached encoding {path.name} ({exc}); delete it to re-encode") from exc
-    if not isinstance(encoded, EncodedCloud):
-        raise InputError(f"{path.name} does not hold an encoded cloud; delete it to re-encode")
-    return encoded
-
-
 def encoding_cache_folder(out: Path) -> Path:
     """Where the encodings of a results file live: results.jsonl -> results.encodings/."""
     return out.parent / (out.stem + ENCODING_CACHE_SUFFIX)
@@ -358,7 +345,7 @@ def encoding_cache_path(folder: Path, scan: Path, runtime: Runtime, voxel: float
     if scan.suffix.lower().lstrip(".") in DEPTH_IMAGE_FORMATS:
         parts.append(repr(camera))
     key = "|".join(map(str, parts))
-    return folder / f"{scan.stem}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.pkl"
+    return folder / f"{scan.stem}-{hashlib.sha256(key.encode()).hexdigest()[:20]}.npz"
 
 
 # --- the results file ------------------------------------------------------------------------------
