@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 RUNTIME_STAMP := $(VENV)/.installed-runtime
-EXTRAS ?= dev,classical,gicp,train,formats
+EXTRAS ?= dev,classical,dask,gicp,train,formats
 
 .PHONY: setup setup-runtime syslibs test serve lint clean
 

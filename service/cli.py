@@ -299,6 +299,11 @@ def _add_batch(subparsers) -> None:
                         "and write OUTDIR/poses.json (world_from_scan 4x4 per scan, null when unconnected), "
                         "trajectory.kitti.txt, trajectory.tum.txt, edges.jsonl (every edge and whether it was "
                         "kept), map.ply and summary.json; pairs.jsonl there makes a rerun resume")
+    p.add_argument("--scheduler", metavar="local[:N]|ADDRESS",
+                   help="run the encoding and registration tasks on a dask.distributed cluster: local:N "
+                        "(N worker processes here) or a scheduler address (`dask scheduler` on one machine, "
+                        "`dask worker ADDRESS` on each; scans, bundle and output at the same paths on all); "
+                        "this process alone writes the results, so a rerun resumes as usual")
     p.add_argument("--window", type=int, default=3, help="with --map: the next scans each scan is registered with")
     p.add_argument("--loops", type=int, default=2, help="with --map: loop-closure candidates per scan")
     p.add_argument("--retry-errors", action="store_true", help="run the pairs the results file records as errors again")
@@ -316,11 +321,24 @@ def _bundle_dir(args) -> Path | None:
 
 
 def _run_batch(args) -> int:
+    options = _registration_options(args)
+    workers = args.workers or max(1, (os.cpu_count() or 1) // max(args.threads, 1))
+    executor = None
+    if args.scheduler is not None:
+        from .runtime.batch import DaskExecutor
+
+        executor = DaskExecutor(args.scheduler)
+    try:
+        return _batch_with(args, options, workers, executor)
+    finally:
+        if executor is not None:
+            executor.close()
+
+
+def _batch_with(args, options, workers: int, executor) -> int:
     from .runtime.batch import run_batch
     from .runtime.bundle import BundleError
 
-    options = _registration_options(args)
-    workers = args.workers or max(1, (os.cpu_count() or 1) // max(args.threads, 1))
     if args.map is not None:
         from .batch.map import run_map
 
@@ -329,7 +347,7 @@ def _run_batch(args) -> int:
                              "leave out --out, --pairs and --merged")
         summary = run_map(args.scans, args.map, _bundle_dir(args), options, workers=workers, threads=args.threads,
                           window=args.window, loop_candidates=args.loops, quiet=args.quiet,
-                          camera=_depth_camera(args), retry_errors=args.retry_errors)
+                          camera=_depth_camera(args), retry_errors=args.retry_errors, executor=executor)
         print(json.dumps(summary.to_dict(), indent=1))
         return 0
     if args.out is None:
@@ -337,7 +355,7 @@ def _run_batch(args) -> int:
     try:
         summary = run_batch(args.scans, args.out, args.pairs, _bundle_dir(args), options, workers=workers,
                             threads=args.threads, merged=args.merged, quiet=args.quiet,
-                            retry_errors=args.retry_errors, camera=_depth_camera(args))
+                            retry_errors=args.retry_errors, camera=_depth_camera(args), executor=executor)
     except BundleError as exc:
         print(f"amr batch: error: {exc}", file=sys.stderr)
         return 2

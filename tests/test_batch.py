@@ -202,6 +202,26 @@ def test_the_process_pool_gives_the_serial_transforms(tiny_bundle, scan_dir, tmp
         assert np.allclose(transform, transforms[2][pair_id], atol=1e-9)
 
 
+def test_a_dask_local_cluster_gives_the_process_pools_edges(tiny_bundle, scan_dir, tmp_path):
+    pytest.importorskip("distributed")
+    from amr.runtime.batch import DaskExecutor
+
+    pooled = run_batch(scan_dir, tmp_path / "pool.jsonl", "all", tiny_bundle.dir, OPTIONS, workers=2)
+    executor = DaskExecutor("local:2")
+    try:
+        dask = run_batch(scan_dir, tmp_path / "dask.jsonl", "all", tiny_bundle.dir, OPTIONS, executor=executor)
+        assert (dask.done, dask.backbone_runs, dask.failed) == (pooled.done, NUM_SCANS, 0)
+        # resuming works the same: only this process writes the results file
+        again = run_batch(scan_dir, tmp_path / "dask.jsonl", "all", tiny_bundle.dir, OPTIONS, executor=executor)
+        assert (again.skipped, again.done) == (pooled.done, 0)
+    finally:
+        executor.close()
+    by_pool = {r["id"]: np.array(r["transform"]) for r in read_lines(tmp_path / "pool.jsonl")}
+    by_dask = {r["id"]: np.array(r["transform"]) for r in read_lines(tmp_path / "dask.jsonl")}
+    assert by_pool.keys() == by_dask.keys() and len(by_dask) == NUM_SCANS * (NUM_SCANS - 1) // 2
+    assert all(np.allclose(by_pool[k], by_dask[k], atol=1e-9) for k in by_pool)
+
+
 def test_the_command_line(tiny_bundle, scan_dir, tmp_path, capsys, monkeypatch):
     listed = tmp_path / "pairs.txt"
     listed.write_text("scan_00.npy scan_02.npy\nscan_03.npy scan_01.npy\n")

@@ -29,6 +29,7 @@ from ..geometry import apply, grid_subsample
 from ..io import DepthCamera, read_point_cloud, write_atomically, write_point_cloud
 from ..options import RegistrationOptions, missing_library
 from ..runtime.batch import (
+    Executor,
     PlannedPair,
     discover_scans,
     encoding_cache_folder,
@@ -85,7 +86,8 @@ def _write_plan(path: Path, names: list[str], planned: list[tuple[int, int, str]
 def run_map(scan_dir: Path, map_dir: Path, bundle: Path | str | None = None,
             options: RegistrationOptions | None = None, workers: int = 1, threads: int = 1,
             window: int = WINDOW, loop_candidates: int = LOOP_CANDIDATES, all_pairs_up_to: int = ALL_PAIRS_UP_TO,
-            quiet: bool = True, camera: DepthCamera | None = None, retry_errors: bool = False) -> MapSummary:
+            quiet: bool = True, camera: DepthCamera | None = None, retry_errors: bool = False,
+            executor: Executor | None = None) -> MapSummary:
     """Registers the candidate edges of the scans in scan_dir and writes their optimised map to
     map_dir (see the module docstring); a rerun resumes from what map_dir holds."""
     start = time.perf_counter()
@@ -105,7 +107,7 @@ def run_map(scan_dir: Path, map_dir: Path, bundle: Path | str | None = None,
         plan_file = map_dir / f"plan_{stage}.txt"
         _write_plan(plan_file, names, planned)
         batch = run_batch(scan_dir, results, plan_file, bundle, options, workers=workers, threads=threads,
-                          quiet=quiet, camera=camera, retry_errors=retry_errors)
+                          quiet=quiet, camera=camera, retry_errors=retry_errors, executor=executor)
         summary.batch.append({"stage": stage, **batch.to_dict()})
 
     window_edges = candidate_edges(len(scans), window, None, 0, all_pairs_up_to)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import concurrent.futures
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
 import signal
@@ -206,6 +207,51 @@ class ProcessExecutor:
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class DaskExecutor:
+    """Tasks on a dask.distributed cluster: `scheduler` is "local" or "local:N" (a LocalCluster of
+    N single-threaded worker processes on this machine, default 2) or a scheduler's address
+    (`dask scheduler` elsewhere, `dask worker ADDRESS` on each machine). Workers load the runtime
+    once each, on their first task, from the same bundle path; scans and the encoding cache must
+    be at the same paths on every machine (a shared folder). Results come back to this process,
+    which alone writes them, so resuming works as with any executor.
+    """
+
+    def __init__(self, scheduler: str) -> None:
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError as exc:
+            raise OptionsError("--scheduler needs dask.distributed (pip install 'amr-registration[dask]')") from exc
+        self.cluster = None
+        if scheduler == "local" or scheduler.startswith("local:"):
+            count = scheduler.partition(":")[2] or "2"
+            if not count.isdigit() or int(count) < 1:
+                raise OptionsError(f"--scheduler local:N takes a worker count, got {scheduler!r}")
+            self.cluster = LocalCluster(n_workers=int(count), threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+        else:
+            self.client = Client(scheduler, timeout="30s")
+
+    def map_unordered(self, fn: Callable[[Item], Result], items: Iterable[Item]) -> Iterator[Result]:
+        from distributed import as_completed
+
+        items = list(items)
+        if not items:
+            return
+        # pure=False: two equal tasks (a rerun) are both run, as with the other executors
+        futures = self.client.map(fn, items, pure=False)
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        finally:
+            self.client.cancel(futures)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
 
 
 # --- what the workers run --------------------------------------------------------------------------
