@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amr.batch import PAIR_MODES, run_batch
 from amr.geometry import apply, random_transform
-from amr.runtime.batch import PAIR_MODES, run_batch
 from amr.runtime.bundle import DEFAULT_BUNDLE
 from amr.runtime.runtime import RegistrationOptions
 

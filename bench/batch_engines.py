@@ -17,9 +17,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from amr.batch import DaskExecutor, run_batch  # noqa: E402
 from amr.io import camera_from_argument  # noqa: E402
 from amr.options import RegistrationOptions  # noqa: E402
-from amr.runtime.batch import DaskExecutor, run_batch  # noqa: E402
 
 
 def main() -> None:

@@ -325,7 +325,7 @@ def _run_batch(args) -> int:
     workers = args.workers or max(1, (os.cpu_count() or 1) // max(args.threads, 1))
     executor = None
     if args.scheduler is not None:
-        from .runtime.batch import DaskExecutor
+        from .batch import DaskExecutor
 
         executor = DaskExecutor(args.scheduler)
     try:
@@ -336,7 +336,7 @@ def _run_batch(args) -> int:
 
 
 def _batch_with(args, options, workers: int, executor) -> int:
-    from .runtime.batch import run_batch
+    from .batch import run_batch
     from .runtime.bundle import BundleError
 
     if args.map is not None:

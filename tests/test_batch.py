@@ -8,17 +8,11 @@ import numpy as np
 import pytest
 from conftest import write_sliding_scans
 
+from amr.batch import PlannedPair, chain_to_first_frame, discover_scans, plan_pairs, run_batch
+from amr.batch.cache import encoding_cache_folder
 from amr.cli import main
 from amr.geometry import invert, random_transform
 from amr.io import read_point_cloud
-from amr.runtime.batch import (
-    PlannedPair,
-    chain_to_first_frame,
-    discover_scans,
-    encoding_cache_folder,
-    plan_pairs,
-    run_batch,
-)
 from amr.runtime.runtime import RegistrationOptions
 
 pytest.importorskip("onnx")
@@ -204,7 +198,7 @@ def test_the_process_pool_gives_the_serial_transforms(tiny_bundle, scan_dir, tmp
 
 def test_a_dask_local_cluster_gives_the_process_pools_edges(tiny_bundle, scan_dir, tmp_path):
     pytest.importorskip("distributed")
-    from amr.runtime.batch import DaskExecutor
+    from amr.batch import DaskExecutor
 
     pooled = run_batch(scan_dir, tmp_path / "pool.jsonl", "all", tiny_bundle.dir, OPTIONS, workers=2)
     executor = DaskExecutor("local:2")

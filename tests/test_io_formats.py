@@ -398,8 +398,8 @@ def test_georeferenced_pair_gives_the_local_transform_moved_to_its_frame(shared_
 
 
 def test_batch_of_depth_images_with_sidecar_texts_writes_both_trajectories(tmp_path, shared_tiny_bundle, rng):
+    from amr.batch import discover_scans, run_batch
     from amr.geometry import invert
-    from amr.runtime.batch import discover_scans, run_batch
     from amr.runtime.runtime import RegistrationOptions
 
     folder = tmp_path / "frames"
@@ -444,7 +444,7 @@ def test_batch_of_depth_images_with_sidecar_texts_writes_both_trajectories(tmp_p
 
 
 def test_tum_timestamps_from_numeric_names(tmp_path):
-    from amr.runtime.batch import tum_timestamp
+    from amr.batch import tum_timestamp
 
     assert tum_timestamp(tmp_path / "1305031102.175304.png", 4) == "1305031102.175304"
     assert tum_timestamp(tmp_path / "frame-000008.depth.png", 4) == "4"

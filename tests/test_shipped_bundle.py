@@ -158,8 +158,8 @@ def test_the_verdict_reaches_the_cli_json_and_the_batch_summary(tmp_path):
     import json
     import shutil
 
+    from amr.batch import run_batch
     from amr.cli import main
-    from amr.runtime.batch import run_batch
 
     folder = EXAMPLES / "bunny_flip"
     out = tmp_path / "result.json"

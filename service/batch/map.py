@@ -28,18 +28,10 @@ from ..errors import InputError, OptionsError
 from ..geometry import apply, grid_subsample
 from ..io import DepthCamera, read_point_cloud, write_atomically, write_point_cloud
 from ..options import RegistrationOptions, missing_library
-from ..runtime.batch import (
-    Executor,
-    PlannedPair,
-    discover_scans,
-    encoding_cache_folder,
-    encoding_cache_path,
-    load_bundle_runtime,
-    read_results,
-    run_batch,
-    tum_timestamp,
-)
 from ..runtime.encodings import load_encoding
+from .cache import encoding_cache_folder, encoding_cache_path
+from .executors import Executor
+from .plan import PlannedPair, discover_scans
 from .posegraph import (
     ALL_PAIRS_UP_TO,
     LOOP_CANDIDATES,
@@ -53,6 +45,8 @@ from .posegraph import (
     trajectory_kitti,
     trajectory_tum,
 )
+from .results import read_results, tum_timestamp
+from .run import load_bundle_runtime, run_batch
 
 # Correspondences for the information matrices: within this many voxels (open3d's multiway
 # registration uses 1.5 voxels too).
