@@ -253,7 +253,7 @@ def test_step_training_resumes_exactly_and_encodes_each_scan_once(tiny_base, tmp
     trainer.run()
     checkpoint = trainer.save()
     next_loss = trainer.train_step(trainer.sample_source()[trainer.iteration])
-    encoded = sorted((tmp_path / "cache").rglob("*.pkl"))
+    encoded = sorted((tmp_path / "cache").rglob("*.npz"))
     assert len(encoded) == 2  # one pair: two scans
 
     resumed = step_trainer(tiny_base, tmp_path, "b")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -31,11 +30,12 @@ from amr.geometry import (
     node_correspondences,
     patch_anchor_mask,
 )
-from amr.geometry.frames import transform_to_model_units
+from amr.geometry.frames import REFERENCE_VOXEL, transform_to_model_units
 from amr.io import write_atomically
 from amr.io.pairsets import Pair, PairSet, load_pair_set, load_pair_sets
 from amr.runtime.bundle import sha256_of
 from amr.runtime.chain import ChainConfig, EncodedCloud, encode_cloud, run_chain
+from amr.runtime.encodings import encoding_bytes, encoding_file_name, load_encoding
 
 from ..networks import TorchStepNetworks, head_inputs, step_index_for
 from ..nn.config import ModelConfig
@@ -175,14 +175,16 @@ def init_step_head(base: RegistrationModel, config: ModelConfig, init_from: Path
 class FeatureStore:
     """Encoded scans (model frame, patches, frozen backbone features) by fragment path.
 
-    Kept in memory and pickled under cache_dir/<base hash>/ (our own files, so pickle is
-    safe here); a scan is encoded at most once per base model.
+    Kept in memory and on disk under cache_dir/<base hash>/features/, in the batch's format and
+    key scheme (`amr.runtime.encodings`: one portable .npz per scan); a scan is encoded at most
+    once per base model.
     """
 
     def __init__(self, base: RegistrationModel, preprocess: PreprocessConfig, base_sha256: str,
                  cache_dir: Path | None) -> None:
         self.networks = TorchStepNetworks(base)
         self.preprocess = preprocess
+        self.base_sha256 = base_sha256
         self.dir = Path(cache_dir) / base_sha256[:16] / "features" if cache_dir else None
         if self.dir:
             self.dir.mkdir(parents=True, exist_ok=True)
@@ -191,7 +193,8 @@ class FeatureStore:
     def _file(self, path: Path) -> Path | None:
         if self.dir is None:
             return None
-        return self.dir / (hashlib.sha1(str(Path(path).resolve()).encode()).hexdigest()[:20] + ".pkl")
+        # training fragments are in metres: the data voxel is the reference voxel itself
+        return self.dir / encoding_file_name(Path(path), f"torch-base|{self.base_sha256}", REFERENCE_VOXEL)
 
     def get(self, path: Path, load) -> EncodedCloud:
         key = str(path)
@@ -199,13 +202,12 @@ class FeatureStore:
             return self.memory[key]
         file = self._file(path)
         if file is not None and file.exists():
-            with open(file, "rb") as f:
-                cloud = pickle.load(f)
+            cloud = load_encoding(file)
         else:
             cloud = encode_cloud(self.networks, load(), self.preprocess)
             if file is not None:
                 # two trainers sharing a run (--models) may encode the same scan at once
-                write_atomically(file, pickle.dumps(cloud, protocol=pickle.HIGHEST_PROTOCOL))
+                write_atomically(file, encoding_bytes(cloud))
         cloud.cache.clear()
         self.memory[key] = cloud
         return cloud

@@ -11,6 +11,7 @@ kept.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import zipfile
 from pathlib import Path
@@ -28,6 +29,18 @@ from .chain import EncodedCloud
 ENCODING_FORMAT = 1
 PATCH_FIELDS = ("point_to_node", "node_knn_indices", "node_knn_masks", "node_masks")
 PYRAMID_FIELDS = ("points", "neighbors", "subsampling", "upsampling")
+
+
+def encoding_file_name(scan: Path, model_key: str, voxel: float, extra: str = "") -> str:
+    """The cache file name of one scan's encoding, the same scheme wherever encodings are cached
+    (the batch's cache, the step trainer's feature store). It hashes what the encoding depends
+    on: the format, the scan (resolved path, size and modification time, so an edited scan is
+    encoded again), the model (`model_key`: a bundle's name, version and backbone sha256, or a
+    torch checkpoint's sha256), the data voxel, and `extra` (a depth image's camera)."""
+    scan = Path(scan)
+    stat = scan.stat()
+    parts = [ENCODING_FORMAT, scan.resolve(), stat.st_size, stat.st_mtime_ns, model_key, repr(float(voxel)), extra]
+    return f"{scan.stem}-{hashlib.sha256('|'.join(map(str, parts)).encode()).hexdigest()[:20]}.npz"
 
 
 def encoding_bytes(cloud: EncodedCloud) -> bytes:
