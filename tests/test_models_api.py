@@ -340,3 +340,31 @@ def test_every_infer_example_of_the_openapi_schema_is_accepted(server):
         response = server.post("/v2/models/indoor/infer", json=example["value"])
         assert response.status_code == 200, (name, response.text[:500])
     assert "model" in schema["components"]["schemas"]["RegisterRequest"]["properties"]
+
+
+def test_the_stock_tritonclient_registers_the_bunny_through_infer(tmp_path):
+    """examples/tritonclient/register.py, NVIDIA's own OIP client with binary tensors, against a
+    live `amr serve` of the shipped bundle: the bunny pair comes back right and registered."""
+    pytest.importorskip("tritonclient.http")
+    sys.path.insert(0, str(REPO_ROOT / "examples" / "tritonclient"))
+    from register import register
+
+    from amr.geometry import relative_rotation_error, relative_translation_error
+
+    port = _free_port()
+    log = open(tmp_path / "serve.log", "w")
+    server = subprocess.Popen([sys.executable, "-m", "amr.cli", "serve", "--port", str(port)], stdout=log,
+                              stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        _wait_ready(f"http://127.0.0.1:{port}")
+        bunny = REPO_ROOT / "examples" / "bunny"
+        answer = register(f"127.0.0.1:{port}", "indoor", np.load(bunny / "source.npy"), np.load(bunny / "target.npy"),
+                          voxel_size=0.002)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+        log.close()
+    truth = np.loadtxt(bunny / "T_target_source.txt")
+    transform = np.array(answer["transform"])
+    assert relative_rotation_error(transform, truth) < 5.0 and relative_translation_error(transform, truth) < 0.01
+    assert answer["registered"] is True and answer["confidence"] > 0.9
