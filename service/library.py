@@ -24,6 +24,7 @@ import numpy as np
 from .io import read_point_cloud as _read_point_cloud
 from .options import RegistrationOptions
 from .runtime.bundle import DEFAULT_BUNDLE
+from .runtime.repository import bundle_named
 from .runtime.runtime import RegistrationResult, Runtime
 
 Cloud = np.ndarray | str | os.PathLike
@@ -40,9 +41,15 @@ def _cached_model(directory: str, threads: int) -> Runtime:
 
 
 def load_model(bundle: str | os.PathLike | None = None, threads: int = 1) -> Runtime:
-    """The model bundle at `bundle` (default: the shipped `models/indoor`), loaded and verified
-    once per process and directory; `threads`: onnxruntime threads per graph."""
-    directory = Path(bundle) if bundle is not None else DEFAULT_BUNDLE
+    """A model bundle, loaded and verified once per process and directory: a bundle folder, or
+    the name of a model of the shipped repository (`amr.models`, e.g. "indoor"); default the
+    shipped `indoor`. `threads`: onnxruntime threads per graph."""
+    if bundle is None:
+        directory = DEFAULT_BUNDLE
+    elif Path(bundle).is_dir():
+        directory = Path(bundle)
+    else:
+        directory = bundle_named(str(bundle))  # BundleError names the models there are
     return _cached_model(str(directory.resolve()), int(threads))
 
 
@@ -59,7 +66,8 @@ def register(source: Cloud, target: Cloud, *, model: Runtime | str | os.PathLike
     frame, `p_target = R @ p_source + t`, in the clouds' units.
 
     source, target: (N, 3) arrays or point cloud files.
-    model: a loaded model (`load_model`) or a bundle directory; default the shipped bundle.
+    model: a loaded model (`load_model`), a bundle directory or a model name of the shipped
+        repository; default the shipped bundle.
     options: `RegistrationOptions` fields (steps, voxel_size or unit_scale, init, refine,
         hypotheses); an unknown or out-of-range one raises `amr.OptionsError`.
 
