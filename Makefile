@@ -11,8 +11,9 @@ EXTRAS ?= dev,classical,dask,gicp,train,formats
 # Everything (tests, training, export): the package with its extras.
 setup: syslibs $(STAMP)
 
-# What serving needs: the torch-free runtime alone (no train, dev or gicp extra).
-setup-runtime: syslibs $(RUNTIME_STAMP)
+# What serving needs: the torch-free runtime alone (no train, dev, classical or gicp extra; so no
+# open3d and none of the system libraries it loads).
+setup-runtime: $(RUNTIME_STAMP)
 
 # open3d loads libusb-1.0, libGL and libEGL at import; install them when missing.
 syslibs:
