@@ -6,8 +6,8 @@ of the project does. The optimiser is open3d's `global_optimization` (Levenberg-
 a line process, Choi et al. 2015): loop-closure edges are "uncertain", and the line process
 drops the ones that disagree with the rest of the graph.
 
-Stages, each a function here: `candidate_edges` (which pairs to register), `initial_poses` (a
-spanning tree over the trusted edges, consecutive pairs first), `optimise_pose_graph` (the
+Stages, each a function here: `candidate_edges` (which pairs to register), `optimise_pose_graph`
+(its initial poses from a spanning tree of the trusted edges, consecutive pairs first; then the
 optimisation and the pruning), and the trajectory writers.
 """
 
@@ -131,11 +131,6 @@ def _spanning_tree(num_scans: int, edges: Sequence[Edge],
             poses[edge.target] = poses[edge.source] @ invert(edge.transform)
         else:
             poses[edge.source] = poses[edge.target] @ edge.transform
-
-
-def initial_poses(num_scans: int, edges: Sequence[Edge]) -> list[np.ndarray | None]:
-    """The poses before optimisation: a spanning tree of the trusted edges (see above)."""
-    return _spanning_tree(num_scans, edges, [edge.trusted for edge in edges])[0]
 
 
 def chained_poses(num_scans: int, edges: Sequence[Edge]) -> list[np.ndarray | None]:

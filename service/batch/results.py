@@ -20,6 +20,7 @@ from amr.io import (
 )
 
 from .plan import PlannedPair
+from .posegraph import trajectory_kitti, trajectory_tum
 
 
 def read_results(out: Path, retry_errors: bool = False) -> dict[str, dict]:
@@ -129,16 +130,9 @@ def write_trajectories(out: Path, scans: list[Path], records: dict[str, dict]) -
     The chain stops at the first missing or failed consecutive pair; the scans after it are
     named in "skipped_scans" and have no line.
     """
-    from scipy.spatial.transform import Rotation
-
     to_first, broken = chain_to_first_frame([scan.name for scan in scans], records)
     kitti_path, tum_path = trajectory_paths(out)
-    kitti_lines, tum_lines = [], []
-    for index, (scan, pose) in enumerate(zip(scans, to_first, strict=False)):
-        kitti_lines.append(" ".join(f"{value:.9e}" for value in pose[:3, :4].reshape(-1)))
-        quaternion = Rotation.from_matrix(pose[:3, :3]).as_quat()  # x, y, z, w
-        tum_lines.append(" ".join([tum_timestamp(scan, index), *(f"{value:.9f}" for value in pose[:3, 3]),
-                                   *(f"{value:.9f}" for value in quaternion)]))
-    write_atomically(kitti_path, ("\n".join(kitti_lines) + "\n").encode())
-    write_atomically(tum_path, ("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(tum_lines) + "\n").encode())
+    stamps = [float(tum_timestamp(scan, index)) for index, scan in enumerate(scans[:len(to_first)])]
+    write_atomically(kitti_path, trajectory_kitti(to_first).encode())
+    write_atomically(tum_path, ("# timestamp tx ty tz qx qy qz qw\n" + trajectory_tum(to_first, stamps)).encode())
     return {"kitti": str(kitti_path), "tum": str(tum_path), "scans": len(to_first), "skipped_scans": broken}
