@@ -21,6 +21,8 @@ COPY pyproject.toml README.md container-constraints.txt ./
 COPY service ./service
 COPY export ./export
 COPY models ./models
+# the example pairs the viewer (GET /viewer) offers, package data of amr.examples
+COPY examples ./examples
 # The core dependencies and the small `las` extra (laspy, lazrs: 3 MB) for LAS/LAZ uploads; not the
 # train extra (no torch) nor the e57 one (pye57 brings 60 MB of libE57Format and Xerces).
 RUN --mount=type=bind,source=build/container/wheels,target=/wheels \

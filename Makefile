@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 RUNTIME_STAMP := $(VENV)/.installed-runtime
 EXTRAS ?= dev,classical,dask,gicp,train,formats
 
-.PHONY: setup setup-runtime syslibs test serve lint clean
+.PHONY: setup setup-runtime syslibs vendor test serve lint clean
 
 # Everything (tests, training, export): the package with its extras.
 setup: syslibs $(STAMP)
@@ -15,9 +15,15 @@ setup: syslibs $(STAMP)
 # open3d and none of the system libraries it loads).
 setup-runtime: $(RUNTIME_STAMP)
 
-# open3d loads libusb-1.0, libGL and libEGL at import; install them when missing.
+# open3d loads libusb-1.0, libGL and libEGL at import, and the browser tests drive Chromium;
+# install them when missing.
 syslibs:
 	@bash scripts/ensure_syslibs.sh
+
+# The viewer's JavaScript from npm (pinned in service/api/viewer/package-lock.json) into
+# service/api/viewer/static/vendor/; its output is committed, so no install needs npm.
+vendor:
+	@bash scripts/vendor_viewer.sh
 
 # The venv itself (pip upgraded once); both installs below start from it.
 $(PY):

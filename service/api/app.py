@@ -23,10 +23,17 @@ from pydantic.json_schema import models_json_schema
 from amr import __version__
 from amr.runtime.runtime import Runtime
 
-from . import routes_health, routes_inference, routes_models, routes_monitoring, routes_registration
+from . import (
+    routes_health,
+    routes_inference,
+    routes_models,
+    routes_monitoring,
+    routes_registration,
+    routes_viewer,
+)
 from .errors import install_error_handlers
 from .metrics import ApiMetrics
-from .middleware import PUBLIC_PREFIX, ApiGuard
+from .middleware import ApiGuard, is_public
 from .schemas import InferenceRequest, RegisterRequest
 from .settings import ApiSettings
 from .state import RuntimeLoader, ServedModels
@@ -56,6 +63,7 @@ TAGS = [
     {"name": "health", "description": "liveness and readiness, never behind the API key"},
     {"name": "metadata", "description": "the server and its models (Open Inference Protocol style)"},
     {"name": "monitoring", "description": "Prometheus metrics"},
+    {"name": "viewer", "description": "GET /viewer: a page that registers and draws two clouds; its examples"},
 ]
 
 
@@ -74,8 +82,10 @@ def create_app(settings: ApiSettings | None = None, runtime_loader: RuntimeLoade
     app.state.settings, app.state.metrics, app.state.models = settings, metrics, models
     install_error_handlers(app)
     app.add_middleware(ApiGuard, settings=settings, metrics=metrics, state=models)
-    for routes in (routes_health, routes_models, routes_registration, routes_monitoring, routes_inference):
+    for routes in (routes_health, routes_models, routes_registration, routes_monitoring, routes_inference,
+                   routes_viewer):
         app.include_router(routes.router)
+    routes_viewer.mount_static(app)
     _document_auth(app, settings)
     return app
 
@@ -112,7 +122,7 @@ def _document_auth(app: FastAPI, settings: ApiSettings) -> None:
             }
             if settings.api_key is not None:
                 for path, operations in schema["paths"].items():
-                    if not path.startswith(PUBLIC_PREFIX):
+                    if not is_public(path):
                         for operation in operations.values():
                             operation["security"] = [{"ApiKeyHeader": []}, {"BearerKey": []}]
             app.openapi_schema = schema

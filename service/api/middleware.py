@@ -25,7 +25,11 @@ from .settings import ApiSettings
 log = logging.getLogger("amr.api")
 
 # Routes a load balancer or orchestrator probes without credentials.
-PUBLIC_PREFIX = "/v2/health/"
+# Never behind the API key: health, and the viewer's page, its static files and the shipped
+# examples (the page asks for the key and sends it with its API calls).
+def is_public(path: str) -> bool:
+    return path.startswith("/v2/health/") or path == "/viewer" or path.startswith("/viewer/")
+
 # Where the request's arrival time (time.perf_counter()) is kept in the ASGI scope.
 STARTED_KEY = "amr.started"
 # A client's X-Request-ID is kept when it is a sane token, so its logs and ours line up.
@@ -116,7 +120,7 @@ class ApiGuard:
 
     def _refusal(self, scope: Scope) -> tuple[int, str, str, dict[str, str]] | None:
         """(status, code, message, headers) when the request is refused before its body is read."""
-        if self.api_key is not None and not scope.get("path", "").startswith(PUBLIC_PREFIX):
+        if self.api_key is not None and not is_public(scope.get("path", "")):
             if not self._authorised(scope):
                 return (401, "unauthorized", "this server needs an API key: send `X-API-Key: KEY` or "
                         "`Authorization: Bearer KEY`", {"WWW-Authenticate": "Bearer"})

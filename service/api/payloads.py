@@ -69,6 +69,7 @@ class RegisterPayload:
     target: np.ndarray
     options: RegistrationOptions
     model: str | None = None
+    display_points: int | None = None
 
 
 def decode_encoded_points(cloud: EncodedPoints, name: str) -> np.ndarray:
@@ -108,7 +109,8 @@ def parse_register_body(body: bytes, limits: CloudLimits) -> RegisterPayload:
         cloud = getattr(request, name)
         points = decode_encoded_points(cloud, name) if isinstance(cloud, EncodedPoints) else rows[name]
         clouds.append(validate_points(points, name, min_points=limits.min_points, max_points=limits.max_points))
-    return RegisterPayload(source=clouds[0], target=clouds[1], options=request.options, model=request.model)
+    return RegisterPayload(source=clouds[0], target=clouds[1], options=request.options, model=request.model,
+                           display_points=request.display_points)
 
 
 class _JsonEvents:

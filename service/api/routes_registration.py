@@ -12,6 +12,7 @@ from fastapi import APIRouter, Form, Request
 from amr.io import camera_from_text
 
 from .deps import MetricsDep, ServedModelsDep
+from .display import display_report
 from .errors import request_id_of
 from .examples import (
     REGISTER_FORM_EXAMPLES,
@@ -31,7 +32,7 @@ json_router = APIRouter(route_class=route_taking("application/json"))
 form_router = APIRouter(route_class=route_taking("multipart/form-data"))
 
 RESPONSES = {200: response_example(REGISTER_RESPONSE_EXAMPLE),
-             **error_responses(400, 401, 408, 413, 415, 422, 503, 504)}
+             **error_responses(400, 401, 404, 408, 413, 415, 422, 503, 504)}
 
 
 def _finite_or_none(value: Any) -> Any:
@@ -54,6 +55,8 @@ async def registered(request: Request, models: ServedModels, metrics: ApiMetrics
     payload["timings"] = {**stage_timings, **payload["timings"], "server_s": time.perf_counter() - started}
     payload["num_points"] = {"source": len(pair.source), "target": len(pair.target)}
     payload["request_id"] = request_id_of(request)
+    if pair.display_points is not None:
+        payload["display"] = display_report(pair.source, pair.target, result, pair.display_points)
     metrics.observe_registration(model.name, payload["timings"], payload["steps"], payload["num_points"])
     return _finite_or_none(payload)
 
@@ -77,7 +80,7 @@ async def register(request: Request, models: ServedModelsDep, metrics: MetricsDe
 
     def decode() -> DecodedPair:
         payload = parse_register_body(body, limits)
-        return DecodedPair(payload.source, payload.target, payload.options, payload.model)
+        return DecodedPair(payload.source, payload.target, payload.options, payload.model, payload.display_points)
 
     return await registered(request, models, metrics, decode)
 
@@ -102,7 +105,7 @@ async def register_files(request: Request, form: Annotated[RegisterFilesForm, Fo
         return DecodedPair(
             points_from_upload(source_bytes, form.source.filename, form.source_format, "source", limits, camera),
             points_from_upload(target_bytes, form.target.filename, form.target_format, "target", limits, camera),
-            options)
+            options, display_points=form.display_points)
 
     return await registered(request, models, metrics, decode, form.model or models.default_name)
 

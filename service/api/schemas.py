@@ -54,6 +54,11 @@ MODEL_FIELD_DESCRIPTION = ("the model to register with, by name (see /v2/models)
                            "model when the server has one")
 ModelName = Annotated[str, Field(min_length=1, max_length=128, examples=["indoor"])]
 
+MAX_DISPLAY_POINTS = 200_000
+DisplayPoints = Annotated[int, Field(ge=1, le=MAX_DISPLAY_POINTS, description=(
+    "also return both clouds, each subsampled to at most this many points, and every step's anchor "
+    "superpoints, as `display` (what the viewer draws); default: not returned"))]
+
 
 class RegisterRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -62,6 +67,7 @@ class RegisterRequest(BaseModel):
     target: Cloud = Field(description="the cloud to align it to")
     options: RegistrationOptions = Field(default_factory=RegistrationOptions)
     model: ModelName | None = Field(None, description=MODEL_FIELD_DESCRIPTION)
+    display_points: DisplayPoints | None = None
 
 
 class RegisterFilesForm(RegistrationOptions):
@@ -71,6 +77,7 @@ class RegisterFilesForm(RegistrationOptions):
                                            ".las/.laz, .e57 or a 16-bit depth .png (with `intrinsics`)")
     target: UploadFile = Field(description="the cloud to align it to, same formats")
     model: ModelName | None = Field(None, description=MODEL_FIELD_DESCRIPTION)
+    display_points: DisplayPoints | None = None
     init: str | None = Field(None, description="initial transform X_0 as JSON of a row-major 4x4 rigid "
                                                "matrix (source into target)",
                              examples=["[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"])
@@ -190,6 +197,23 @@ class PointCounts(BaseModel):
     target: int
 
 
+class DisplayStep(BaseModel):
+    step: int
+    source_anchors: EncodedPoints | None = Field(description="the source superpoints step k read as anchors, "
+                                                            "in the source's frame (None at step 0)")
+    target_anchors: EncodedPoints | None = Field(description="the same on the target, in its frame")
+
+
+class DisplayReport(BaseModel):
+    """The clouds as registered, for drawing them: source points move with a step's transform."""
+
+    source: EncodedPoints = Field(description="the source, float32 in its own frame, subsampled")
+    target: EncodedPoints = Field(description="the target, float32, subsampled")
+    source_total: int = Field(description="points in the source as sent (source.shape[0] of them are here)")
+    target_total: int
+    steps: list[DisplayStep] = Field(description="one per entry of `steps`, in the same order")
+
+
 class RegisterResponse(BaseModel):
     request_id: str
     convention: str = Field(CONVENTION, description="how to read `transform`")
@@ -218,6 +242,23 @@ class RegisterResponse(BaseModel):
     refinement: dict[str, Any] = Field(default_factory=dict, description="what the classical refinement "
                                                                           "did, when asked for")
     num_points: PointCounts
+    display: DisplayReport | None = Field(None, description="the clouds and anchors, when `display_points` "
+                                                            "asked for them")
+
+
+class ExampleFiles(BaseModel):
+    source: str = Field(description="URL of the source cloud (.npy, float32 metres)")
+    target: str
+
+
+class Example(BaseModel):
+    name: str
+    summary: str = Field(description="the first line of the example's README")
+    files: ExampleFiles
+
+
+class ExampleList(BaseModel):
+    examples: list[Example]
 
 
 class ErrorDetail(BaseModel):

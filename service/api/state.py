@@ -62,12 +62,14 @@ def warm_up(runtime: Runtime) -> None:
 @dataclass(frozen=True)
 class DecodedPair:
     """A parsed registration request: both clouds validated, (N, 3) and (M, 3) float64 in the
-    caller's units, the options, and the model the body names (None: the route's or the default)."""
+    caller's units, the options, and the model the body names (None: the route's or the default);
+    display_points: the response should carry the clouds for display, up to this many points each."""
 
     source: np.ndarray
     target: np.ndarray
     options: RegistrationOptions
     model: str | None = None
+    display_points: int | None = None
 
 
 class ModelState:

@@ -36,6 +36,13 @@ class ScaledFrame:
         centred = (np.asarray(points, dtype=np.float64) - self.centre) * self.scale
         return centred if self.rotation is None else centred @ self.rotation.T
 
+    def to_data(self, points_model: np.ndarray) -> np.ndarray:
+        """The inverse of to_model: (N, 3) model units back to the cloud's own coordinates."""
+        points = np.asarray(points_model, dtype=np.float64)
+        if self.rotation is not None:
+            points = points @ self.rotation
+        return points / self.scale + self.centre
+
     @property
     def rotation_matrix(self) -> np.ndarray:
         return np.eye(3) if self.rotation is None else self.rotation

@@ -160,7 +160,10 @@ class ChainConfig:
 @dataclass(frozen=True)
 class StepResult:
     """One step of the chain. step: 0 for the prior, k for f_k; transform (4, 4) in data units;
-    model: the step model that ran (None for a prior not made by a network)."""
+    model: the step model that ran (None for a prior not made by a network).
+    src_anchor_points, tgt_anchor_points: (A_s, 3), (A_t, 3) the anchor superpoints the step read,
+    each in its own cloud's data frame (None at step 0); for display, not in to_dict().
+    """
 
     step: int
     model: int | None
@@ -174,6 +177,8 @@ class StepResult:
     moved_rotation_deg: float | None = None
     moved_translation: float | None = None
     failure: str | None = None
+    src_anchor_points: np.ndarray | None = field(default=None, repr=False, compare=False)
+    tgt_anchor_points: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         return {
@@ -305,7 +310,16 @@ def _network_step_result(step: int, step_model: int, output: StepOutput, current
         time.perf_counter() - started, moved_rotation,
         None if moved_translation is None else moved_translation / src.frame.scale,
         failure=None if result else "no patch pair had enough fine correspondences",
+        src_anchor_points=_anchor_points(src, output.src_anchor_mask),
+        tgt_anchor_points=_anchor_points(tgt, output.tgt_anchor_mask),
     )
+
+
+def _anchor_points(cloud: EncodedCloud, anchor_mask: np.ndarray | None) -> np.ndarray | None:
+    """The cloud's anchor superpoints (A, 3) in its data frame, float32 (None: the step read none)."""
+    if anchor_mask is None:
+        return None
+    return cloud.frame.to_data(cloud.points_c[anchor_mask]).astype(np.float32)
 
 
 def run_chain(
