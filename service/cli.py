@@ -307,6 +307,10 @@ def _add_batch(subparsers) -> None:
     p.add_argument("--window", type=int, default=3, help="with --map: the next scans each scan is registered with")
     p.add_argument("--loops", type=int, default=2, help="with --map: loop-closure candidates per scan")
     p.add_argument("--retry-errors", action="store_true", help="run the pairs the results file records as errors again")
+    p.add_argument("--report", type=Path, metavar="PATH.html",
+                   help="also write one self-contained HTML page (no network, no other file: mail it or open it "
+                        "offline): the placed scans drawn top-down (the chained consecutive pairs, or the --map "
+                        "poses), the pairs' table and their confidence")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run_batch)
 
@@ -339,6 +343,10 @@ def _batch_with(args, options, workers: int, executor) -> int:
     from .batch import run_batch
     from .runtime.bundle import BundleError
 
+    if args.report is not None:
+        from .batch.report import check_report_path
+
+        check_report_path(args.report)  # before the batch runs
     if args.map is not None:
         from .batch.map import run_map
 
@@ -348,6 +356,11 @@ def _batch_with(args, options, workers: int, executor) -> int:
         summary = run_map(args.scans, args.map, _bundle_dir(args), options, workers=workers, threads=args.threads,
                           window=args.window, loop_candidates=args.loops, quiet=args.quiet,
                           camera=_depth_camera(args), retry_errors=args.retry_errors, executor=executor)
+        if args.report is not None:
+            from .batch.report import report_map
+
+            summary.outputs["report"] = str(report_map(args.report, args.scans, args.map, summary.to_dict(),
+                                                       _bundle_dir(args), _depth_camera(args)))
         print(json.dumps(summary.to_dict(), indent=1))
         return 0
     if args.out is None:
@@ -359,7 +372,13 @@ def _batch_with(args, options, workers: int, executor) -> int:
     except BundleError as exc:
         print(f"amr batch: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary.to_dict(), indent=1))
+    output = summary.to_dict()
+    if args.report is not None:
+        from .batch.report import report_batch
+
+        output["report"] = str(report_batch(args.report, args.scans, args.out, output, _bundle_dir(args),
+                                            _depth_camera(args)))
+    print(json.dumps(output, indent=1))
     return 1 if summary.failed else 0
 
 
