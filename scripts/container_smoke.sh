@@ -152,4 +152,21 @@ EOF
 echo "server RSS after one registration: $("$ENGINE" exec "$NAME" grep VmRSS /proc/1/status | awk '{print $2/1024 " MiB"}')"
 echo "log tail:"
 "$ENGINE" logs "$NAME" 2>&1 | tail -n 4
+
+# The viewer from the image (page, vendored three.js, shipped examples) in a headless Chromium:
+# tests/test_viewer.py against a second container that sets an API key, as the test expects.
+if [ -x "$(command -v chromium || true)" ] && [ -x "$(command -v chromedriver || true)" ]; then
+    say "the viewer in headless Chromium against a container with an API key"
+    key_port=$((PORT + 1))
+    trap '"$ENGINE" rm -f "$NAME" "$NAME-key" >/dev/null 2>&1 || true' EXIT
+    "$ENGINE" run -d --name "$NAME-key" -e AMR_API_KEY=viewer-test-key -p "127.0.0.1:$key_port:8000" \
+        "$IMAGE" >/dev/null
+    for _ in $(seq 1 240); do
+        curl -fs "http://127.0.0.1:$key_port/v2/health/ready" >/dev/null 2>&1 && break
+        sleep 0.5
+    done
+    AMR_VIEWER_TEST_URL="http://127.0.0.1:$key_port" "$PY" -m pytest -q -p no:cacheprovider tests/test_viewer.py
+else
+    echo "no chromium/chromedriver: the viewer check is skipped (apt-get install chromium chromium-driver)"
+fi
 say "smoke test passed"

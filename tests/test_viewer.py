@@ -1,7 +1,9 @@
 """The viewer (GET /viewer): its API side over real HTTP, and the page in a real headless Chromium.
 
 The server is `amr serve` on the shipped bundle, with an API key, in its own process: the page
-must load without the key, ask for it, and register the bunny example with it.
+must load without the key, ask for it, and register the bunny example with it. With
+AMR_VIEWER_TEST_URL set, the tests run against that server instead (one started with
+AMR_API_KEY=viewer-test-key): scripts/container_smoke.sh checks the container's viewer this way.
 """
 
 import base64
@@ -38,6 +40,9 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     """`amr serve` on the shipped bundle with an API key; yields its base URL."""
+    if os.environ.get("AMR_VIEWER_TEST_URL"):
+        yield os.environ["AMR_VIEWER_TEST_URL"].rstrip("/")
+        return
     if not (DEFAULT_BUNDLE / "manifest.json").is_file():
         pytest.skip(f"needs the shipped bundle in {DEFAULT_BUNDLE}")
     port = _free_port()
