@@ -119,6 +119,16 @@ def test_display_points_return_the_clouds_subsampled_and_each_steps_anchors(serv
     assert _register_example(server)["display"] is None
 
 
+def test_display_points_out_of_range_are_refused_with_the_limit_named(server):
+    files = {side: (f"{side}.npy", (EXAMPLE / f"{side}.npy").read_bytes()) for side in ("source", "target")}
+    for bad in ("0", "200001", "many"):
+        response = httpx.post(f"{server}/v1/register/files", files=files, data={"display_points": bad},
+                              headers=AUTH, timeout=60)
+        assert response.status_code == 422, (bad, response.text)
+        assert response.json()["error"]["code"] == "invalid_request"
+        assert "display_points" in response.text
+
+
 # ---------------------------------------------------------------- the page
 def _wait_for(driver, predicate, timeout_s: float, what: str):
     deadline = time.monotonic() + timeout_s
@@ -192,3 +202,33 @@ def test_the_viewer_registers_the_bunny_example_and_draws_it_in_a_real_browser(s
                                   slider)
             time.sleep(0.5)
             driver.save_screenshot(str(Path(screenshots) / "viewer.png"))
+
+
+def test_the_viewer_uploads_the_users_files_and_shows_the_apis_error_for_a_bad_one(server, tmp_path):
+    tiny = tmp_path / "tiny.npy"
+    np.save(tiny, np.random.default_rng(0).uniform(size=(50, 3)).astype(np.float32))
+    room = REPO_ROOT / "examples" / "synth_room"
+    with headless_chromium() as driver:
+        driver.get(f"{server}/viewer")
+        body = driver.find_element("tag name", "body")
+        _wait_for(driver, lambda: body.get_attribute("data-state") in ("needs-key", "ready"), 30, "the page")
+        if body.get_attribute("data-state") == "needs-key":
+            driver.find_element("id", "api-key").send_keys(KEY)
+            driver.find_element("id", "key-submit").click()
+            _wait_for(driver, lambda: body.get_attribute("data-state") == "ready", 30, "the key")
+        driver.find_element("id", "source-file").send_keys(str(tiny))
+        driver.find_element("id", "target-file").send_keys(str(room / "target.npy"))
+        driver.find_element("id", "register").click()
+        _wait_for(driver, lambda: body.get_attribute("data-state") in ("registered", "error"), 60, "the answer")
+        assert body.get_attribute("data-state") == "error"
+        status = driver.find_element("id", "status").text
+        assert "invalid_point_cloud" in status and "50" in status, status
+
+        driver.find_element("id", "source-file").send_keys(str(room / "source.npy"))
+        driver.find_element("id", "register").click()
+        _wait_for(driver, lambda: body.get_attribute("data-state") in ("registered", "error"), 120, "the answer")
+        assert body.get_attribute("data-state") == "registered", driver.find_element("id", "status").text
+        assert "source.npy onto target.npy" in driver.find_element("id", "status").text
+        truth = np.loadtxt(room / "T_target_source.txt")
+        shown = np.array(json.loads(driver.find_element("id", "transform").get_attribute("data-transform")))
+        assert np.abs(shown[:3, 3] - truth[:3, 3]).max() < 0.1  # the example room registers
