@@ -306,11 +306,26 @@ INDOOR_SMALL = SynthConfig(
     pairs=PairConfig(bins=2, max_per_scene_bin=2, max_scenes_factor=2.0),
 )
 # every file of generate_pair_set(out, "val", 3, 5, 0.1, 0.9, config=INDOOR_SMALL), hashed before the
-# outdoor code was added (commit 497f93e)
+# outdoor code was added (commit 497f93e), with the libraries it was made with: other versions of
+# numpy's random streams or open3d's meshing and ray casting give other (equally valid) files
 INDOOR_SHA256 = "465f9ed9de5826612387a200844138d443ee5dbd1f022b15cbceab2f73caf5b1"
+INDOOR_HASHED_WITH = {"numpy": "2.4.6", "open3d": "0.20.0"}
 
 
 def test_indoor_generation_is_unchanged(tmp_path):
+    from importlib.metadata import PackageNotFoundError, version
+
+    def installed(name: str) -> str | None:
+        for distribution in (name, f"{name}-cpu"):
+            try:
+                return version(distribution)
+            except PackageNotFoundError:
+                continue
+        return None
+
+    found = {name: installed(name) for name in INDOOR_HASHED_WITH}
+    if found != INDOOR_HASHED_WITH:
+        pytest.skip(f"the indoor hash was taken with {INDOOR_HASHED_WITH}; this environment has {found}")
     summary = generate_pair_set(tmp_path, "val", 3, 5, 0.1, 0.9, config=INDOOR_SMALL)
     assert summary.pairs == 3
     digest = hashlib.sha256()
@@ -320,18 +335,10 @@ def test_indoor_generation_is_unchanged(tmp_path):
     assert digest.hexdigest() == INDOOR_SHA256
 
 
-def test_domain_indoor_runs_the_indoor_generator_as_before(tmp_path, monkeypatch):
-    from amr.export.data.synth import generate
-
-    calls = []
-
-    def fake(*args, **kwargs):
-        calls.append((args, kwargs))
-        return generate.Summary(Path(args[0]), 1, 1, 1, 1, 2, [0.1, 0.9], [1], 0.0)
-
-    monkeypatch.setattr(generate, "generate_pair_set", fake)
-    base = ["--out", str(tmp_path), "--split", "val", "--pairs", "7", "--seed", "3", "--quiet"]
-    assert cli.main(base) == 0
-    assert cli.main(base + ["--domain", "indoor"]) == 0
-    assert len(calls) == 2 and calls[0] == calls[1]
-    assert calls[0][0] == (str(tmp_path), "val", 7, 3, 0.1, 0.9)
+def test_domain_indoor_writes_what_no_domain_writes(tmp_path):
+    base = ["--split", "val", "--pairs", "2", "--seed", "3", "--quiet"]
+    plain, indoor = tmp_path / "plain", tmp_path / "indoor"
+    assert cli.main(["--out", str(plain), *base]) == 0
+    assert cli.main(["--out", str(indoor), *base, "--domain", "indoor"]) == 0
+    plain_files, indoor_files = _tree_bytes(plain), _tree_bytes(indoor)
+    assert plain_files and plain_files == indoor_files
