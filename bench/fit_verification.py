@@ -29,13 +29,21 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from amr.geometry import grid_subsample  # noqa: E402
+from amr.geometry.frames import transform_to_model_units  # noqa: E402
 from amr.geometry.metrics import registration_rmse  # noqa: E402
 from amr.io import write_atomically  # noqa: E402
 from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.runtime.bundle import load_manifest, sha256_of, write_manifest  # noqa: E402
 from amr.runtime.runtime import RegistrationOptions, Runtime  # noqa: E402
 from amr.runtime.scale import count_sample, superpoint_count  # noqa: E402
-from amr.runtime.verification import FEATURE_NAMES, Calibration, LogisticModel, ScaleRange  # noqa: E402
+from amr.runtime.verification import (  # noqa: E402
+    CHECK_FEATURES,
+    FREE_SPACE_FEATURES,
+    Calibration,
+    LogisticModel,
+    ScaleRange,
+    encoded_free_space,
+)
 
 SUCCESS_RMSE = 0.2
 VOXEL = 0.025
@@ -111,31 +119,32 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
             returned)
 
 
-def _logistic(rows: list[dict], key: str, cross_validate: bool = False) -> tuple[LogisticModel, np.ndarray | None]:
-    """A logistic model of rows' labels over their `key` features; with cross_validate, also the
-    10-fold out-of-fold probabilities of the rows (to choose a threshold on unseen rows)."""
+def _logistic(rows: list[dict], key: str, cross_validate: bool = False, names: tuple[str, ...] = CHECK_FEATURES
+              ) -> tuple[LogisticModel, np.ndarray | None]:
+    """A logistic model of rows' labels over their `key` features `names`; with cross_validate,
+    also the 10-fold out-of-fold probabilities of the rows (to choose a threshold on unseen rows)."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.model_selection import StratifiedKFold, cross_val_predict
 
-    features = np.array([[c[key][name] for name in FEATURE_NAMES] for c in rows])
+    features = np.array([[c[key][name] for name in names] for c in rows])
     labels = np.array([c["label"] for c in rows], dtype=int)
     mean, scale = features.mean(axis=0), features.std(axis=0)
     scale[scale < 1e-9] = 1.0
     standardised = (features - mean) / scale
     model = LogisticRegression(C=1.0, max_iter=1000).fit(standardised, labels)
     print(f"{key}: {len(rows)} rows, {labels.mean():.1%} right; weights "
-          + ", ".join(f"{n} {w:+.2f}" for n, w in zip(FEATURE_NAMES, model.coef_[0], strict=True)))
+          + ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True)))
     held_out = None
     if cross_validate:
         held_out = cross_val_predict(LogisticRegression(C=1.0, max_iter=1000), standardised, labels,
                                      cv=StratifiedKFold(10, shuffle=True, random_state=0), method="predict_proba")[:, 1]
-    model = LogisticModel(FEATURE_NAMES, tuple(mean), tuple(scale), tuple(model.coef_[0]), float(model.intercept_[0]))
+    model = LogisticModel(names, tuple(mean), tuple(scale), tuple(model.coef_[0]), float(model.intercept_[0]))
     return model, held_out
 
 
 def returned_rows(paths: list[str]) -> list[dict]:
     """The returned result of each pair of `amr eval --out` runs of amr-onnx-K with the default
-    search (on further validation pairs), as {features, label} rows."""
+    search (on further validation pairs), as {features, label, set, id, transform, rotation} rows."""
     rows = []
     for path in paths:
         run = json.loads(Path(path).read_text())
@@ -144,8 +153,41 @@ def returned_rows(paths: list[str]) -> list[dict]:
             search = (row.get("info") or {}).get("hypotheses")
             if search:
                 chosen = search["candidates"][search["chosen"]]
-                rows.append({"features": chosen["features"], "label": bool(row["success"][primary])})
+                rows.append({"features": chosen["features"], "label": bool(row["success"][primary]),
+                             "set": run["pairs"], "id": row["id"], "transform": row["transform"],
+                             "rotation_deg": run["options"].get("random_rotation_deg"), "seed": run["options"].get("seed", 0)})
     return rows
+
+
+class FreeSpace:
+    """The free-space checks of returned results, computed as the runtime computes them: the pair
+    encoded at the scale the runtime chooses, the result's transform in its model frames."""
+
+    def __init__(self, runtime: Runtime) -> None:
+        self.runtime = runtime
+        self.pair_sets: dict[str, dict] = {}
+
+    def clouds(self, set_path: str, pair_id: str, rotation_deg: float | None, seed: int):
+        from amr.evaluation.runner import rotate_source
+        from amr.geometry import random_rotation
+
+        if set_path not in self.pair_sets:
+            pairs = load_pair_set(set_path).pairs
+            self.pair_sets[set_path] = {p.id: (i, p) for i, p in enumerate(pairs)}
+        index, pair = self.pair_sets[set_path][pair_id]
+        src, tgt = pair.load_source(), pair.load_target()
+        if rotation_deg:  # as `amr eval --random-rotation` turned the source (seeded by the pair's position)
+            src, _ = rotate_source(src, pair.T_target_source,
+                                   random_rotation(np.random.default_rng([seed, index]), rotation_deg))
+        return src, tgt
+
+    def features(self, set_path: str, pair_id: str, transform, rotation_deg: float | None = None,
+                 seed: int = 0) -> dict[str, float] | None:
+        src_points, tgt_points = self.clouds(set_path, pair_id, rotation_deg, seed)
+        src_points = self.runtime.check_cloud(src_points, "source")
+        tgt_points = self.runtime.check_cloud(tgt_points, "target")
+        src, tgt, _ = self.runtime.encode_pair(src_points, tgt_points, RegistrationOptions())
+        return encoded_free_space(src, tgt, transform_to_model_units(np.asarray(transform), src.frame, tgt.frame))
 
 
 def registered_threshold(confidences: np.ndarray, right: np.ndarray) -> float:
@@ -213,6 +255,79 @@ def fit(args) -> None:
     print(f"wrote {args.out}")
 
 
+def fit_free_space(args) -> None:
+    """Adds the free-space flag to a fitted calibration: the same search (verdict, screen, accept,
+    so the same results are returned), and a flag over CHECK_FEATURES + FREE_SPACE_FEATURES fitted
+    on the returned results of the validation records and runs, with its own threshold."""
+    import dataclasses
+
+    calibration = Calibration.load(Path(args.calibration))
+    runtime = Runtime.load(args.bundle)
+    records = _records(args.records)
+    search = calibration.search
+    _, returned = replay(records, calibration, search.get("hypotheses", 12), search.get("refine_top", 2),
+                         calibration.accept_threshold)
+    rows = [{"features": c["features"], "label": bool(c["label"]), "set": r["set"], "id": r["id"],
+             "transform": c["transform"], "rotation_deg": None, "seed": 0} for r, c in zip(records, returned, strict=True)]
+    rows += returned_rows(args.returned)
+    free_space = FreeSpace(runtime)
+    kept = []
+    for row in rows:
+        checks = free_space.features(row["set"], row["id"], row["transform"], row["rotation_deg"], row["seed"])
+        if checks is None:
+            continue  # no viewpoint: such results keep the flag without free space
+        kept.append({"features": {**row["features"], **checks}, "label": row["label"]})
+    print(f"{len(kept)} of {len(rows)} validation results have both viewpoints")
+    names = CHECK_FEATURES + FREE_SPACE_FEATURES
+    flag, held_out = _logistic(kept, "features", cross_validate=True, names=names)
+    right = np.array([r["label"] for r in kept])
+    threshold = registered_threshold(held_out, right)
+    chosen = held_out >= threshold
+    precision, recall = float(right[chosen].mean()), float(chosen[right].mean())
+    _, without = _logistic(kept, "features", cross_validate=True)
+    old_threshold = registered_threshold(without, right)
+    print(f"free-space flag: threshold {threshold:.3f}, out-of-fold precision {precision:.3f}, recall {recall:.3f} "
+          f"(without the free-space checks on the same rows: recall {(without >= old_threshold)[right].mean():.3f} "
+          f"at threshold {old_threshold:.3f})")
+    provenance = {**calibration.provenance, "free_space": {
+        "fitted_on": sorted({r["set"] for r in records}) + [str(p) for p in args.returned], "rows": len(kept),
+        "date": time.strftime("%Y-%m-%d"), "registered_precision": precision, "registered_recall": recall}}
+    result = dataclasses.replace(calibration, flag_free_space=flag, registered_threshold_free_space=threshold,
+                                 provenance=provenance)
+    write_atomically(Path(args.out), (json.dumps(result.to_dict(), indent=1) + "\n").encode())
+    print(f"wrote {args.out}")
+
+
+def report(args) -> None:
+    """Precision and recall of `registered` on finished `amr eval --out` runs of the default
+    search, recomputed with a calibration (its free-space flag where both clouds have a
+    viewpoint): the runs' transforms are what the runtime returns, as the search is unchanged."""
+    calibration = Calibration.load(Path(args.calibration))
+    free_space = FreeSpace(Runtime.load(args.bundle))
+    for path in args.runs:
+        run = json.loads(Path(path).read_text())
+        primary = run["summary"]["primary"]
+        rotation, seed = run["options"].get("random_rotation_deg"), run["options"].get("seed", 0)
+        rows = []
+        for row in run["rows"]:
+            info = row.get("info") or {}
+            if row.get("transform") is None or "log_inliers" not in info:
+                rows.append((False, False, None, False))
+                continue
+            features = {name: info[name] for name in CHECK_FEATURES}
+            checks = free_space.features(run["pairs"], row["id"], row["transform"], rotation, seed)
+            confidence, registered = calibration.registered({**features, **(checks or {})})
+            rows.append((bool(row["success"][primary]), registered, row["rre_deg"], checks is not None))
+        right = np.array([r[0] for r in rows])
+        flagged = np.array([r[1] for r in rows])
+        wrong_far = sum(1 for r in rows if r[1] and r[2] is not None and r[2] > 15)
+        precision = right[flagged].mean() if flagged.any() else float("nan")
+        print(json.dumps({"run": path, "pairs": len(rows), "right": int(right.sum()), "registered": int(flagged.sum()),
+                          "precision": round(float(precision), 4), "recall": round(float(flagged[right].mean()), 4)
+                          if right.any() else None, "registered_over_15deg": wrong_far,
+                          "with_viewpoints": int(sum(r[3] for r in rows))}), flush=True)
+
+
 def install(args) -> None:
     """Lists calibration.json in the bundle's manifest with its sha256."""
     import dataclasses
@@ -246,6 +361,18 @@ def main() -> None:
     p.add_argument("--refine-top", type=int, default=2)
     p.add_argument("--accept", type=float, default=0.9)
     p.set_defaults(func=fit)
+    p = sub.add_parser("fit-free-space", help="add the free-space flag to a fitted calibration")
+    p.add_argument("--calibration", required=True)
+    p.add_argument("--records", nargs="+", required=True)
+    p.add_argument("--returned", nargs="*", default=[])
+    p.add_argument("--bundle", default="models/indoor")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=fit_free_space)
+    p = sub.add_parser("report", help="precision and recall of registered on finished eval runs")
+    p.add_argument("--calibration", required=True)
+    p.add_argument("--runs", nargs="+", required=True)
+    p.add_argument("--bundle", default="models/indoor")
+    p.set_defaults(func=report)
     p = sub.add_parser("install")
     p.add_argument("--bundle", default="models/indoor")
     p.set_defaults(func=install)

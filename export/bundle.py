@@ -71,10 +71,12 @@ def _provenance(base_path: Path, step_configs, steps_dir: Path | None) -> dict:
         "steps": [],
     }
     for config in step_configs:
-        step_state = torch.load(Path(steps_dir) / (f"step_{config.step_model}" if config.steps.mode == "amr"
-                                                   else "peal") / "latest.pt", map_location="cpu", weights_only=False)
+        step_path = Path(steps_dir) / (f"step_{config.step_model}" if config.steps.mode == "amr" else "peal") / "latest.pt"
+        step_state = torch.load(step_path, map_location="cpu", weights_only=False)
         step_vals = [r for r in step_state.get("history", []) if "val_rr" in r]
         provenance["steps"].append({
+            # where the graph can be re-exported from (tests/test_reexport.py), when committed
+            "checkpoint": str(step_path), "sha256": file_sha256(step_path),
             "step_model": config.step_model, "mode": config.steps.mode, "degradation": config.steps.degradation,
             "one_way": list(config.steps.one_way), "iterations": step_state["iteration"],
             "hours": round(step_state["elapsed_s"] / 3600, 3), "last_validation": step_vals[-1] if step_vals else None,
@@ -214,7 +216,7 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
                         " and one chain runs per pair. Fit one on validation pairs with"
                         " `bench/fit_verification.py` (collect, fit, install); it must be refitted after every"
                         " re-export, since its features come from this model."]
-    from amr.runtime.verification import Calibration
+    from amr.runtime.verification import VIEWPOINT_MAX_RADII, Calibration
 
     c = Calibration.load(Path(directory) / manifest.calibration)
     p = c.provenance
@@ -234,6 +236,16 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
         f" {replay.get('oracle_rr', float('nan')):.1%} for the best of all hypotheses,"
         f" {replay.get('chains_per_pair', float('nan')):.2f} chains a pair.",
     ]
+    if c.flag_free_space is not None:
+        fs = p.get("free_space", {})
+        lines.append(
+            f"- Free space: when both clouds' data origins are usable viewpoints (within"
+            f" {VIEWPOINT_MAX_RADII:g} RMS radii of the cloud: scans in their sensor's frame), the returned result is"
+            " also checked for points that land where the other sensor saw empty space, and `confidence` comes"
+            f" from a flag over those checks too; `registered` = that confidence >= {c.registered_threshold_free_space:.3f},"
+            f" fitted {fs.get('date', '?')} on {fs.get('rows', '?')} returned validation results (out of fold:"
+            f" precision {fs.get('registered_precision', float('nan')):.3f}, recall"
+            f" {fs.get('registered_recall', float('nan')):.3f}). Other clouds keep the flag without it.")
     if c.scale_range is not None:
         r = c.scale_range
         lines.append(f"- Automatic scale aims for {r.low:.0f}-{r.high:.0f} superpoints a cloud (median {r.median:.0f}),"

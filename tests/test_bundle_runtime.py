@@ -91,9 +91,9 @@ def test_bundle_has_every_graph_and_the_onnx_chain_equals_torch(tiny_bundle):
     payload = result.to_dict()
     assert np.allclose(np.array(payload["transform"]), result.transform)
     assert payload["model"] == {"name": "tiny", "version": "test"}
-    from amr.runtime.verification import FEATURE_NAMES
+    from amr.runtime.verification import CHECK_FEATURES
 
-    assert set(payload["quality"]) == {"inlier_ratio", "estimated_overlap", "num_inliers", *FEATURE_NAMES}
+    assert set(payload["quality"]) == {"inlier_ratio", "estimated_overlap", "num_inliers", *CHECK_FEATURES}
     # a bundle without a calibration gives no verdict rather than a made-up one
     assert payload["registered"] is None and payload["confidence"] is None
 

@@ -20,11 +20,15 @@ from amr.runtime.hypotheses import rotation_hypotheses
 from amr.runtime.runtime import RegistrationOptions, Runtime
 from amr.runtime.scale import ScaleError, choose_voxel
 from amr.runtime.verification import (
-    FEATURE_NAMES,
+    CHECK_FEATURES,
+    FREE_SPACE_FEATURES,
     Calibration,
     CalibrationError,
     LogisticModel,
     ScaleRange,
+    cloud_viewpoint,
+    encoded_free_space,
+    free_space_checks,
     geometric_checks,
 )
 
@@ -92,6 +96,39 @@ def test_the_checks_tell_the_truth_from_a_flip(runtime, tiny):
     assert good["residual"] < bad["residual"] or bad["overlap_src"] == 0.0
 
 
+def test_free_space_tells_a_symmetric_flip_that_fits_the_surfaces_from_the_truth(runtime):
+    """The synthetic room pair of examples/ (fragments in their sensors' frames): turned by 180
+    degrees about the vertical through its centre, a room still lays walls on walls, but puts
+    the source where the target's camera saw empty space."""
+    from conftest import REPO_ROOT
+
+    room = REPO_ROOT / "examples" / "synth_room"
+    src = runtime.encode(np.load(room / "source.npy"), 0.025)
+    tgt = runtime.encode(np.load(room / "target.npy"), 0.025)
+    right = transform_to_model_units(np.loadtxt(room / "T_target_source.txt"), src.frame, tgt.frame)
+    centre = src.points_f.mean(axis=0)
+    turn = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    flipped = right @ make_transform(turn, centre - turn @ centre)
+    good, bad = encoded_free_space(src, tgt, right), encoded_free_space(src, tgt, flipped)
+    # a fragment fuses frames from several camera poses, its origin is only the first: the
+    # truth shows a few violations (0.10 and 0.04 here), the flip many (0.34 and 0.40)
+    assert max(good.values()) < 0.15, good
+    assert min(bad.values()) > 3 * max(good.values()), (good, bad)
+
+
+def test_a_cloud_whose_origin_is_far_away_or_not_its_sensor_has_no_viewpoint(rng):
+    directions = rng.normal(size=(40000, 3))
+    points = 2.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)  # a room seen from its centre
+    assert cloud_viewpoint(points, np.zeros(3)) is not None
+    assert cloud_viewpoint(points + [4000.0, 0.0, 0.0], np.zeros(3)) is None  # georeferenced
+    # moved off its sensor (turned about a far corner, say): from the origin, the near side of the
+    # shell hides the far side, which no sensor there would have seen
+    assert cloud_viewpoint(points + [3.0, 0.0, 0.0], np.zeros(3)) is None
+    assert free_space_checks(points + [4000.0, 0.0, 0.0], np.zeros(3), points, np.zeros(3), np.eye(4)) is None
+    checks = free_space_checks(points, np.zeros(3), points, np.zeros(3), np.eye(4))
+    assert set(checks) == set(FREE_SPACE_FEATURES) and checks["free_space_src"] == 0.0  # itself: nothing in front
+
+
 def test_exhaustive_search_refines_every_hypothesis_and_the_default_refines_few(runtime, tiny):
     pair = tiny.pair_set.pairs[0]
     src, tgt = pair.load_source(), pair.load_target()
@@ -110,8 +147,8 @@ def test_exhaustive_search_refines_every_hypothesis_and_the_default_refines_few(
 
 
 def _calibration(**changes) -> Calibration:
-    model = LogisticModel(FEATURE_NAMES, (0.0,) * len(FEATURE_NAMES), (1.0,) * len(FEATURE_NAMES),
-                          (0.0,) * (len(FEATURE_NAMES) - 1) + (1.0,), 0.0)
+    model = LogisticModel(CHECK_FEATURES, (0.0,) * len(CHECK_FEATURES), (1.0,) * len(CHECK_FEATURES),
+                          (0.0,) * (len(CHECK_FEATURES) - 1) + (1.0,), 0.0)
     calibration = Calibration(model, 0.6, 0.9, screen=model, scale_range=ScaleRange(60.0, 300.0, 800.0),
                               search={"hypotheses": 4, "refine_top": 1})
     return dataclasses.replace(calibration, **changes)
@@ -120,7 +157,7 @@ def _calibration(**changes) -> Calibration:
 def test_calibration_round_trips_and_refuses_bad_files(tmp_path):
     calibration = _calibration()
     assert Calibration.from_dict(json.loads(json.dumps(calibration.to_dict()))) == calibration
-    features = dict.fromkeys(FEATURE_NAMES, 0.0)
+    features = dict.fromkeys(CHECK_FEATURES, 0.0)
     assert calibration.confidence({**features, "feature_agreement": 3.0}) > calibration.confidence(features)
     # the flag, when there is one, is what callers see; the verdict still ranks the candidates
     flag = dataclasses.replace(calibration.verdict, bias=-5.0)
@@ -128,6 +165,17 @@ def test_calibration_round_trips_and_refuses_bad_files(tmp_path):
     assert flagged.confidence(features) < calibration.confidence(features)
     assert flagged.candidate_score(features) == calibration.candidate_score(features)
     assert Calibration.from_dict(json.loads(json.dumps(flagged.to_dict()))) == flagged
+    # the free-space flag answers when the features have the free-space checks, with its own threshold
+    names = CHECK_FEATURES + FREE_SPACE_FEATURES
+    free_flag = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names), (0.0,) * (len(names) - 1) + (-4.0,), 2.0)
+    both = dataclasses.replace(flagged, flag_free_space=free_flag, registered_threshold_free_space=0.8)
+    assert both.confidence(features) == flagged.confidence(features)  # no viewpoint: the flag without free space
+    clean, violated = {**features, "free_space_src": 0.0, "free_space_tgt": 0.0}, \
+        {**features, "free_space_src": 0.0, "free_space_tgt": 0.5}
+    assert both.confidence(clean) == free_flag.probability(clean) > 0.8
+    assert both.registered(clean) == (free_flag.probability(clean), True)
+    assert both.registered(violated)[1] is False
+    assert Calibration.from_dict(json.loads(json.dumps(both.to_dict()))) == both
     with pytest.raises(CalibrationError, match="unknown verification features"):
         LogisticModel(("magic",), (0.0,), (1.0,), (1.0,), 0.0)
     broken = calibration.to_dict()

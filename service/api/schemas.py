@@ -156,6 +156,12 @@ class Quality(BaseModel):
                                                      "neighbours, in radii")
     normal_agreement: float | None = Field(None, description="verification feature: mean |cos| between "
                                                              "the neighbours' normals")
+    feature_agreement: float | None = Field(None, description="verification feature: mean cosine between the "
+                                                              "neighbours' backbone descriptors")
+    free_space_src: float | None = Field(None, description="verification feature of the returned result: share "
+                                                           "of source points that land where the target's sensor "
+                                                           "saw empty space (null: a cloud has no viewpoint)")
+    free_space_tgt: float | None = Field(None, description="the same, target points in the source's free space")
 
 
 class ScaleReport(BaseModel):

@@ -18,6 +18,7 @@ import numpy as np
 
 from amr.errors import OptionsError, RegistrationError
 from amr.geometry import matrix_to_quaternion
+from amr.geometry.frames import transform_to_model_units
 from amr.io.errors import InvalidPointCloudError
 from amr.io.validate import validate_points
 from amr.options import REFINE_METHODS, RegistrationOptions, missing_refine_library
@@ -27,7 +28,7 @@ from .chain import ChainResult, EncodedCloud, encode_cloud, transform_change
 from .hypotheses import HypothesisSearch, search_hypotheses
 from .onnx_networks import OnnxStepNetworks
 from .scale import ScaleChoice, choose_voxel
-from .verification import Calibration, CalibrationError
+from .verification import Calibration, CalibrationError, encoded_free_space
 
 OVERFLOW_RETRIES = 3
 OVERFLOW_COARSENING = 1.15
@@ -189,22 +190,22 @@ class Runtime:
             transform, refinement = refine_transform(src_points, tgt_points, transform, options.refine, voxel)
             timings["refine_s"] = time.perf_counter() - start
         confidence = registered = None
+        features = dict(search.best.features or {})
         if self.calibration is not None and search.best.features is not None:
-            confidence = self.calibration.confidence(search.best.features)
-            registered = bool(confidence >= self.calibration.registered_threshold)
+            if self.calibration.flag_free_space is not None:
+                # the returned result alone is checked against each sensor's free space (cheap)
+                features.update(encoded_free_space(src, tgt, transform_to_model_units(
+                    chain.transform, src.frame, tgt.frame)) or {})
+            confidence, registered = self.calibration.registered(features)
         quality = {"inlier_ratio": chain.inlier_ratio, "estimated_overlap": chain.estimated_overlap,
-                   "num_inliers": chain.steps[-1].num_inliers, **(search.best.features or {})}
+                   "num_inliers": chain.steps[-1].num_inliers, **features}
         return RegistrationResult(transform, chain, quality, timings, self.model_info, refinement, registered,
                                   confidence, search, scale)
 
-    def register(self, src_points: np.ndarray, tgt_points: np.ndarray,
-                 options: RegistrationOptions | None = None, exhaustive: bool = False) -> RegistrationResult:
-        """Registers source (N, 3) onto target (M, 3), both in the caller's units."""
-        start = time.perf_counter()
-        options = options or RegistrationOptions()
-        self.check_options(options)  # before any work: a refused option costs nothing
-        src_points = self.check_cloud(src_points, "source")
-        tgt_points = self.check_cloud(tgt_points, "target")
+    def encode_pair(self, src_points: np.ndarray, tgt_points: np.ndarray, options: RegistrationOptions
+                    ) -> tuple[EncodedCloud, EncodedCloud, ScaleChoice]:
+        """Both validated clouds encoded at the scale `register` chooses for them (coarsened when a
+        full cloud has more superpoints than the sample the choice counted)."""
         scale = self.choose_scale(src_points, tgt_points, options)
         for attempt in range(OVERFLOW_RETRIES + 1):
             try:
@@ -217,7 +218,17 @@ class Runtime:
                     raise
                 scale = ScaleChoice(scale.voxel_size * OVERFLOW_COARSENING, "coarsened", scale.superpoints)
         # report what the network saw (the choice counted on a sample of at most 100k points)
-        scale = dataclasses.replace(scale, superpoints=(len(src.points_c), len(tgt.points_c)))
+        return src, tgt, dataclasses.replace(scale, superpoints=(len(src.points_c), len(tgt.points_c)))
+
+    def register(self, src_points: np.ndarray, tgt_points: np.ndarray,
+                 options: RegistrationOptions | None = None, exhaustive: bool = False) -> RegistrationResult:
+        """Registers source (N, 3) onto target (M, 3), both in the caller's units."""
+        start = time.perf_counter()
+        options = options or RegistrationOptions()
+        self.check_options(options)  # before any work: a refused option costs nothing
+        src_points = self.check_cloud(src_points, "source")
+        tgt_points = self.check_cloud(tgt_points, "target")
+        src, tgt, scale = self.encode_pair(src_points, tgt_points, options)
         timings = {"encode_s": time.perf_counter() - start}
         result = self.register_encoded(src, tgt, options, src_points, tgt_points, timings, scale, exhaustive)
         result.timings["total_s"] = time.perf_counter() - start

@@ -29,9 +29,27 @@ from amr.errors import BundleError
 from .chain import ChainResult, EncodedCloud, StepResult
 
 CALIBRATION_FORMAT = 1
-FEATURE_NAMES = ("log_inliers", "inlier_ratio", "overlap_src", "overlap_tgt", "residual", "normal_agreement",
-                 "feature_agreement")
+# What every candidate is verified by (the search's verdict and screen read these) ...
+CHECK_FEATURES = ("log_inliers", "inlier_ratio", "overlap_src", "overlap_tgt", "residual", "normal_agreement",
+                  "feature_agreement")
+# ... and what the returned result is checked by too, when both clouds have a viewpoint (the flag)
+FREE_SPACE_FEATURES = ("free_space_src", "free_space_tgt")
+FEATURE_NAMES = CHECK_FEATURES + FREE_SPACE_FEATURES
 NORMAL_NEIGHBOURS = 10
+# Free space: each cloud's range image is taken from its data frame's origin, in bins of
+# FREE_SPACE_BIN_DEG of azimuth and elevation; a point of the other cloud, moved by the candidate,
+# violates it when it lies more than FREE_SPACE_MARGIN (model units: 4 reference voxels) in front
+# of the nearest surface seen in its bin.
+FREE_SPACE_BIN_DEG = 1.0
+FREE_SPACE_MARGIN = 0.1
+# The origin is taken for the sensor's position only when it lies within this many RMS radii of
+# the cloud's centroid (a scan in its sensor's frame; georeferenced data are not) and the cloud
+# looks like what a sensor there sees: at most this share of its points hidden more than
+# FREE_SPACE_MARGIN behind another of its points (40 synthetic validation fragments: 0.059 at most
+# from their true origin; turned about their centroid as `amr eval --random-rotation` does, 0.16
+# in the median). Otherwise the free-space features are left out.
+VIEWPOINT_MAX_RADII = 5.0
+VIEWPOINT_MAX_HIDDEN = 0.07
 
 
 class CalibrationError(BundleError):
@@ -92,9 +110,81 @@ def geometric_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.n
             "feature_agreement": 0.5 * (forward[3] + backward[3])}
 
 
+def cloud_viewpoint(points_model: np.ndarray, origin_model: np.ndarray) -> np.ndarray | None:
+    """The sensor position (3,) in model units, taken to be the data frame's origin (origin_model)
+    when that lies within VIEWPOINT_MAX_RADII RMS radii of the cloud's centroid and hides at most
+    VIEWPOINT_MAX_HIDDEN of its points behind others; else None (see the constants)."""
+    centroid = points_model.mean(axis=0)
+    radius = math.sqrt(float(np.mean(np.sum((points_model - centroid) ** 2, axis=1))))
+    if not np.all(np.isfinite(origin_model)) or np.linalg.norm(origin_model - centroid) > VIEWPOINT_MAX_RADII * radius:
+        return None
+    viewpoint = np.asarray(origin_model, dtype=np.float64)
+    index, ranges = _bins(points_model - viewpoint)
+    hidden = ranges > range_image(points_model, viewpoint)[index] + FREE_SPACE_MARGIN
+    return viewpoint if float(hidden.mean()) <= VIEWPOINT_MAX_HIDDEN else None
+
+
+_COLUMNS = int(math.ceil(360.0 / FREE_SPACE_BIN_DEG))
+_ROWS = int(math.ceil(180.0 / FREE_SPACE_BIN_DEG)) + 1
+
+
+def _bins(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Spherical bin index and range of (N, 3) offsets from a viewpoint."""
+    ranges = np.linalg.norm(offsets, axis=1)
+    azimuth = np.degrees(np.arctan2(offsets[:, 1], offsets[:, 0])) + 180.0
+    elevation = np.degrees(np.arcsin(np.clip(offsets[:, 2] / np.maximum(ranges, 1e-12), -1.0, 1.0))) + 90.0
+    row = np.minimum((elevation / FREE_SPACE_BIN_DEG).astype(np.int64), _ROWS - 1)
+    column = np.minimum((azimuth / FREE_SPACE_BIN_DEG).astype(np.int64), _COLUMNS - 1)
+    return row * _COLUMNS + column, ranges
+
+
+def range_image(points_model: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
+    """(bins,) the nearest range seen in each spherical bin around the viewpoint (inf: none)."""
+    index, ranges = _bins(points_model - viewpoint)
+    depth = np.full(_ROWS * _COLUMNS, np.inf)
+    np.minimum.at(depth, index, ranges)
+    return depth
+
+
+def free_space_violation(moved_model: np.ndarray, depth: np.ndarray, viewpoint: np.ndarray) -> float:
+    """Share of the moved points (N, 3, in the viewer's model frame) that fall in bins where the
+    viewer saw a surface and lie more than FREE_SPACE_MARGIN in front of it: the viewer's sensor
+    looked through that space and found it empty, so a right alignment puts nothing there."""
+    index, ranges = _bins(moved_model - viewpoint)
+    seen_depth = depth[index]
+    seen = np.isfinite(seen_depth)
+    if not np.any(seen):
+        return 0.0
+    return float(np.count_nonzero(seen & (ranges < seen_depth - FREE_SPACE_MARGIN)) / np.count_nonzero(seen))
+
+
+def free_space_checks(src_points: np.ndarray, src_origin: np.ndarray, tgt_points: np.ndarray,
+                      tgt_origin: np.ndarray, transform_model: np.ndarray) -> dict[str, float] | None:
+    """FREE_SPACE_FEATURES of a candidate transform_model (4, 4), from each cloud's fine points
+    (N, 3), (M, 3) in model frames that are not turned (the bins are axis-aligned) and its data
+    frame's origin (3,) in the same frame; None when either cloud has no usable viewpoint."""
+    src_view, tgt_view = cloud_viewpoint(src_points, src_origin), cloud_viewpoint(tgt_points, tgt_origin)
+    if src_view is None or tgt_view is None:
+        return None
+    rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
+    moved_src = src_points @ rotation.T + translation
+    moved_tgt = (tgt_points - translation) @ rotation
+    return {"free_space_src": free_space_violation(moved_src, range_image(tgt_points, tgt_view), tgt_view),
+            "free_space_tgt": free_space_violation(moved_tgt, range_image(src_points, src_view), src_view)}
+
+
+def encoded_free_space(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray) -> dict[str, float] | None:
+    """free_space_checks of two encoded clouds, whose frames must not be turned."""
+    if src.frame.rotation is not None or tgt.frame.rotation is not None:
+        raise ValueError("free-space checks take encodings whose frames are not turned")
+    origin = np.zeros((1, 3))
+    return free_space_checks(src.points_f, src.frame.to_model(origin)[0], tgt.points_f,
+                             tgt.frame.to_model(origin)[0], transform_model)
+
+
 def verification_features(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
                           step: StepResult, radius: float) -> dict[str, float]:
-    """FEATURE_NAMES of one candidate: its last network step's LGR figures and the geometric checks."""
+    """CHECK_FEATURES of one candidate: its last network step's LGR figures and the geometric checks."""
     inliers = step.num_inliers or 0
     return {"log_inliers": math.log1p(inliers), "inlier_ratio": float(step.inlier_ratio or 0.0),
             **geometric_checks(src, tgt, transform_model, radius)}
@@ -160,7 +250,8 @@ class Calibration:
     screen: P(a screened prior refines to a right answer), which orders the rotations to refine
     (None: by the base head's inliers); flag: P(right) of the result the search returns, the
     `confidence` callers see (fitted on returned results only, so it is calibrated for them; None:
-    the verdict's).
+    the verdict's); flag_free_space: the same with the free-space checks among its features, used
+    when both clouds have a viewpoint, against registered_threshold_free_space.
 
     registered_threshold: the confidence at or above which a result is called registered
     (chosen on validation pairs for the precision it states in provenance); accept_threshold:
@@ -174,6 +265,8 @@ class Calibration:
     accept_threshold: float
     screen: LogisticModel | None = None
     flag: LogisticModel | None = None
+    flag_free_space: LogisticModel | None = None
+    registered_threshold_free_space: float = 1.0
     scale_range: ScaleRange | None = None
     search: dict[str, int] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
@@ -182,14 +275,29 @@ class Calibration:
     def candidate_score(self, features: dict[str, float]) -> float:
         return self.verdict.probability(features)
 
+    def _uses_free_space(self, features: dict[str, float]) -> bool:
+        return self.flag_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES)
+
     def confidence(self, features: dict[str, float]) -> float:
-        """The calibrated probability that a returned result is right."""
+        """The calibrated probability that a returned result is right: by the free-space flag
+        when the features have the free-space checks and the calibration has that model."""
+        if self._uses_free_space(features):
+            return self.flag_free_space.probability(features)
         return (self.flag or self.verdict).probability(features)
+
+    def registered(self, features: dict[str, float]) -> tuple[float, bool]:
+        """(confidence, registered) of a returned result, each flag against its own threshold."""
+        confidence = self.confidence(features)
+        threshold = (self.registered_threshold_free_space if self._uses_free_space(features)
+                     else self.registered_threshold)
+        return confidence, bool(confidence >= threshold)
 
     def to_dict(self) -> dict:
         return {"format": self.format, "verdict": self.verdict.to_dict(),
                 "screen": None if self.screen is None else self.screen.to_dict(),
                 "flag": None if self.flag is None else self.flag.to_dict(),
+                "flag_free_space": None if self.flag_free_space is None else self.flag_free_space.to_dict(),
+                "registered_threshold_free_space": self.registered_threshold_free_space,
                 "registered_threshold": self.registered_threshold, "accept_threshold": self.accept_threshold,
                 "scale_range": None if self.scale_range is None else asdict(self.scale_range),
                 "search": dict(self.search), "provenance": self.provenance}
@@ -207,6 +315,9 @@ class Calibration:
                 accept_threshold=float(data["accept_threshold"]),
                 screen=LogisticModel.from_dict(data["screen"]) if data.get("screen") else None,
                 flag=LogisticModel.from_dict(data["flag"]) if data.get("flag") else None,
+                flag_free_space=(LogisticModel.from_dict(data["flag_free_space"])
+                                 if data.get("flag_free_space") else None),
+                registered_threshold_free_space=float(data.get("registered_threshold_free_space", 1.0)),
                 scale_range=ScaleRange(**scale_range) if scale_range else None,
                 search={k: int(v) for k, v in data.get("search", {}).items()},
                 provenance=dict(data.get("provenance", {})),
