@@ -141,7 +141,11 @@ class Trainer:
         self.config = saved  # keeps what the run calibrated, recorded or overrode
         self.sync_model_settings()
         self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(state["optimizer"])
+        else:  # a lean committed checkpoint (scripts/lean_checkpoint.py): the weights go on, Adam's moments restart
+            print(f"{path}: no optimizer state; training goes on from the weights with fresh Adam moments",
+                  flush=True)
         self.scheduler.load_state_dict(state["scheduler"])
         self.iteration = state["iteration"]
         self.elapsed_s = state["elapsed_s"]
