@@ -9,7 +9,6 @@ AMR_API_KEY=viewer-test-key): scripts/container_smoke.sh checks the container's 
 import base64
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ import numpy as np
 import pytest
 from browser import distinct_colours, element_pixels, headless_chromium, severe_console_errors
 from conftest import REPO_ROOT
+from test_api import _free_port, _wait_ready
 
 from amr.runtime.bundle import DEFAULT_BUNDLE
 
@@ -29,12 +29,6 @@ EXAMPLE = REPO_ROOT / "examples" / "bunny"
 DISPLAY_POINTS = 3000
 # The page's cloud colours (viewer.js COLOURS), RGB
 SOURCE_RGB, TARGET_RGB = (0xF2, 0x8E, 0x2B), (0x4E, 0x79, 0xA7)
-
-
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -53,16 +47,7 @@ def server(tmp_path_factory):
                                     str(DEFAULT_BUNDLE)], cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert process.poll() is None, log.read_text()
-            try:
-                if httpx.get(f"{url}/v2/health/ready", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not get ready"
-            time.sleep(0.2)
+        _wait_ready(url, timeout_s=120, process=process)
         yield url
     finally:
         process.terminate()
