@@ -255,6 +255,37 @@ def fit(args) -> None:
     print(f"wrote {args.out}")
 
 
+def _stacked_free_space_flag(flag: LogisticModel, rows: list[dict]) -> tuple[LogisticModel, np.ndarray]:
+    """The flag without free space, stacked: logit = a * its logit + b * free_space_src + c *
+    free_space_tgt + d, three weights and a bias (not nine free weights: the seven checks keep the
+    balance the flag found, and free space can only add evidence), with 10-fold out-of-fold
+    probabilities of the rows. Written back as one LogisticModel over the nine features."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import StratifiedKFold, cross_val_predict
+
+    def logit(features: dict) -> float:
+        return flag.bias + sum(w * (features[n] - m) / sc for n, m, sc, w in
+                               zip(flag.features, flag.mean, flag.scale, flag.weights, strict=True))
+
+    free = np.array([[r["features"][n] for n in FREE_SPACE_FEATURES] for r in rows])
+    spread = np.maximum(free.std(axis=0), 1e-6)  # standardised, so the regularisation treats all three alike
+    inputs = np.c_[[logit(r["features"]) for r in rows], free / spread]
+    labels = np.array([r["label"] for r in rows], dtype=int)
+    model = LogisticRegression(C=1.0, max_iter=1000).fit(inputs, labels)
+    held_out = cross_val_predict(LogisticRegression(C=1.0, max_iter=1000), inputs, labels,
+                                 cv=StratifiedKFold(10, shuffle=True, random_state=0), method="predict_proba")[:, 1]
+    a, b, c = model.coef_[0]
+    print(f"stacked free-space flag: {a:+.3f} x flag logit, {b:+.2f} free_space_src and {c:+.2f} free_space_tgt "
+          f"per {spread[0]:.3f} and {spread[1]:.3f}, bias {model.intercept_[0]:+.2f}")
+    if a <= 0 or b > 0 or c > 0:
+        raise SystemExit("the stacked flag does not read the flag and free space the expected way round; not written")
+    names = flag.features + FREE_SPACE_FEATURES
+    stacked = LogisticModel(names, flag.mean + (0.0, 0.0), flag.scale + tuple(map(float, spread)),
+                            tuple(a * w for w in flag.weights) + (b, c), float(a * flag.bias + model.intercept_[0]))
+    assert abs(stacked.probability(rows[0]["features"]) - model.predict_proba(inputs[:1])[0, 1]) < 1e-9
+    return stacked, held_out
+
+
 def fit_free_space(args) -> None:
     """Adds the free-space flag to a fitted calibration: the same search (verdict, screen, accept,
     so the same results are returned), and a flag over CHECK_FEATURES + FREE_SPACE_FEATURES fitted
@@ -278,8 +309,7 @@ def fit_free_space(args) -> None:
             continue  # no viewpoint: such results keep the flag without free space
         kept.append({"features": {**row["features"], **checks}, "label": row["label"]})
     print(f"{len(kept)} of {len(rows)} validation results have both viewpoints")
-    names = CHECK_FEATURES + FREE_SPACE_FEATURES
-    flag, held_out = _logistic(kept, "features", cross_validate=True, names=names)
+    flag, held_out = _stacked_free_space_flag(calibration.flag or calibration.verdict, kept)
     right = np.array([r["label"] for r in kept])
     threshold = registered_threshold(held_out, right)
     chosen = held_out >= threshold
