@@ -6,6 +6,7 @@ import base64
 
 import numpy as np
 
+from amr.geometry import random_subset
 from amr.runtime.runtime import RegistrationResult
 
 # A fixed seed: the same request shows the same points.
@@ -13,12 +14,9 @@ DISPLAY_SEED = 0
 
 
 def display_subsample(points: np.ndarray, count: int) -> np.ndarray:
-    """At most `count` rows of points (N, 3), chosen uniformly at random without replacement,
-    in their original order (all of them when N <= count)."""
-    if len(points) <= count:
-        return points
-    chosen = np.random.default_rng(DISPLAY_SEED).choice(len(points), size=count, replace=False)
-    return points[np.sort(chosen)]
+    """At most `count` rows of points (N, 3), a seeded uniform choice in their original order."""
+    keep = random_subset(len(points), count, DISPLAY_SEED)
+    return points if keep is None else points[keep]
 
 
 def encoded(points: np.ndarray | None) -> dict | None:

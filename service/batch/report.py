@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import AmrError, InputError, OptionsError
-from ..geometry import apply, grid_subsample
+from ..geometry import apply, grid_subsample, random_subset
 from ..io import DepthCamera, read_point_cloud, write_atomically
 from .plan import PlannedPair, discover_scans
 from .results import chain_to_first_frame, read_results
@@ -102,8 +102,8 @@ def display_cloud(scans: Sequence[Path], poses: Sequence[np.ndarray | None], vox
         merged_label[inverse] = label  # a voxel several scans share shows one of them
         label = merged_label
     merged = len(points)
-    if merged > max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(merged, max_points, replace=False))
+    keep = random_subset(merged, max_points, seed)
+    if keep is not None:
         points, label = points[keep], label[keep]
     return DisplayCloud(points.astype(np.float32), label, merged, read, voxel, unreadable)
 

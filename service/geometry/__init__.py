@@ -30,7 +30,7 @@ from .neighbors import calibrate_limit, neighbor_counts, radius_neighbors
 from .patches import Patches, point_to_node_partition
 from .preprocess import PreparedCloud, PreprocessConfig, prepare_cloud, voxelise
 from .pyramid import Pyramid, PyramidConfig, build_pyramid, calibrate_neighbor_limits, stage_points
-from .subsampling import grid_subsample
+from .subsampling import grid_subsample, random_subset
 from .supervision import NodeCorrespondences, node_correspondences
 from .transforms import (
     RIGID_TOL,
@@ -78,6 +78,7 @@ __all__ = [
     "extract_patch_correspondences",
     "feature_match_recall",
     "grid_subsample",
+    "random_subset",
     "inlier_ratio",
     "interpolate_transform",
     "invert",

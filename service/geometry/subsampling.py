@@ -63,3 +63,11 @@ def grid_subsample(
     if return_inverse:
         return barycentres, inverse.astype(np.int64)
     return barycentres
+
+
+def random_subset(count: int, at_most: int, seed: int = 0) -> np.ndarray | None:
+    """Sorted indices of a seeded uniform choice of at_most of count rows, without replacement
+    (for display: the same input shows the same points); None when count <= at_most (keep all)."""
+    if count <= at_most:
+        return None
+    return np.sort(np.random.default_rng(seed).choice(count, size=at_most, replace=False))

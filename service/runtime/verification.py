@@ -110,9 +110,9 @@ def geometric_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.n
             "feature_agreement": 0.5 * (forward[3] + backward[3])}
 
 
-def cloud_viewpoint(points_model: np.ndarray, origin_model: np.ndarray) -> np.ndarray | None:
-    """The sensor position (3,) in model units, taken to be the data frame's origin (origin_model)
-    when that lies within VIEWPOINT_MAX_RADII RMS radii of the cloud's centroid and hides at most
+def _sensor_view(points_model: np.ndarray, origin_model: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(viewpoint (3,), its range image) when the data frame's origin (origin_model) passes for
+    the cloud's sensor: within VIEWPOINT_MAX_RADII RMS radii of its centroid, hiding at most
     VIEWPOINT_MAX_HIDDEN of its points behind others; else None (see the constants)."""
     centroid = points_model.mean(axis=0)
     radius = math.sqrt(float(np.mean(np.sum((points_model - centroid) ** 2, axis=1))))
@@ -120,8 +120,16 @@ def cloud_viewpoint(points_model: np.ndarray, origin_model: np.ndarray) -> np.nd
         return None
     viewpoint = np.asarray(origin_model, dtype=np.float64)
     index, ranges = _bins(points_model - viewpoint)
-    hidden = ranges > range_image(points_model, viewpoint)[index] + FREE_SPACE_MARGIN
-    return viewpoint if float(hidden.mean()) <= VIEWPOINT_MAX_HIDDEN else None
+    depth = _nearest_per_bin(index, ranges)
+    hidden = ranges > depth[index] + FREE_SPACE_MARGIN
+    return (viewpoint, depth) if float(hidden.mean()) <= VIEWPOINT_MAX_HIDDEN else None
+
+
+def cloud_viewpoint(points_model: np.ndarray, origin_model: np.ndarray) -> np.ndarray | None:
+    """The sensor position (3,) in model units, taken to be the data frame's origin when it
+    passes for the cloud's sensor (see _sensor_view); else None."""
+    view = _sensor_view(points_model, origin_model)
+    return None if view is None else view[0]
 
 
 _COLUMNS = int(math.ceil(360.0 / FREE_SPACE_BIN_DEG))
@@ -138,9 +146,7 @@ def _bins(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return row * _COLUMNS + column, ranges
 
 
-def range_image(points_model: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
-    """(bins,) the nearest range seen in each spherical bin around the viewpoint (inf: none)."""
-    index, ranges = _bins(points_model - viewpoint)
+def _nearest_per_bin(index: np.ndarray, ranges: np.ndarray) -> np.ndarray:
     depth = np.full(_ROWS * _COLUMNS, np.inf)
     np.minimum.at(depth, index, ranges)
     return depth
@@ -163,14 +169,15 @@ def free_space_checks(src_points: np.ndarray, src_origin: np.ndarray, tgt_points
     """FREE_SPACE_FEATURES of a candidate transform_model (4, 4), from each cloud's fine points
     (N, 3), (M, 3) in model frames that are not turned (the bins are axis-aligned) and its data
     frame's origin (3,) in the same frame; None when either cloud has no usable viewpoint."""
-    src_view, tgt_view = cloud_viewpoint(src_points, src_origin), cloud_viewpoint(tgt_points, tgt_origin)
+    src_view, tgt_view = _sensor_view(src_points, src_origin), _sensor_view(tgt_points, tgt_origin)
     if src_view is None or tgt_view is None:
         return None
     rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
     moved_src = src_points @ rotation.T + translation
     moved_tgt = (tgt_points - translation) @ rotation
-    return {"free_space_src": free_space_violation(moved_src, range_image(tgt_points, tgt_view), tgt_view),
-            "free_space_tgt": free_space_violation(moved_tgt, range_image(src_points, src_view), src_view)}
+    (src_viewpoint, src_depth), (tgt_viewpoint, tgt_depth) = src_view, tgt_view
+    return {"free_space_src": free_space_violation(moved_src, tgt_depth, tgt_viewpoint),
+            "free_space_tgt": free_space_violation(moved_tgt, src_depth, src_viewpoint)}
 
 
 def encoded_free_space(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray) -> dict[str, float] | None:
