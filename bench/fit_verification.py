@@ -206,7 +206,7 @@ def scale_range(folders: list[str], manifest) -> ScaleRange:
     for folder in folders:
         for pair in load_pair_set(folder).pairs:
             for points in (pair.load_source(), pair.load_target()):
-                counts.append(superpoint_count(count_sample(points), VOXEL, manifest.preprocess, manifest.reference_voxel))
+                counts.append(superpoint_count(count_sample(points), manifest.reference_voxel, manifest.preprocess))
     counts = np.array(counts)
     p1, median, p99 = np.percentile(counts, [1, 50, 99])
     print(f"superpoints of {len(counts)} validation fragments at {VOXEL}: min {counts.min()}, p1 {p1:.0f}, "

@@ -35,7 +35,6 @@ import onnxruntime as ort
 from latency import merged_fragment
 
 from amr.geometry import extract_patch_correspondences, local_to_global_registration
-from amr.geometry.frames import REFERENCE_VOXEL
 from amr.io.pairsets import load_pair_set
 from amr.runtime.bundle import load_manifest
 from amr.runtime.chain import encode_cloud, precompute_structure_codes, step_anchors
@@ -132,7 +131,7 @@ def main() -> None:
     for index, pair in enumerate(pair_set.pairs[args.offset: args.offset + args.num_pairs]):
         points = [merged_fragment(pair_set.root, a, b, fragments, 0.025) for a, b in
                   ((pair.source, pair.target), (pair.target, pair.source))]
-        src, tgt = (encode_cloud(default, p, manifest.preprocess, REFERENCE_VOXEL, manifest.reference_voxel)
+        src, tgt = (encode_cloud(default, p, manifest.preprocess, manifest.reference_voxel)
                     for p in points)
         precompute_structure_codes((src, tgt), manifest.structure)
         bound.bound.clear()  # bound per cloud: a new pair's clouds may reuse the old ones' ids
@@ -180,8 +179,7 @@ def build_variants(networks: dict[str, OnnxStepNetworks], bound: BoundHeads, two
     variants.append(("IO binding of the per-cloud inputs: 3 heads", lambda: heads_work(bound.run, src, tgt, anchors)))
     for threads, nets in ((1, default), (2, two_threads)):
         variants.append((f"encode both, one after the other, {threads} intra-op thread(s)",
-                         lambda nets=nets: [encode_cloud(nets, p, manifest.preprocess, REFERENCE_VOXEL,
-                                                         manifest.reference_voxel).feats_f for p in points]))
+                         lambda nets=nets: [encode_cloud(nets, p, manifest.preprocess, manifest.reference_voxel).feats_f for p in points]))
         variants.append((f"encode both in 2 Python threads, {threads} intra-op thread(s)",
                          lambda nets=nets: _encode_concurrently(nets, points, manifest)))
     return variants
@@ -212,8 +210,7 @@ def _backbone_feed(networks: OnnxStepNetworks, cloud) -> dict[str, np.ndarray]:
 
 def _encode_concurrently(networks: OnnxStepNetworks, points: list[np.ndarray], manifest) -> list[np.ndarray]:
     with ThreadPoolExecutor(2) as pool:
-        clouds = list(pool.map(lambda p: encode_cloud(networks, p, manifest.preprocess, REFERENCE_VOXEL,
-                                                      manifest.reference_voxel), points))
+        clouds = list(pool.map(lambda p: encode_cloud(networks, p, manifest.preprocess, manifest.reference_voxel), points))
     return [cloud.feats_f for cloud in clouds]
 
 

@@ -164,7 +164,7 @@ def main() -> None:
     clouds = []
     for path in paths:
         points = load_cloud(path)
-        frame = ScaledFrame(points.mean(axis=0), manifest.reference_voxel / 0.025)
+        frame = ScaledFrame(points.mean(axis=0), 0.025 / manifest.reference_voxel)
         clouds.append(prepare_cloud(frame.to_model(points), manifest.preprocess))
     original = backbone_outputs(args.bundle / manifest.backbone.file, clouds, manifest)
     rewritten = backbone_outputs(backbone_path, clouds, manifest)

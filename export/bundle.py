@@ -25,6 +25,7 @@ from amr.geometry import (
     relative_rotation_error,
     relative_translation_error,
 )
+from amr.geometry.frames import REFERENCE_VOXEL, ScaledFrame
 from amr.io.pairsets import load_pair_set
 from amr.runtime.bundle import (
     MANIFEST_NAME,
@@ -59,6 +60,11 @@ def procedural_room(seed: int = 0, n: int = 20000) -> np.ndarray:
     return np.concatenate([*faces, box])
 
 
+TRAINING_DATA = {"indoor": "synthetic indoor scan pairs made by `amr synth`",
+                 "outdoor": "synthetic 64-beam LiDAR sweeps made by `amr synth --domain outdoor`"}
+VALIDATION_DATA = {"indoor": "synth-match val", "outdoor": "synth-kitti val"}
+
+
 def _provenance(base_path: Path, step_configs, steps_dir: Path | None) -> dict:
     state = torch.load(base_path, map_location="cpu", weights_only=False)
     history = state.get("history", [])
@@ -86,16 +92,19 @@ def _provenance(base_path: Path, step_configs, steps_dir: Path | None) -> dict:
 
 
 @torch.no_grad()
-def graph_parity(torch_networks: TorchStepNetworks, onnx_networks: OnnxStepNetworks, clouds) -> dict[str, float]:
-    """Largest |onnx - torch| per graph output group on encoded real clouds (same inputs to both)."""
+def graph_parity(torch_networks: TorchStepNetworks, onnx_networks: OnnxStepNetworks, clouds,
+                 voxel_size: float = REFERENCE_VOXEL) -> dict[str, float]:
+    """Largest |onnx - torch| per graph output group on encoded real clouds (same inputs to both).
+    clouds: (source, target, preprocess) triples in metres; voxel_size: the model's reference voxel."""
     worst = {"backbone": 0.0, "heads_scores": 0.0, "heads_node_corr_mismatch": 0.0}
     for src_points, tgt_points, preprocess in clouds:
-        prepared = prepare_cloud(src_points - src_points.mean(axis=0), preprocess)
+        prepared = prepare_cloud(ScaledFrame(src_points.mean(axis=0), REFERENCE_VOXEL / voxel_size).to_model(src_points),
+                                 preprocess)
         t_c, t_f = torch_networks.encode(prepared)
         o_c, o_f = onnx_networks.encode(prepared)
         worst["backbone"] = max(worst["backbone"], float(np.abs(t_c - o_c).max()), float(np.abs(t_f - o_f).max()))
-        src = encode_cloud(torch_networks, src_points, preprocess)
-        tgt = encode_cloud(torch_networks, tgt_points, preprocess)
+        src = encode_cloud(torch_networks, src_points, preprocess, voxel_size)
+        tgt = encode_cloud(torch_networks, tgt_points, preprocess, voxel_size)
         for step_model in range(torch_networks.num_step_models + 1):
             anchors = (None, None)
             if step_model:
@@ -121,6 +130,7 @@ def export_bundle(args) -> int:
         if any(c.base_sha256 != base_sha for c in step_configs):
             raise SystemExit(f"the step models in {args.steps} were trained over another base than {base_path}")
     preprocess = base_config.preprocess
+    voxel = base_config.reference_voxel  # the validation pairs are in metres
     anchor_radius = step_configs[0].steps.anchor_radius if step_configs else 0.0375
     chain = ChainConfig(preprocess, LGRConfig(), anchor_radius=anchor_radius)
     torch_networks = TorchStepNetworks(base, heads)
@@ -133,10 +143,13 @@ def export_bundle(args) -> int:
     staging = Path(tempfile.mkdtemp(prefix=".export-", dir=out.parent if out.parent.exists() else None))
     try:
         start = time.perf_counter()
-        prepared = prepare_cloud(example_points - example_points.mean(axis=0), preprocess)
+        if not val_pairs:  # the procedural rooms are at the indoor scale
+            voxel = REFERENCE_VOXEL
+        frame = ScaledFrame(example_points.mean(axis=0), REFERENCE_VOXEL / voxel)
+        prepared = prepare_cloud(frame.to_model(example_points), preprocess)
         backbone_inputs = export_backbone(base, CloudTensors.from_prepared(prepared), staging / "backbone.onnx")
-        src = encode_cloud(torch_networks, example_points, preprocess)
-        tgt = encode_cloud(torch_networks, example_tgt, preprocess)
+        src = encode_cloud(torch_networks, example_points, preprocess, voxel)
+        tgt = encode_cloud(torch_networks, example_tgt, preprocess, voxel)
         (src_t, src_feats), (tgt_t, tgt_feats) = head_inputs(src), head_inputs(tgt)
         step_specs = []
         for step_model, head in enumerate([base, *heads]):
@@ -147,6 +160,8 @@ def export_bundle(args) -> int:
 
         provenance = _provenance(base_path, step_configs, Path(args.steps) if args.steps else None)
         provenance["export_seconds"] = round(export_s, 1)
+        provenance["domain"] = getattr(args, "domain", "indoor")
+        provenance["parity_pairs"] = str(args.val) if args.val else None
         files = {spec.file: sha256_of(staging / spec.file) for spec in [GraphSpec("backbone.onnx", ()), *step_specs]}
         manifest = Manifest(
             name=args.name, version=args.version or provenance["exported"][:10], preprocess=preprocess, chain=chain,
@@ -154,20 +169,20 @@ def export_bundle(args) -> int:
             backbone=GraphSpec("backbone.onnx", tuple(backbone_inputs)), steps=tuple(step_specs),
             files=files,
             mode=args.mode, default_steps=len(heads) if args.mode == "amr" else (args.peal_steps if heads else 0),
-            limits=Limits(), provenance=provenance,
+            limits=Limits(), provenance=provenance, reference_voxel=base_config.reference_voxel,
         )
         write_manifest(staging, manifest)
         onnx_networks = OnnxStepNetworks(staging, load_manifest(staging, verify=False))
 
         # parity: graphs on real inputs, then the whole chain, torch vs onnxruntime
         clouds = [(p.load_source(), p.load_target(), preprocess) for p in val_pairs[:3]]
-        parity = graph_parity(torch_networks, onnx_networks, clouds) if clouds else {}
+        parity = graph_parity(torch_networks, onnx_networks, clouds, voxel) if clouds else {}
         chain_rows = []
         schedule = manifest.schedule(manifest.default_steps)
         for pair in val_pairs:
             s, t = pair.load_source(), pair.load_target()
-            a = register_pair(torch_networks, chain, s, t, schedule)
-            b = register_pair(onnx_networks, chain, s, t, schedule)
+            a = register_pair(torch_networks, chain, s, t, schedule, voxel_size=voxel)
+            b = register_pair(onnx_networks, chain, s, t, schedule, voxel_size=voxel)
             chain_rows.append((relative_rotation_error(a.transform, b.transform),
                                relative_translation_error(a.transform, b.transform)))
         if chain_rows:
@@ -276,22 +291,22 @@ def render_model_card(manifest: Manifest, results: Path | None, directory: Path 
         "",
         f"- Graphs: `{manifest.backbone.file}` once per cloud (with the structure-embedding codes, computed"
         " in numpy from the manifest's `structure` settings); `step_0.onnx` (the base estimate X_0)" + step_graphs,
-        f"- Input scale: model units are metres at a {manifest.reference_voxel} m reference voxel; data is"
-        " scaled by reference_voxel / the caller's voxel size.",
-        f"- Preprocessing: input voxel {manifest.preprocess.voxel_size} m, {manifest.preprocess.num_stages} stages,"
+        f"- Input scale: scans in metres are registered at a {manifest.reference_voxel} m reference voxel (automatic"
+        f" scale searches its powers of ten); data is scaled by {REFERENCE_VOXEL} / the voxel into model units.",
+        f"- Preprocessing (model units): input voxel {manifest.preprocess.voxel_size}, {manifest.preprocess.num_stages} stages,"
         f" neighbour limits {list(manifest.preprocess.neighbor_limits)}, patch size {manifest.preprocess.patch_size}.",
-        f"- Anchors: fine points matched within {manifest.chain.anchor_radius} m under the previous estimate.",
+        f"- Anchors: fine points matched within {manifest.chain.anchor_radius} model units under the previous estimate.",
         "",
         "## Training",
         "",
         f"- Base network: config `{base['config']}`, {base['iterations']} iterations, {base['hours']} h on one"
-        " CPU thread, synthetic indoor scan pairs made by `amr synth` (docs/DATA.md); no real scan was used"
+        f" CPU thread, {TRAINING_DATA[p.get('domain', 'indoor')]} (docs/DATA.md); no real scan was used"
         " for training.",
     ]
     if base.get("last_validation"):
         v = base["last_validation"]
         lines.append(f"- Base validation at iteration {v['iteration']}: RR {v['val_rr']:.1%} on {v['val_pairs']}"
-                     " synth-match val pairs.")
+                     f" {VALIDATION_DATA[p.get('domain', 'indoor')]} pairs.")
     for s in p["steps"]:
         started = f", started from `{s['init_from']}`" if s.get("init_from") else ""
         lines.append(f"- Step model {s['step_model']} ({s['mode']}, {s['degradation']}, one-way {s['one_way']}):"
@@ -303,7 +318,7 @@ def render_model_card(manifest: Manifest, results: Path | None, directory: Path 
     lines += ["", "## Measured results", ""]
     lines += [results.read_text().strip()] if results else ["See docs/RESULTS.md for the measured tables."]
     lines += ["", "## Limits", "",
-              "- Trained only on synthetic indoor scans; transfer to real sensors is measured in docs/RESULTS.md,"
+              f"- Trained only on {TRAINING_DATA[p.get('domain', 'indoor')]}; transfer to real sensors is measured in docs/RESULTS.md,"
               " not assumed.",
               f"- Clouds above {manifest.limits.max_points} points are refused. Above"
               f" {manifest.limits.max_superpoints} superpoints (the transformer's pairwise embedding grows with their"

@@ -27,6 +27,9 @@ def add_train_command(subparsers) -> None:
     base.add_argument("--val", type=Path, help="validation pair set, for validation RR in the log")
     base.add_argument("--out", type=Path, required=True, help="run folder: latest.pt and log.jsonl")
     base.add_argument("--resume", type=Path, help="checkpoint to resume from (exactly)")
+    base.add_argument("--init-from", type=Path,
+                      help="start a new run (iteration 0, this --config) from another run's weights, e.g. "
+                           "an outdoor model fine-tuned from the indoor base; the networks must be the same")
     base.add_argument("--iterations", type=int, help="override the configured total iterations")
     base.add_argument("--optim", action="append", metavar="KEY=VALUE",
                       help="change an optim setting (on resume: from here on), e.g. learning_rate=1e-3")
@@ -95,6 +98,8 @@ def add_export_command(subparsers) -> None:
     parser.add_argument("--out", type=Path, required=True, help="bundle folder, e.g. models/indoor")
     parser.add_argument("--name", default="indoor", help="bundle name (default indoor)")
     parser.add_argument("--version", help="bundle version (default: the export date)")
+    parser.add_argument("--domain", choices=("indoor", "outdoor"), default="indoor",
+                        help="what the networks were trained on, for the model card (default indoor)")
     parser.add_argument("--val", type=Path, help="pairs for the torch/onnxruntime parity checks")
     parser.add_argument("--parity-pairs", type=int, default=10, help="how many of them (default 10)")
     parser.add_argument("--results", type=Path, help="markdown of measured results for the model card")

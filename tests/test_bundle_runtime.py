@@ -127,19 +127,25 @@ def test_the_manifests_reference_voxel_is_the_one_source_of_the_models_scale(tin
     shutil.copytree(tiny_bundle.dir, copy)
     manifest = load_manifest(copy)
     assert manifest.reference_voxel == 0.025
+    # the same networks declared as trained on data twice as coarse (an outdoor model's 0.5 m is
+    # the same kind of statement)
     write_manifest(copy, dataclasses.replace(manifest, reference_voxel=0.05))
     seal_bundle(copy)
     original, coarser = Runtime.load(tiny_bundle.dir), Runtime.load(copy)
     pair = tiny_bundle.pair_set.pairs[0]
     src, tgt = pair.load_source(), pair.load_target()
-    # data at the bundle's own reference voxel reach the networks unscaled, whatever that voxel is
-    assert coarser.encode(src, 0.05).frame.scale == 1.0 and coarser.encode(src, 0.025).frame.scale == 2.0
-    at_reference = original.register(src, tgt, RegistrationOptions(steps=1, voxel_size=0.025))
+    # a voxel_size means the same to every bundle: the data's equivalent of the networks' 2.5 cm
+    assert coarser.encode(src, 0.05).frame.scale == 0.5 and coarser.encode(src, 0.025).frame.scale == 1.0
+    at_reference = original.register(src, tgt, RegistrationOptions(steps=1, voxel_size=0.05))
     same = coarser.register(src, tgt, RegistrationOptions(steps=1, voxel_size=0.05))
     assert np.allclose(same.transform, at_reference.transform, atol=1e-9)
-    # the default scale (this bundle has no calibration: the reference voxel itself) follows it too
-    assert coarser.register(src, tgt, RegistrationOptions(steps=0)).scale.voxel_size == 0.05
+    # what the reference voxel sets is the default scale of scans in metres (this bundle has no
+    # calibration: the reference voxel itself), so metric scans reach the coarser model halved
+    default = coarser.register(src, tgt, RegistrationOptions(steps=0))
+    assert default.scale.voxel_size == 0.05
     assert original.register(src, tgt, RegistrationOptions(steps=0)).scale.voxel_size == 0.025
+    assert np.allclose(default.transform, original.register(src, tgt, RegistrationOptions(steps=0, voxel_size=0.05)).transform,
+                       atol=1e-9)
 
 
 def test_a_corrupt_or_incomplete_bundle_is_refused_clearly(tiny_bundle, tmp_path):

@@ -216,6 +216,11 @@ def test_automatic_scale_keeps_units_exact_fits_objects_and_refuses_what_no_scal
     millimetres = choose_voxel(scene * 1000, scene[::2] * 1000, preprocess, cap, scale_range, reference_voxel=0.025)
     assert metres.strategy == "auto-units" and metres.voxel_size == pytest.approx(0.025)
     assert millimetres.voxel_size == pytest.approx(25.0)
+    # an outdoor model's reference voxel (0.5 m): the same room 20 times larger in metres is
+    # registered at exactly that voxel, reaching the networks as the room does at 2.5 cm
+    street = choose_voxel(scene * 20, scene[::2] * 20, preprocess, cap, scale_range, reference_voxel=0.5)
+    assert street.strategy == "auto-units" and street.voxel_size == pytest.approx(0.5)
+    assert street.superpoints == metres.superpoints
     # a 60 cm object: no power of ten of 2.5 cm gives the trained counts, so the voxel is fitted
     small = choose_voxel(scene * 0.2, scene[::2] * 0.2, preprocess, cap, scale_range, reference_voxel=0.025)
     assert small.strategy == "auto-fitted" and 0.0025 < small.voxel_size < 0.025

@@ -159,3 +159,67 @@ def test_model_override_changes_a_parameter_free_setting_and_survives_resume(tin
     assert resumed.model.optimal_transport.num_iterations == 7 and resumed.coarse_loss.log_scale == 16
     with pytest.raises(ValueError, match="SECTION.KEY"):
         resumed.apply_model_arguments(["transformer.hidden_dim=8"])
+
+
+def test_a_pair_set_in_other_units_gives_the_same_sample_at_its_reference_voxel(tiny_pair_set, tmp_path):
+    """The outdoor model is the indoor network trained on LiDAR sweeps scaled by its reference
+    voxel: a pair set 20 times larger at a 20 times larger reference voxel is the same sample."""
+    from amr.export.data.samples import make_sample
+    from amr.io.pairsets import Pair, PairSet
+
+    pair = tiny_pair_set.pairs[0]
+    folder = tmp_path / "large"
+    folder.mkdir()
+    np.save(folder / "src.npy", pair.load_source() * 20)
+    np.save(folder / "tgt.npy", pair.load_target() * 20)
+    truth = np.array(pair.T_target_source, dtype=np.float64)
+    truth[:3, 3] *= 20
+    large = Pair(pair.id, folder / "src.npy", folder / "tgt.npy", truth)
+    config = tiny_config().with_neighbor_limits((30, 30, 30))
+    scaled = dataclasses.replace(config, reference_voxel=0.5)
+    assert scaled.data_scale == pytest.approx(0.05)
+    rng = np.random.default_rng
+    a = make_sample(pair, config.preprocess, 0.05, config.augment, rng(4), config.data_scale)
+    b = make_sample(large, scaled.preprocess, 0.05, scaled.augment, rng(4), scaled.data_scale)
+    assert np.allclose(a.src.points_f, b.src.points_f, atol=1e-5) and np.allclose(a.transform, b.transform)
+    assert np.array_equal(a.node_corr.indices, b.node_corr.indices)
+    # and the trainer's validation reads the large set at its reference voxel: the same record
+    small_run = BaseTrainer(config, tiny_pair_set, tiny_pair_set, tmp_path / "a")
+    large_run = BaseTrainer(scaled, tiny_pair_set, PairSet("large", folder, "pairs_json", [large]), tmp_path / "b")
+    large_run.model.load_state_dict(small_run.model.state_dict())
+    small_record, large_record = small_run.validate(), large_run.validate()
+    assert small_record["val_pir"] == pytest.approx(large_record["val_pir"])
+    assert large_record["val_rte_med"] == pytest.approx(20 * small_record["val_rte_med"], rel=1e-4, nan_ok=True)
+
+
+def test_up_rotations_turn_about_z_and_tilt_at_most_the_configured_angle():
+    from amr.export.data.samples import AugmentConfig
+
+    augment = AugmentConfig(rotation_deg=180.0, rotation_axis="up", tilt_deg=10.0)
+    rng = np.random.default_rng(0)
+    rotations = [augment.rotation(rng) for _ in range(300)]
+    tilts = np.degrees([np.arccos(np.clip(r[2, 2], -1, 1)) for r in rotations])
+    yaws = np.degrees([np.arctan2(r[1, 0], r[0, 0]) for r in rotations])
+    assert tilts.max() <= 10.0 + 1e-9 and tilts.max() > 8.0
+    assert yaws.min() < -150 and yaws.max() > 150  # the whole circle of headings
+    assert all(np.allclose(r @ r.T, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0) for r in rotations)
+    with pytest.raises(ValueError, match="rotation_axis"):
+        AugmentConfig(rotation_axis="x")
+
+
+def test_init_from_starts_a_new_run_from_another_runs_weights(tiny_pair_set, tmp_path):
+    first = BaseTrainer(tiny_config(iterations=2), tiny_pair_set, None, tmp_path / "a")
+    first.run()
+    checkpoint = first.save()
+    config = dataclasses.replace(tiny_config(iterations=5), reference_voxel=0.05).with_optim(learning_rate=5e-5)
+    second = BaseTrainer(config, tiny_pair_set, None, tmp_path / "b")
+    second.init_weights(checkpoint)
+    assert second.iteration == 0 and second.config.reference_voxel == 0.05
+    assert second.optimizer.param_groups[0]["lr"] == 5e-5
+    for name, value in first.model.state_dict().items():
+        assert np.array_equal(value.numpy(), second.model.state_dict()[name].numpy()), name
+    assert second.history[-1]["event"] == "init_from" and second.history[-1]["checkpoint_iteration"] == 2
+    other = dataclasses.replace(config, model=dataclasses.replace(
+        config.model, transformer=dataclasses.replace(config.model.transformer, hidden_dim=16)))
+    with pytest.raises(ValueError, match="differs"):
+        BaseTrainer(other, tiny_pair_set, None, tmp_path / "c").init_weights(checkpoint)

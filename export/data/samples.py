@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from amr.geometry import (
     NodeCorrespondences,
@@ -32,6 +33,10 @@ class AugmentConfig:
     rotation_deg: the source is rotated about its centroid by a random
         rotation of up to this angle; 180 covers all of SO(3), since scans of
         a user's pair may come in any orientation.
+    rotation_axis: "any" (a uniform axis, as above) or "up": a turn about z
+        (yaw) of up to rotation_deg, then a tilt of up to tilt_deg about a
+        random horizontal axis. LiDAR sweeps come from levelled sensors, so
+        their pairs differ mostly by a yaw.
     noise_sigma: Gaussian jitter per coordinate, model units (metres).
     crop_probability: chance of cutting each cloud by a random plane through
         its bounding box, keeping at least crop_keep_min of its points; this
@@ -42,6 +47,23 @@ class AugmentConfig:
     noise_sigma: float = 0.005
     crop_probability: float = 0.3
     crop_keep_min: float = 0.7
+    rotation_axis: str = "any"
+    tilt_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.rotation_axis not in ("any", "up"):
+            raise ValueError(f'rotation_axis must be "any" or "up", got {self.rotation_axis!r}')
+
+    def rotation(self, rng: np.random.Generator) -> np.ndarray:
+        """(3, 3) a random rotation of the source."""
+        if self.rotation_axis == "any":
+            return random_rotation(rng, self.rotation_deg)
+        yaw = np.radians(rng.uniform(-self.rotation_deg, self.rotation_deg))
+        heading = rng.uniform(0.0, 2.0 * np.pi)
+        tilt = np.radians(rng.uniform(0.0, self.tilt_deg))
+        yaw_rotation = Rotation.from_rotvec([0.0, 0.0, yaw])
+        tilt_rotation = Rotation.from_rotvec(tilt * np.array([np.cos(heading), np.sin(heading), 0.0]))
+        return (tilt_rotation * yaw_rotation).as_matrix()
 
 
 @dataclass(frozen=True)
@@ -74,7 +96,7 @@ def augment_pair(
     """Rotates the source, crops and jitters both clouds; returns (src, tgt, transform) consistent."""
     if config.rotation_deg > 0:
         centroid = src_points.mean(axis=0)
-        rotation = random_rotation(rng, config.rotation_deg)
+        rotation = config.rotation(rng)
         move = make_transform(rotation, centroid - rotation @ centroid)
         src_points = apply(move, src_points)
         transform = compose(transform, invert(move))
@@ -94,10 +116,14 @@ def make_sample(
     positive_radius: float,
     augment: AugmentConfig | None,
     rng: np.random.Generator,
+    data_scale: float = 1.0,
 ) -> TrainingSample:
-    """Loads, augments (when `augment` is given) and preprocesses one pair; computes its patch labels."""
-    src_points, tgt_points = pair.load_source(), pair.load_target()
-    transform = np.asarray(pair.T_target_source, dtype=np.float64)
+    """Loads, augments (when `augment` is given) and preprocesses one pair; computes its patch labels.
+    data_scale: model units per unit of the pair set (`ExperimentConfig.data_scale`); the
+    sample, its noise and its transform are in model units."""
+    src_points, tgt_points = pair.load_source() * data_scale, pair.load_target() * data_scale
+    transform = np.asarray(pair.T_target_source, dtype=np.float64).copy()
+    transform[:3, 3] *= data_scale
     if augment is not None:
         src_points, tgt_points, transform = augment_pair(src_points, tgt_points, transform, augment, rng)
     src = prepare_cloud(src_points, preprocess, rng)
@@ -122,6 +148,7 @@ class PairSampleSource:
         augment: AugmentConfig | None,
         seed: int,
         min_node_correspondences: int = 3,
+        data_scale: float = 1.0,
     ) -> None:
         if not pair_set.pairs:
             raise ValueError(f"pair set {pair_set.name} has no pairs")
@@ -131,6 +158,7 @@ class PairSampleSource:
         self.augment = augment
         self.seed = seed
         self.min_node_correspondences = min_node_correspondences
+        self.data_scale = data_scale
 
     def __len__(self) -> int:
         return len(self.pair_set.pairs)
@@ -145,7 +173,7 @@ class PairSampleSource:
         pair = self.pair_set.pairs[self.pair_index(iteration)]
         for attempt in range(4):
             rng = np.random.default_rng([self.seed, iteration, attempt])
-            sample = make_sample(pair, self.preprocess, self.positive_radius, self.augment, rng)
+            sample = make_sample(pair, self.preprocess, self.positive_radius, self.augment, rng, self.data_scale)
             if len(sample.node_corr) >= self.min_node_correspondences:
                 break
         return sample

@@ -44,7 +44,8 @@ class BaseTrainer(Trainer):
     def calibrate(config: ExperimentConfig, train_set: PairSet, num_pairs: int = 20) -> tuple[int, ...]:
         clouds = []
         for pair in train_set.pairs[:num_pairs]:
-            clouds += [voxelise(pair.load_source(), config.preprocess), voxelise(pair.load_target(), config.preprocess)]
+            clouds += [voxelise(pair.load_source() * config.data_scale, config.preprocess),
+                       voxelise(pair.load_target() * config.data_scale, config.preprocess)]
         return calibrate_neighbor_limits(clouds, config.preprocess.voxel_size, config.preprocess.num_stages,
                                          config.preprocess.init_radius_factor)
 
@@ -57,7 +58,8 @@ class BaseTrainer(Trainer):
     # ------------------------------------------------------------------ training
     def sample_source(self) -> PairSampleSource:
         return PairSampleSource(self.train_set, self.config.preprocess, self.config.model.loss.positive_radius,
-                                self.config.augment, self.config.optim.seed)
+                                self.config.augment, self.config.optim.seed,
+                                data_scale=self.config.data_scale)
 
     def train_step(self, sample: TrainingSample) -> StepLosses | None:
         """One optimisation step on one pair; None (and no step) when it has no positive superpoint pair."""
@@ -78,8 +80,9 @@ class BaseTrainer(Trainer):
         start = time.perf_counter()
         rows = []
         for pair in self.val_set.pairs[: self.config.optim.validation_pairs]:
-            src = encode_cloud(networks, pair.load_source(), self.config.preprocess)
-            tgt = encode_cloud(networks, pair.load_target(), self.config.preprocess)
+            voxel = self.config.reference_voxel  # pair sets are in metres
+            src = encode_cloud(networks, pair.load_source(), self.config.preprocess, voxel)
+            tgt = encode_cloud(networks, pair.load_target(), self.config.preprocess, voxel)
             rows.append(validate_step(networks, chain, 0, pair, src, tgt, self.config.model.loss.positive_radius))
         return summarise_validation(rows, time.perf_counter() - start)
 
@@ -97,9 +100,13 @@ def run_train_base(args) -> int:
     train_set = load_pair_sets(args.data)
     val_set = load_pair_set(args.val) if args.val else None
     trainer = BaseTrainer(config, train_set, val_set, args.out)
+    if args.resume and args.init_from:
+        raise SystemExit("give --resume or --init-from, not both")
     if args.resume:
         trainer.load(args.resume)
         print(f"resumed from {args.resume} at iteration {trainer.iteration}", flush=True)
+    elif args.init_from:
+        trainer.init_weights(args.init_from)
     trainer.apply_optim_arguments(args.optim)
     trainer.apply_model_arguments(args.model)
     if args.iterations:

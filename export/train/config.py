@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from amr.geometry import PreprocessConfig
+from amr.geometry.frames import REFERENCE_VOXEL
 
 from ..data.samples import AugmentConfig
 from ..nn.config import ModelConfig
@@ -51,7 +52,13 @@ def changed_optim(optim: OptimConfig, changes: dict) -> OptimConfig:
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Everything a run needs besides its data. `preprocess.neighbor_limits` may be empty:
-    the trainer then calibrates them on training pairs and stores them."""
+    the trainer then calibrates them on training pairs and stores them.
+
+    reference_voxel: metres of the training data that map to the model's 2.5 cm reference voxel
+    (`amr.geometry.frames`). Training scales its pairs by REFERENCE_VOXEL / reference_voxel, and
+    the exported bundle carries it, so the runtime scales a caller's scans the same way: 0.025
+    for room scans, larger for LiDAR sweeps, whose structures are an order of magnitude larger.
+    """
 
     name: str
     model: ModelConfig
@@ -59,6 +66,7 @@ class ExperimentConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     reason: str = ""
+    reference_voxel: float = REFERENCE_VOXEL
 
     def __post_init__(self) -> None:
         backbone, preprocess = self.model.backbone, self.preprocess
@@ -68,11 +76,19 @@ class ExperimentConfig:
                     f"model.backbone.{name} ({getattr(backbone, name)}) must equal "
                     f"preprocess.{name} ({getattr(preprocess, name)})"
                 )
+        if not self.reference_voxel > 0:
+            raise ValueError(f"reference_voxel must be positive, got {self.reference_voxel}")
+
+    @property
+    def data_scale(self) -> float:
+        """Model units per metre of training data."""
+        return REFERENCE_VOXEL / self.reference_voxel
 
     def to_dict(self) -> dict:
         return {
             "name": self.name,
             "reason": self.reason,
+            "reference_voxel": self.reference_voxel,
             "model": self.model.to_dict(),
             "preprocess": asdict(self.preprocess),
             "augment": asdict(self.augment),
@@ -86,6 +102,7 @@ class ExperimentConfig:
         return cls(
             name=data["name"],
             reason=data.get("reason", ""),
+            reference_voxel=float(data.get("reference_voxel", REFERENCE_VOXEL)),
             model=ModelConfig.from_dict(data["model"]),
             preprocess=PreprocessConfig(**preprocess),
             augment=AugmentConfig(**data.get("augment", {})),

@@ -152,6 +152,15 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         self.history = state["history"]
 
+    def init_weights(self, path: Path) -> None:
+        """Starts this run from another run's weights only: its configuration, optimiser state,
+        schedule and iteration are this run's own (a fine-tune, not a resume)."""
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        self.check_resumable(type(self.config).from_dict(state["config"]))
+        self.model.load_state_dict(state["model"])
+        self.log({"iteration": self.iteration, "event": "init_from", "checkpoint": str(path),
+                  "checkpoint_iteration": state["iteration"]})
+
     def override_optim(self, **changes) -> None:
         """Changes optimisation settings of a (resumed) run from this iteration on.
 

@@ -181,9 +181,10 @@ class FeatureStore:
     """
 
     def __init__(self, base: RegistrationModel, preprocess: PreprocessConfig, base_sha256: str,
-                 cache_dir: Path | None) -> None:
+                 cache_dir: Path | None, reference_voxel: float = REFERENCE_VOXEL) -> None:
         self.networks = TorchStepNetworks(base)
         self.preprocess = preprocess
+        self.reference_voxel = reference_voxel  # the base's (ExperimentConfig.reference_voxel)
         self.base_sha256 = base_sha256
         self.dir = Path(cache_dir) / base_sha256[:16] / "features" if cache_dir else None
         if self.dir:
@@ -193,8 +194,8 @@ class FeatureStore:
     def _file(self, path: Path) -> Path | None:
         if self.dir is None:
             return None
-        # training fragments are in metres: the data voxel is the reference voxel itself
-        return self.dir / encoding_file_name(Path(path), f"torch-base|{self.base_sha256}", REFERENCE_VOXEL)
+        # training scans are in metres: the data voxel is the base's reference voxel itself
+        return self.dir / encoding_file_name(Path(path), f"torch-base|{self.base_sha256}", self.reference_voxel)
 
     def get(self, path: Path, load) -> EncodedCloud:
         key = str(path)
@@ -204,7 +205,7 @@ class FeatureStore:
         if file is not None and file.exists():
             cloud = load_encoding(file)
         else:
-            cloud = encode_cloud(self.networks, load(), self.preprocess)
+            cloud = encode_cloud(self.networks, load(), self.preprocess, self.reference_voxel)
             if file is not None:
                 # two trainers sharing a run (--models) may encode the same scan at once
                 write_atomically(file, encoding_bytes(cloud))
@@ -440,7 +441,7 @@ def run_train_steps(args) -> int:
     overrides = list(args.optim or []) + [f"iterations={optim.iterations}"]
     torch.set_num_threads(optim.torch_threads)
     cache = Path(args.cache) if args.cache else None
-    features = FeatureStore(base, base_config.preprocess, base_sha, cache)
+    features = FeatureStore(base, base_config.preprocess, base_sha, cache, base_config.reference_voxel)
     chain = ChainConfig(base_config.preprocess, LGRConfig(), anchor_radius=steps.anchor_radius)
     train_set = load_pair_sets(args.data)
     if args.max_pairs:
@@ -464,7 +465,9 @@ def run_train_steps(args) -> int:
         init_config = StepExperimentConfig.from_dict(
             torch.load(init_from, map_location="cpu", weights_only=False)["config"])
         if init_config.base_sha256 != base_sha:
-            raise SystemExit(f"{init_from} was trained over another base model than {base_path}")
+            # a start, not a resume: e.g. outdoor heads from the indoor ones, over a base fine-tuned from theirs
+            print(f"note: {init_from} was trained over another base model than {base_path}; its weights are "
+                  "only the starting point", flush=True)
     deadline = start + args.max_hours * 3600 if args.max_hours else None
     for k in models:
         config = StepExperimentConfig(

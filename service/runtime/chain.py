@@ -6,7 +6,7 @@ models of export/ (validation, evaluation, parity) and the ONNX graphs of a bund
 written once, here.
 
 Units: the chain works in model units (each cloud centred on its centroid and scaled by
-reference_voxel / voxel_size, see `amr.geometry.frames`); what it returns is in the
+REFERENCE_VOXEL / voxel_size, see `amr.geometry.frames`); what it returns is in the
 caller's units.
 """
 
@@ -209,14 +209,14 @@ class ChainResult:
 
 
 def encode_cloud(networks: StepNetworks, points: np.ndarray, preprocess: PreprocessConfig,
-                 voxel_size: float = REFERENCE_VOXEL, reference_voxel: float = REFERENCE_VOXEL) -> EncodedCloud:
-    """Scales a cloud (N, 3, data units at voxel_size) into model units, prepares and encodes it.
+                 voxel_size: float = REFERENCE_VOXEL) -> EncodedCloud:
+    """Scales a cloud (N, 3, data units) into model units, prepares and encodes it.
 
-    reference_voxel: the data voxel the model was trained at, in metres; a bundle's
-    `Manifest.reference_voxel` (the default is the training side's, for torch models).
+    voxel_size: the data's equivalent of the model's reference voxel, in the data's units; for
+    scans in metres, the model's `Manifest.reference_voxel` (0.025 indoors, 0.5 for LiDAR).
     """
     points = np.asarray(points, dtype=np.float64)
-    frame = ScaledFrame(points.mean(axis=0), reference_voxel / voxel_size)
+    frame = ScaledFrame(points.mean(axis=0), REFERENCE_VOXEL / voxel_size)
     # the networks' thread count (onnxruntime's intra-op threads) also runs the neighbour searches
     prepared = prepare_cloud(frame.to_model(points), preprocess, workers=int(getattr(networks, "threads", 1)))
     feats_c, feats_f = networks.encode(prepared)

@@ -18,7 +18,7 @@ import numpy as np
 
 from amr.errors import OptionsError, RegistrationError
 from amr.geometry import matrix_to_quaternion
-from amr.geometry.frames import transform_to_model_units
+from amr.geometry.frames import REFERENCE_VOXEL, transform_to_model_units
 from amr.io.errors import InvalidPointCloudError
 from amr.io.validate import validate_points
 from amr.options import REFINE_METHODS, RegistrationOptions, missing_refine_library
@@ -141,8 +141,7 @@ class Runtime:
         can be reused in any pair."""
         if not validated:
             points = self.check_cloud(points, name)
-        cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size,
-                             self.manifest.reference_voxel)
+        cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size)
         limit = self.manifest.limits.max_superpoints
         if len(cloud.points_c) > limit:
             raise TooManySuperpointsError(
@@ -186,7 +185,7 @@ class Runtime:
             if src_points is None or tgt_points is None:
                 raise OptionsError("refinement needs the raw points")
             start = time.perf_counter()
-            voxel = scale.voxel_size if scale is not None else manifest.reference_voxel / src.frame.scale
+            voxel = scale.voxel_size if scale is not None else REFERENCE_VOXEL / src.frame.scale
             transform, refinement = refine_transform(src_points, tgt_points, transform, options.refine, voxel)
             timings["refine_s"] = time.perf_counter() - start
         confidence = registered = None

@@ -28,6 +28,7 @@ import numpy as np
 
 from amr.errors import OptionsError
 from amr.geometry import PreprocessConfig, stage_points
+from amr.geometry.frames import REFERENCE_VOXEL
 from amr.geometry.subsampling import grid_subsample
 from amr.io.errors import InvalidPointCloudError
 
@@ -66,12 +67,11 @@ def count_sample(points: np.ndarray) -> np.ndarray:
     return points - points.mean(axis=0)
 
 
-def superpoint_count(sample: np.ndarray, voxel_size: float, preprocess: PreprocessConfig,
-                     reference_voxel: float) -> int:
-    """Superpoints of a cloud (a `count_sample`) at the data voxel voxel_size: the coarsest stage
-    of the pyramid's own stage points (without its neighbour searches). reference_voxel: the
-    bundle's (`Manifest.reference_voxel`), the data voxel that maps to the model's scale."""
-    points = grid_subsample((sample * (reference_voxel / voxel_size)).astype(np.float32), preprocess.voxel_size)
+def superpoint_count(sample: np.ndarray, voxel_size: float, preprocess: PreprocessConfig) -> int:
+    """Superpoints of a cloud (a `count_sample`) at the data voxel voxel_size (the data's
+    equivalent of the model's REFERENCE_VOXEL): the coarsest stage of the pyramid's own stage
+    points (without its neighbour searches)."""
+    points = grid_subsample((sample * (REFERENCE_VOXEL / voxel_size)).astype(np.float32), preprocess.voxel_size)
     return len(stage_points(points, preprocess.pyramid_config())[-1])
 
 
@@ -134,7 +134,7 @@ def choose_voxel(src_points: np.ndarray, tgt_points: np.ndarray, preprocess: Pre
     samples = (count_sample(src_points), count_sample(tgt_points))
 
     def counts(voxel: float) -> tuple[int, int]:
-        return tuple(superpoint_count(s, voxel, preprocess, reference_voxel) for s in samples)  # type: ignore[return-value]
+        return tuple(superpoint_count(s, voxel, preprocess) for s in samples)  # type: ignore[return-value]
 
     given = None
     if voxel_size is not None:
