@@ -12,7 +12,8 @@
     python bench/fit_verification.py install --bundle models/indoor
 
 A candidate's label is the benchmark's success criterion (RMSE < 0.2 m under the ground
-truth). `fit` prints, for each search policy, what it achieves on the records (selected RR, the
+truth; `collect --criterion kitti` for LiDAR: RRE < 5 deg and RTE < 2 m). Pairs are registered
+at the bundle's reference voxel (their sets are in metres). `fit` prints, for each search policy, what it achieves on the records (selected RR, the
 oracle, chains run), and precision / recall of `registered` at the chosen threshold.
 """
 
@@ -30,7 +31,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from amr.geometry import grid_subsample  # noqa: E402
 from amr.geometry.frames import transform_to_model_units  # noqa: E402
-from amr.geometry.metrics import registration_rmse  # noqa: E402
+from amr.geometry.metrics import (  # noqa: E402
+    registration_rmse,
+    relative_rotation_error,
+    relative_translation_error,
+)
 from amr.io import write_atomically  # noqa: E402
 from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.runtime.bundle import load_manifest, sha256_of, write_manifest  # noqa: E402
@@ -50,8 +55,21 @@ VOXEL = 0.025
 TARGET_PRECISION = 0.98
 
 
+def candidate_label(transform: np.ndarray, truth: np.ndarray, sampled: np.ndarray, criterion: str,
+                    voxel: float) -> tuple[float, bool]:
+    """(RMSE in data units, success) of a candidate transform (4, 4) against truth (4, 4), with
+    the benchmark's criterion: "rmse" (3DMatch: RMSE < 0.2 m at the 2.5 cm reference voxel,
+    scaled with voxel) or "kitti" (RRE < 5 deg and RTE < 2 m)."""
+    rmse = registration_rmse(sampled, transform, truth)
+    if criterion == "kitti":
+        return rmse, bool(relative_rotation_error(transform, truth) < 5.0
+                          and relative_translation_error(transform, truth) < 2.0)
+    return rmse, bool(rmse < SUCCESS_RMSE * voxel / VOXEL)
+
+
 def collect(args) -> None:
     runtime = Runtime.load(args.bundle)
+    voxel = runtime.manifest.reference_voxel  # the pair sets are in metres
     pair_set = load_pair_set(args.pairs)
     part, parts = (int(x) for x in args.part.split("/"))
     pairs = [p for i, p in enumerate(pair_set.pairs) if i % parts == part]
@@ -64,18 +82,19 @@ def collect(args) -> None:
             if pair.id in done:
                 continue
             src, tgt = pair.load_source(), pair.load_target()
-            sampled = grid_subsample(src, VOXEL)
+            sampled = grid_subsample(src, voxel)
             start = time.perf_counter()
-            result = runtime.register(src, tgt, RegistrationOptions(voxel_size=VOXEL, hypotheses=args.hypotheses),
+            result = runtime.register(src, tgt, RegistrationOptions(voxel_size=voxel, hypotheses=args.hypotheses),
                                       exhaustive=True)
             elapsed = time.perf_counter() - start
             candidates = result.search.summary()["candidates"]
             for candidate in candidates:
                 for key in ("transform", "screen_transform"):
                     if candidate[key] is not None:
-                        rmse = registration_rmse(sampled, np.array(candidate[key]), pair.T_target_source)
+                        rmse, label = candidate_label(np.array(candidate[key]), pair.T_target_source, sampled,
+                                                      args.criterion, voxel)
                         candidate[key.replace("transform", "rmse")] = rmse
-                        candidate[key.replace("transform", "label")] = bool(rmse < SUCCESS_RMSE)
+                        candidate[key.replace("transform", "label")] = label
             record = {"id": pair.id, "set": str(args.pairs), "overlap": pair.overlap, "time_s": elapsed,
                       "timings": result.timings, "candidates": candidates}
             f.write(json.dumps(record) + "\n")
@@ -209,7 +228,7 @@ def scale_range(folders: list[str], manifest) -> ScaleRange:
                 counts.append(superpoint_count(count_sample(points), manifest.reference_voxel, manifest.preprocess))
     counts = np.array(counts)
     p1, median, p99 = np.percentile(counts, [1, 50, 99])
-    print(f"superpoints of {len(counts)} validation fragments at {VOXEL}: min {counts.min()}, p1 {p1:.0f}, "
+    print(f"superpoints of {len(counts)} validation fragments at {manifest.reference_voxel}: min {counts.min()}, p1 {p1:.0f}, "
           f"median {median:.0f}, p99 {p99:.0f}, max {counts.max()}")
     # the range a cloud must fall in to keep a power-of-ten scale: the trained fragments' spread,
     # widened by half at each end (real scans are less uniform than ours), within the bundle's cap
@@ -379,6 +398,8 @@ def main() -> None:
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--hypotheses", type=int, default=12)
     p.add_argument("--part", default="0/1", help="K/N: every N-th pair from the K-th, to split a run")
+    p.add_argument("--criterion", choices=("rmse", "kitti"), default="rmse",
+                   help="a candidate's label: 3DMatch's RMSE rule (default) or KITTI's RRE < 5 deg, RTE < 2 m")
     p.set_defaults(func=collect)
     p = sub.add_parser("fit")
     p.add_argument("--records", nargs="+", required=True)

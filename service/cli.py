@@ -40,6 +40,10 @@ def _add_eval(subparsers) -> None:
     p.add_argument("--random-rotation", type=float, metavar="DEG",
                    help="rotate each source by a seeded random rotation of up to DEG degrees first "
                         "(for pair sets whose scans start nearly aligned)")
+    p.add_argument("--rotation-axis", choices=("any", "up"), default="any",
+                   help="with --random-rotation: any axis (default), or up: a yaw about z (levelled sensors)")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="evaluate each pair N times, each from its own seeded rotation (rows ID#r)")
     p.add_argument("--seed", type=int, default=0, help="seed for methods with randomness")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="method-specific option, repeatable (e.g. --option steps=5)")
@@ -89,7 +93,8 @@ def _run_eval(args) -> int:
             "pairs": str(args.pairs),
             "complete": complete,
             "options": {"voxel_size": args.voxel_size, "seed": args.seed, "threshold_scale": args.threshold_scale,
-                        "random_rotation_deg": args.random_rotation, "extra": options.extra, "part": args.part},
+                        "random_rotation_deg": args.random_rotation, "rotation_axis": args.rotation_axis,
+                        "repeat": args.repeat, "extra": options.extra, "part": args.part},
             "thresholds": thresholds,
             "summary": summary.to_json(),
             "rows": [row.to_json() for row in rows],
@@ -98,21 +103,24 @@ def _run_eval(args) -> int:
 
     def progress(row) -> None:
         finished.append(row)
-        if args.out and len(finished) % EVAL_REPORT_EVERY == 0 and len(finished) < len(pairs_to_run):
+        if args.out and len(finished) % EVAL_REPORT_EVERY == 0 and len(finished) < len(pairs_to_run) * args.repeat:
             write_report(finished, summarise(finished, family_names, primary), complete=False)
         if args.quiet:
             return
         status = "ok  " if row.success[primary] else ("ERR " if row.error else "fail")
-        print(f"[{len(finished)}/{len(pairs_to_run)}] {status} {row.id}: RRE={row.rre_deg:.3g} deg "
+        print(f"[{len(finished)}/{len(pairs_to_run) * args.repeat}] {status} {row.id}: RRE={row.rre_deg:.3g} deg "
               f"RTE={row.rte:.3g} time={row.time_s:.2f}s" + (f" {row.error}" if row.error else ""),
               file=sys.stderr, flush=True)
 
     rows = evaluate_pair_set(pair_set, method, options, families, args.limit, on_result=progress,
-                             random_rotation_deg=args.random_rotation, part=part)
+                             random_rotation_deg=args.random_rotation, part=part, rotation_axis=args.rotation_axis,
+                             repeats=args.repeat)
     summary = summarise(rows, family_names, primary)
     title = (f"method {args.method} on {pair_set.name} ({pair_set.kind}, {len(rows)} pairs), "
              f"voxel {options.sampling_voxel:g}{'' if args.voxel_size else ' (default)'}, threshold scale {args.threshold_scale:g}"
-             + (f", source rotated up to {args.random_rotation:g} deg" if args.random_rotation else ""))
+             + (f", source {'turned about z' if args.rotation_axis == 'up' else 'rotated'} up to "
+                f"{args.random_rotation:g} deg" if args.random_rotation else "")
+             + (f", {args.repeat} starts a pair" if args.repeat > 1 else ""))
     if args.out:
         write_report(rows, summary, complete=True)
     print(format_table(summary, title, thresholds))
@@ -162,8 +170,9 @@ def _add_runtime_options(p, noun: str, threads_help: str) -> None:
     p.add_argument("--steps", type=int, help="refinement steps K (default: the bundle's; 0 = base estimate only)")
     units = p.add_mutually_exclusive_group()
     units.add_argument("--voxel-size", type=float,
-                       help=f"the {noun}' equivalent of 2.5 cm, in their units (default: automatic scale "
-                            "from the clouds' superpoint counts, see the README)")
+                       help=f"the {noun}' equivalent of the model's reference voxel (indoor 2.5 cm, outdoor "
+                            "0.5 m), in their units (default: automatic scale from the clouds' superpoint counts, "
+                            "see the README)")
     units.add_argument("--unit-scale", type=float, help=f"metres per unit of the {noun} (0.001 for millimetres)")
     p.add_argument("--refine", choices=("icp", "gicp"), help="classical refinement after the chain")
     p.add_argument("--hypotheses", type=int, help="source rotations tried when the first result is not "

@@ -35,8 +35,8 @@ class RegistrationOptions(BaseModel):
     """What a caller may choose per registration.
 
     steps: refinement steps K (None: the bundle's default; 0: the base estimate alone).
-    voxel_size: the data's equivalent of the model's reference voxel (2.5 cm for the shipped
-        bundle), in the data's units; or unit_scale: metres per data unit (0.001 for
+    voxel_size: the data's equivalent of the model's reference voxel (2.5 cm for the indoor
+        bundles, 0.5 m for outdoor; `Manifest.reference_voxel`), in the data's units; or unit_scale: metres per data unit (0.001 for
         millimetres). At most one; neither: automatic scale from the clouds
         (`amr.runtime.scale`).
     init: (4, 4) rigid initial transform (source into target) used as X_0 instead of the base
@@ -51,7 +51,8 @@ class RegistrationOptions(BaseModel):
     steps: int | None = Field(None, ge=0, le=MAX_STEPS, description="refinement steps K; default the model's (see "
                               "/v2/models/{name}); 0 gives the base estimate alone")
     voxel_size: float | None = Field(None, gt=0, allow_inf_nan=False,
-                                     description="the data's equivalent of the model's reference voxel (2.5 cm), "
+                                     description="the data's equivalent of the model's reference voxel (indoor 2.5 cm, "
+                                                 "outdoor 0.5 m: see /v2/models/{name}), "
                                                  "in the data's units (0.002 for a 15 cm object)")
     unit_scale: float | None = Field(None, gt=0, allow_inf_nan=False,
                                      description="metres per data unit (0.001 for millimetres); give this "

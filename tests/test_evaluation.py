@@ -66,6 +66,38 @@ def test_rotate_source_keeps_the_ground_truth_consistent(rng):
     assert np.allclose(apply(new_gt, rotated), apply(gt, src))
 
 
+def test_repeated_yaw_starts_turn_each_source_about_z_by_its_own_angle():
+    pair_set = load_pair_set(FIXTURES / "threedmatch_tiny")
+    pair = pair_set.pairs[0]
+    original = pair.load_source()
+    seen = []
+
+    def recorder(src, tgt):
+        seen.append(src)
+        return MethodResult(np.eye(4), {})
+
+    subset = type(pair_set)(pair_set.name, pair_set.root, pair_set.kind, [pair])
+    rows = evaluate_pair_set(subset, recorder, MethodOptions(voxel_size=0.025), random_rotation_deg=180,
+                             rotation_axis="up", repeats=4)
+    assert [r.id for r in rows] == [f"{pair.id}#{k}" for k in range(4)]
+    yaws = []
+    for received, row in zip(seen, rows, strict=True):
+        a, b = original - original.mean(axis=0), received - received.mean(axis=0)
+        u, _, vt = np.linalg.svd(b.T @ a)
+        rotation = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+        assert np.allclose(rotation[2], [0, 0, 1], atol=1e-6)  # z stays up: a turn about z alone
+        yaws.append(np.degrees(np.arctan2(rotation[1, 0], rotation[0, 0])))
+        # the ground truth moved with the source: the identity's error is that of truth @ turn^-1
+        moved_truth = pair.T_target_source[:3, :3] @ rotation.T
+        expected = np.degrees(np.arccos(np.clip((np.trace(moved_truth) - 1) / 2, -1, 1)))
+        assert row.rre_deg == pytest.approx(expected, abs=1e-4)
+    assert len({round(y, 3) for y in yaws}) == 4 and max(abs(y) for y in yaws) <= 180
+    # one start keeps the seeds of the runs before --repeat
+    once = evaluate_pair_set(subset, recorder, MethodOptions(voxel_size=0.025), random_rotation_deg=180)
+    again = evaluate_pair_set(subset, recorder, MethodOptions(voxel_size=0.025), random_rotation_deg=180, repeats=1)
+    assert once[0].id == pair.id and once[0].rre_deg == again[0].rre_deg
+
+
 def test_registry_lists_and_builds_methods():
     methods = available_methods()
     assert {"identity", "fpfh-ransac-icp", "fgr-icp", "fpfh-ransac"} <= set(methods)

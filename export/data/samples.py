@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from amr.geometry import (
     NodeCorrespondences,
@@ -22,6 +21,7 @@ from amr.geometry import (
     node_correspondences,
     prepare_cloud,
     random_rotation,
+    random_yaw_rotation,
 )
 from amr.io.pairsets import Pair, PairSet
 
@@ -58,12 +58,7 @@ class AugmentConfig:
         """(3, 3) a random rotation of the source."""
         if self.rotation_axis == "any":
             return random_rotation(rng, self.rotation_deg)
-        yaw = np.radians(rng.uniform(-self.rotation_deg, self.rotation_deg))
-        heading = rng.uniform(0.0, 2.0 * np.pi)
-        tilt = np.radians(rng.uniform(0.0, self.tilt_deg))
-        yaw_rotation = Rotation.from_rotvec([0.0, 0.0, yaw])
-        tilt_rotation = Rotation.from_rotvec(tilt * np.array([np.cos(heading), np.sin(heading), 0.0]))
-        return (tilt_rotation * yaw_rotation).as_matrix()
+        return random_yaw_rotation(rng, self.rotation_deg, self.tilt_deg)
 
 
 @dataclass(frozen=True)

@@ -166,7 +166,7 @@ class Quality(BaseModel):
 
 class ScaleReport(BaseModel):
     voxel_size: float = Field(description="the data voxel used, in the clouds' units")
-    strategy: str = Field(description="given, unit_scale, auto-units (a power of ten of 2.5 cm), "
+    strategy: str = Field(description="given, unit_scale, auto-units (a power of ten of the model's reference voxel), "
                                       "auto-fitted (fitted to the clouds), coarsened (a given scale made "
                                       "coarser to stay under the superpoint limit)")
     superpoints: list[int] = Field(description="source and target superpoints at that voxel")

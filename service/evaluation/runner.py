@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -19,6 +19,7 @@ from ..geometry import (
     make_transform,
     overlap_ratio,
     random_rotation,
+    random_yaw_rotation,
     registration_rmse,
     relative_rotation_error,
     relative_translation_error,
@@ -125,24 +126,38 @@ def evaluate_pair_set(
     on_result: Callable[[PairResult], None] | None = None,
     random_rotation_deg: float | None = None,
     part: tuple[int, int] | None = None,
+    rotation_axis: str = "any",
+    repeats: int = 1,
 ) -> list[PairResult]:
     """Evaluates the first `limit` pairs (all by default), calling on_result after each.
 
     random_rotation_deg: rotate each source by a random rotation of up to this
-    angle, drawn from options.seed and the pair's position, so runs repeat.
+    angle, drawn from options.seed and the pair's position, so runs repeat;
+    rotation_axis "up": a yaw about z of up to that angle instead (scans of a
+    levelled sensor, such as LiDAR sweeps).
+    repeats: evaluate each pair this many times, each from its own rotation
+    (rows `<id>#<r>`): many starts of a few pairs.
     part: (k, n) evaluates every n-th of those pairs from the k-th; the rotations
     stay those of the whole run.
     """
+    if rotation_axis not in ("any", "up"):
+        raise ValueError(f'rotation_axis must be "any" or "up", got {rotation_axis!r}')
     families = tuple(families)
     rows = []
     for index, pair in enumerate(pair_set.pairs[:limit]):
         if part is not None and index % part[1] != part[0]:
             continue
-        rotation = None
-        if random_rotation_deg:
-            rotation = random_rotation(np.random.default_rng([options.seed, index]), random_rotation_deg)
-        row = evaluate_pair(pair, method, options, families, rotation)
-        rows.append(row)
-        if on_result is not None:
-            on_result(row)
+        for repeat in range(repeats):
+            rotation = None
+            if random_rotation_deg:
+                # one repeat keeps the seeds of before, so earlier runs stay comparable
+                rng = np.random.default_rng([options.seed, index] + ([repeat] if repeats > 1 else []))
+                rotation = (random_yaw_rotation(rng, random_rotation_deg) if rotation_axis == "up"
+                            else random_rotation(rng, random_rotation_deg))
+            row = evaluate_pair(pair, method, options, families, rotation)
+            if repeats > 1:
+                row = replace(row, id=f"{row.id}#{repeat}")
+            rows.append(row)
+            if on_result is not None:
+                on_result(row)
     return rows

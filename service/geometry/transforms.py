@@ -125,6 +125,18 @@ def random_rotation(rng: np.random.Generator, max_angle_deg: float = 180.0) -> n
     return Rotation.from_rotvec(axis * angle).as_matrix()
 
 
+def random_yaw_rotation(rng: np.random.Generator, max_yaw_deg: float = 180.0,
+                        max_tilt_deg: float = 0.0) -> np.ndarray:
+    """A random rotation (3, 3) of a levelled sensor's scan: a turn about z by an angle uniform in
+    [-max_yaw_deg, max_yaw_deg], then a tilt of up to max_tilt_deg (uniform) about a uniformly
+    random horizontal axis."""
+    yaw = np.radians(rng.uniform(-max_yaw_deg, max_yaw_deg))
+    heading = rng.uniform(0.0, 2.0 * np.pi)
+    tilt = np.radians(rng.uniform(0.0, max_tilt_deg))
+    tilt_rotation = Rotation.from_rotvec(tilt * np.array([np.cos(heading), np.sin(heading), 0.0]))
+    return (tilt_rotation * Rotation.from_rotvec([0.0, 0.0, yaw])).as_matrix()
+
+
 def random_transform(
     rng: np.random.Generator, max_angle_deg: float = 180.0, max_translation: float = 1.0
 ) -> np.ndarray:
