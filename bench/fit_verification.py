@@ -55,6 +55,10 @@ VOXEL = 0.025
 TARGET_PRECISION = 0.98
 
 
+LABELS = {"rmse": f"RMSE < {SUCCESS_RMSE} m under the ground truth (at the 2.5 cm reference voxel)",
+          "kitti": "RRE < 5 deg and RTE < 2 m under the ground truth (KITTI)"}
+
+
 def candidate_label(transform: np.ndarray, truth: np.ndarray, sampled: np.ndarray, criterion: str,
                     voxel: float) -> tuple[float, bool]:
     """(RMSE in data units, success) of a candidate transform (4, 4) against truth (4, 4), with
@@ -95,7 +99,8 @@ def collect(args) -> None:
                                                       args.criterion, voxel)
                         candidate[key.replace("transform", "rmse")] = rmse
                         candidate[key.replace("transform", "label")] = label
-            record = {"id": pair.id, "set": str(args.pairs), "overlap": pair.overlap, "time_s": elapsed,
+            record = {"id": pair.id, "set": str(args.pairs), "criterion": args.criterion,
+                      "overlap": pair.overlap, "time_s": elapsed,
                       "timings": result.timings, "candidates": candidates}
             f.write(json.dumps(record) + "\n")
             f.flush()
@@ -264,7 +269,7 @@ def fit(args) -> None:
           f"over {len(flag_rows)} validation results")
     provenance = {"fitted_on": sorted({r["set"] for r in records}) + [str(p) for p in args.returned],
                   "pairs": len(records), "flag_rows": len(flag_rows),
-                  "label": f"RMSE < {SUCCESS_RMSE} m under the ground truth", "target_precision": TARGET_PRECISION,
+                  "label": LABELS[records[0].get("criterion", "rmse")], "target_precision": TARGET_PRECISION,
                   "date": time.strftime("%Y-%m-%d"), "search_replay": summary,
                   "registered_precision": precision, "registered_recall": recall}
     result = Calibration(verdict, threshold, args.accept, screen, flag,

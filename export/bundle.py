@@ -170,6 +170,7 @@ def export_bundle(args) -> int:
             files=files,
             mode=args.mode, default_steps=len(heads) if args.mode == "amr" else (args.peal_steps if heads else 0),
             limits=Limits(), provenance=provenance, reference_voxel=base_config.reference_voxel,
+            level_clouds=bool(getattr(args, "level_clouds", False)),
         )
         write_manifest(staging, manifest)
         onnx_networks = OnnxStepNetworks(staging, load_manifest(staging, verify=False))
@@ -293,6 +294,9 @@ def render_model_card(manifest: Manifest, results: Path | None, directory: Path 
         " in numpy from the manifest's `structure` settings); `step_0.onnx` (the base estimate X_0)" + step_graphs,
         f"- Input scale: scans in metres are registered at a {manifest.reference_voxel} m reference voxel (automatic"
         f" scale searches its powers of ten); data is scaled by {REFERENCE_VOXEL} / the voxel into model units.",
+        ("- Levelling: a scan tilted more than 5 degrees is turned upright by its ground (the most common"
+         " normal direction) before the networks read it; they were trained on upright scans turned about z."
+         if manifest.level_clouds else "- Levelling: none; scans are read in their own orientation."),
         f"- Preprocessing (model units): input voxel {manifest.preprocess.voxel_size}, {manifest.preprocess.num_stages} stages,"
         f" neighbour limits {list(manifest.preprocess.neighbor_limits)}, patch size {manifest.preprocess.patch_size}.",
         f"- Anchors: fine points matched within {manifest.chain.anchor_radius} model units under the previous estimate.",

@@ -65,8 +65,9 @@ def add_train_command(subparsers) -> None:
     steps.add_argument("--iterations", type=int, default=1000, help="iterations per step model")
     steps.add_argument("--max-pairs", type=int, help="train on the first N pairs only (pilots, tests)")
     steps.add_argument("--init-from", type=Path,
-                       help="start every step head from this step-model checkpoint (latest.pt over the same "
-                            "base, e.g. a peal run's) instead of the base head")
+                       help="start every step head from this step-model checkpoint (a peal run's latest.pt, "
+                            "usually over the same base; over another, e.g. the indoor heads for an outdoor base "
+                            "fine-tuned from theirs, it is only the starting point) instead of the base head")
     steps.add_argument("--optim-config", type=Path, help="JSON of OptimConfig fields (else from the base run)")
     steps.add_argument("--optim", action="append", metavar="KEY=VALUE", help="change an optim setting")
     steps.add_argument("--cache", type=Path, default=Path("runs/cache"),
@@ -100,6 +101,9 @@ def add_export_command(subparsers) -> None:
     parser.add_argument("--version", help="bundle version (default: the export date)")
     parser.add_argument("--domain", choices=("indoor", "outdoor"), default="indoor",
                         help="what the networks were trained on, for the model card (default indoor)")
+    parser.add_argument("--level-clouds", action="store_true",
+                        help="the networks were trained on upright scans (outdoor): the runtime turns a tilted "
+                             "scan upright by its ground before they read it (Manifest.level_clouds)")
     parser.add_argument("--val", type=Path, help="pairs for the torch/onnxruntime parity checks")
     parser.add_argument("--parity-pairs", type=int, default=10, help="how many of them (default 10)")
     parser.add_argument("--results", type=Path, help="markdown of measured results for the model card")

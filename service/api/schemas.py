@@ -172,6 +172,16 @@ class ScaleReport(BaseModel):
     superpoints: list[int] = Field(description="source and target superpoints at that voxel")
 
 
+class LevellingReport(BaseModel):
+    source_tilt_deg: float | None = Field(description="angle of the source's estimated up direction from +z "
+                                                      "(null: no dominant ground to estimate it from)")
+    target_tilt_deg: float | None
+    source_levelled: bool = Field(description="the source was turned upright before the networks read it "
+                                              "(tilted more than 5 degrees); the transform is in the "
+                                              "clouds' own frames either way")
+    target_levelled: bool
+
+
 class CandidateReport(BaseModel):
     rotation_index: int = Field(description="the source frame's turn (0: none)")
     screen_inliers: int | None = Field(description="the base head's inliers in that frame (None: not screened)")
@@ -241,6 +251,8 @@ class RegisterResponse(BaseModel):
     quality: Quality
     hypotheses: HypothesesReport | None = Field(None, description="the hypotheses tried and how each verified")
     scale: ScaleReport | None = Field(None, description="the scale the pair was registered at, and why")
+    levelling: LevellingReport | None = Field(None, description="models trained on upright scans (outdoor): "
+                                                                "each cloud's tilt and whether it was levelled")
     timings: dict[str, float] = Field(description="seconds per stage: decode_s, queue_s, encode_s, chain_s, "
                                                   "refine_s (when refined), total_s (encode to end), server_s "
                                                   "(the whole request in the server)")

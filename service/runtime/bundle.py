@@ -91,6 +91,7 @@ class Manifest:
     mode: str = "amr"
     default_steps: int = 0
     reference_voxel: float = 0.025
+    level_clouds: bool = False
     limits: Limits = field(default_factory=Limits)
     provenance: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
@@ -117,7 +118,7 @@ class Manifest:
         return {
             "format_version": self.format_version, "name": self.name, "version": self.version, "mode": self.mode,
             "default_steps": self.default_steps, "reference_voxel": self.reference_voxel,
-            "preprocess": asdict(self.preprocess), "structure": asdict(self.structure), "chain": chain,
+            "level_clouds": self.level_clouds, "preprocess": asdict(self.preprocess), "structure": asdict(self.structure), "chain": chain,
             "limits": asdict(self.limits),
             "graphs": {"backbone": asdict(self.backbone), "steps": [asdict(s) for s in self.steps]},
             "files": dict(self.files), "provenance": self.provenance, "calibration": self.calibration,
@@ -140,6 +141,7 @@ class Manifest:
                 name=data["name"], version=data["version"], mode=data.get("mode", "amr"),
                 default_steps=int(data.get("default_steps", 0)),
                 reference_voxel=float(data.get("reference_voxel", 0.025)),
+                level_clouds=bool(data.get("level_clouds", False)),
                 preprocess=preprocess, chain=ChainConfig(preprocess=preprocess, lgr=lgr, **chain),
                 structure=StructureConfig(**data["structure"]),
                 limits=Limits(**data.get("limits", {})),

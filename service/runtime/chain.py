@@ -54,7 +54,8 @@ class EncodedCloud:
     and feats_f (N, C_f) fine-point backbone features; tree: KD-tree over points_f, reused by
     the anchors of every step; cache: room for a network implementation to keep per-cloud
     tensors across steps; pyramid: the backbone's input, kept so that the cloud can be encoded
-    again in a turned frame (`rotate_encoded_cloud`) without voxelising it again.
+    again in a turned frame (`rotate_encoded_cloud`) without voxelising it again; tilt_deg: its
+    estimated up direction's angle from +z, for a model that levels clouds (else None).
     """
 
     frame: ScaledFrame
@@ -66,6 +67,7 @@ class EncodedCloud:
     tree: cKDTree
     cache: dict = field(default_factory=dict)
     pyramid: Pyramid | None = None
+    tilt_deg: float | None = None
 
 
 def _codes_key(config: StructureConfig) -> tuple:
@@ -209,14 +211,16 @@ class ChainResult:
 
 
 def encode_cloud(networks: StepNetworks, points: np.ndarray, preprocess: PreprocessConfig,
-                 voxel_size: float = REFERENCE_VOXEL) -> EncodedCloud:
+                 voxel_size: float = REFERENCE_VOXEL, rotation: np.ndarray | None = None) -> EncodedCloud:
     """Scales a cloud (N, 3, data units) into model units, prepares and encodes it.
 
     voxel_size: the data's equivalent of the model's reference voxel, in the data's units; for
     scans in metres, the model's `Manifest.reference_voxel` (0.025 indoors, 0.5 for LiDAR).
+    rotation: (3, 3) a turn of the model frame (levelling); estimates still come back in the
+    caller's frame.
     """
     points = np.asarray(points, dtype=np.float64)
-    frame = ScaledFrame(points.mean(axis=0), REFERENCE_VOXEL / voxel_size)
+    frame = ScaledFrame(points.mean(axis=0), REFERENCE_VOXEL / voxel_size, rotation)
     # the networks' thread count (onnxruntime's intra-op threads) also runs the neighbour searches
     prepared = prepare_cloud(frame.to_model(points), preprocess, workers=int(getattr(networks, "threads", 1)))
     feats_c, feats_f = networks.encode(prepared)

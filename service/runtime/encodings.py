@@ -52,6 +52,8 @@ def encoding_bytes(cloud: EncodedCloud) -> bytes:
     }
     if cloud.frame.rotation is not None:
         arrays["rotation"] = np.asarray(cloud.frame.rotation)
+    if cloud.tilt_deg is not None:
+        arrays["tilt_deg"] = np.array(cloud.tilt_deg)
     for name in PATCH_FIELDS:
         arrays[f"patches.{name}"] = getattr(cloud.patches, name)
     if cloud.pyramid is not None:
@@ -83,6 +85,7 @@ def load_encoding(path: Path) -> EncodedCloud:
                 for name in PYRAMID_FIELDS))
         points_f = arrays["points_f"]
         return EncodedCloud(frame, points_f, arrays["points_c"], patches, arrays["feats_c"], arrays["feats_f"],
-                            cKDTree(points_f), pyramid=pyramid)
+                            cKDTree(points_f), pyramid=pyramid,
+                            tilt_deg=float(arrays["tilt_deg"]) if "tilt_deg" in arrays else None)
     except KeyError as exc:
         raise InputError(f"{Path(path).name} lacks {exc}; delete it to re-encode") from exc

@@ -19,6 +19,8 @@ import numpy as np
 from amr.errors import OptionsError, RegistrationError
 from amr.geometry import matrix_to_quaternion
 from amr.geometry.frames import REFERENCE_VOXEL, transform_to_model_units
+from amr.geometry.levelling import estimate_up
+from amr.geometry.subsampling import grid_subsample
 from amr.io.errors import InvalidPointCloudError
 from amr.io.validate import validate_points
 from amr.options import REFINE_METHODS, RegistrationOptions, missing_refine_library
@@ -30,6 +32,9 @@ from .onnx_networks import OnnxStepNetworks
 from .scale import ScaleChoice, choose_voxel
 from .verification import Calibration, CalibrationError, encoded_free_space
 
+# A model that levels clouds (`Manifest.level_clouds`) turns a scan upright when its estimated up
+# direction is further than this from +z; the outdoor networks were trained with tilts up to 10.
+LEVEL_TOLERANCE_DEG = 5.0
 OVERFLOW_RETRIES = 3
 OVERFLOW_COARSENING = 1.15
 
@@ -43,7 +48,8 @@ class RegistrationResult:
     """transform: (4, 4) source into target in the caller's units; chain: every step of the chosen
     hypothesis; quality: figures to threshold on; registered / confidence: the calibrated verdict
     (None when the bundle has no calibration); search: the hypotheses tried; scale: the voxel
-    used and why; timings in s."""
+    used and why; levelling: each cloud's estimated tilt and whether it was turned upright
+    (None unless the model levels clouds, `Manifest.level_clouds`); timings in s."""
 
     transform: np.ndarray
     chain: ChainResult
@@ -55,6 +61,7 @@ class RegistrationResult:
     confidence: float | None = None
     search: HypothesisSearch | None = None
     scale: ScaleChoice | None = None
+    levelling: dict[str, Any] | None = None
 
     @property
     def rotation(self) -> np.ndarray:
@@ -85,6 +92,7 @@ class RegistrationResult:
             "quality": self.quality,
             "hypotheses": None if self.search is None else self.search.summary(),
             "scale": None if self.scale is None else self.scale.to_dict(),
+            "levelling": self.levelling,
             "timings": self.timings,
             "model": self.model,
             "refinement": self.refinement,
@@ -141,7 +149,15 @@ class Runtime:
         can be reused in any pair."""
         if not validated:
             points = self.check_cloud(points, name)
-        cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size)
+        rotation = tilt = None
+        if self.manifest.level_clouds:
+            up = estimate_up(grid_subsample(points, voxel_size))
+            if up is not None:
+                tilt = up.tilt_deg
+                # a scan already upright within what the networks were trained on is read as it is
+                rotation = up.levelling_rotation() if tilt > LEVEL_TOLERANCE_DEG else None
+        cloud = encode_cloud(self.networks, points, self.manifest.preprocess, voxel_size, rotation)
+        cloud = dataclasses.replace(cloud, tilt_deg=tilt)
         limit = self.manifest.limits.max_superpoints
         if len(cloud.points_c) > limit:
             raise TooManySuperpointsError(
@@ -198,8 +214,13 @@ class Runtime:
             confidence, registered = self.calibration.registered(features)
         quality = {"inlier_ratio": chain.inlier_ratio, "estimated_overlap": chain.estimated_overlap,
                    "num_inliers": chain.steps[-1].num_inliers, **features}
+        levelling = None
+        if manifest.level_clouds:
+            levelling = {"source_tilt_deg": src.tilt_deg, "target_tilt_deg": tgt.tilt_deg,
+                         "source_levelled": src.frame.rotation is not None,
+                         "target_levelled": tgt.frame.rotation is not None}
         return RegistrationResult(transform, chain, quality, timings, self.model_info, refinement, registered,
-                                  confidence, search, scale)
+                                  confidence, search, scale, levelling)
 
     def encode_pair(self, src_points: np.ndarray, tgt_points: np.ndarray, options: RegistrationOptions
                     ) -> tuple[EncodedCloud, EncodedCloud, ScaleChoice]:
