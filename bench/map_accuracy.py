@@ -4,8 +4,9 @@ chained poses (both in poses.json):
     python bench/map_accuracy.py MAPDIR --gt-poses DIR|truth.json
 
 --gt-poses: a folder with one 4x4 camera-to-world text file per scan (7-Scenes' frame-*.pose.txt;
-the scan's name with `.depth.png` replaced by `.pose.txt`), or a poses.json of the same shape
-as the map's ("poses": {scan: 4x4}). Rotations of the ground truth are projected onto SO(3)
+the scan's name with `.depth.png` replaced by `.pose.txt`), a poses.json of the same shape
+as the map's ("poses": {scan: 4x4}), or a KITTI odometry sequence folder (ROOT/sequences/NN, its
+poses in ROOT/poses/NN.txt; scans named by frame number, NNNNNN.bin). Rotations of the ground truth are projected onto SO(3)
 (7-Scenes' stored poses are not exactly orthonormal). Both trajectories are compared in the first
 scan's frame, without a further alignment (the map's world is the first scan): ATE is the RMSE
 of the scan positions; RPE the mean rotation and translation error of consecutive relative poses.
@@ -37,6 +38,13 @@ def _rigid(matrix: np.ndarray) -> np.ndarray:
 
 def ground_truth(names: list[str], source: Path) -> list[np.ndarray | None]:
     """Per scan its true world_from_scan, or None for a scan with no truth (a foreign scan)."""
+    if (source / "calib.txt").is_file() and (source.parent.parent / "poses" / f"{source.name}.txt").is_file():
+        # a KITTI odometry sequence folder (ROOT/sequences/NN): velodyne poses from camera 0's and Tr
+        from amr.io.pairsets import read_kitti_calibration, read_kitti_poses
+
+        camera = read_kitti_poses(source.parent.parent / "poses" / f"{source.name}.txt")
+        velodyne_to_camera = read_kitti_calibration(source / "calib.txt")
+        return [camera[int(Path(name).stem)] @ velodyne_to_camera for name in names]
     if source.is_file():
         poses = json.loads(source.read_text())["poses"]
         return [None if poses[name] is None else _rigid(np.array(poses[name])) for name in names]
