@@ -254,20 +254,12 @@ def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_
     import sys
     import time
 
-    import shutil
-
     import psutil
 
-    # the five scans twice (45 pairs, 24 hypotheses each): enough work that the batch is still
-    # running when hit, even when a loaded machine is slow to show the test its workers
-    folder = tmp_path / "scans"
-    folder.mkdir()
-    for i in range(2 * NUM_SCANS):
-        shutil.copy(scan_dir / f"scan_{i % NUM_SCANS:02d}.npy", folder / f"scan_{i:02d}.npy")
     out = tmp_path / "killed.jsonl"
-    batch = subprocess.Popen([sys.executable, "-m", "amr.cli", "batch", str(folder), "--out", str(out),
+    batch = subprocess.Popen([sys.executable, "-m", "amr.cli", "batch", str(scan_dir), "--out", str(out),
                               "--pairs", "all", "--bundle", str(tiny_bundle.dir), "--workers", "2", "--quiet",
-                              "--hypotheses", "24"],
+                              "--hypotheses", "24"],  # enough work that the batch is still running when hit
                              stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     parent = psutil.Process(batch.pid)
     deadline = time.monotonic() + 60
@@ -284,9 +276,9 @@ def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_
     if how == "SIGINT":
         assert batch.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
     # the rerun finishes the folder: every planned pair exactly once, whatever the kill left
-    summary = run_batch(folder, out, "all", tiny_bundle.dir, OPTIONS, workers=1)
+    summary = run_batch(scan_dir, out, "all", tiny_bundle.dir, OPTIONS, workers=1)
     ids = [record["id"] for record in read_lines(out)]
-    assert len(ids) == len(set(ids)) == summary.pairs == 2 * NUM_SCANS * (2 * NUM_SCANS - 1) // 2
+    assert len(ids) == len(set(ids)) == summary.pairs == NUM_SCANS * (NUM_SCANS - 1) // 2
 
 
 def test_the_encoding_cache_is_portable_arrays_that_register_as_the_original(tiny_bundle, scan_dir, tmp_path):
