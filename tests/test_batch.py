@@ -260,7 +260,10 @@ def test_workers_do_not_outlive_a_killed_or_interrupted_batch(tiny_bundle, scan_
     batch = subprocess.Popen([sys.executable, "-m", "amr.cli", "batch", str(scan_dir), "--out", str(out),
                               "--pairs", "all", "--bundle", str(tiny_bundle.dir), "--workers", "2", "--quiet",
                               "--hypotheses", "24"],  # enough work that the batch is still running when hit
-                             stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+                             stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                             # a shell starts background jobs with SIGINT ignored, and Python keeps that
+                             # (no KeyboardInterrupt); give the batch a terminal's disposition
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     parent = psutil.Process(batch.pid)
     deadline = time.monotonic() + 60
     workers = []
