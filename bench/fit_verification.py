@@ -272,9 +272,10 @@ def fit(args) -> None:
                   "label": LABELS[records[0].get("criterion", "rmse")], "target_precision": TARGET_PRECISION,
                   "date": time.strftime("%Y-%m-%d"), "search_replay": summary,
                   "registered_precision": precision, "registered_recall": recall}
-    result = Calibration(verdict, threshold, args.accept, screen, flag,
-                         scale_range(args.scale_from, manifest) if args.scale_from else None,
-                         {"hypotheses": args.hypotheses, "refine_top": args.refine_top}, provenance)
+    result = Calibration(verdict, threshold, args.accept, screen=screen, flag=flag,
+                         scale_range=scale_range(args.scale_from, manifest) if args.scale_from else None,
+                         search={"hypotheses": args.hypotheses, "refine_top": args.refine_top},
+                         provenance=provenance)
     write_atomically(Path(args.out), (json.dumps(result.to_dict(), indent=1) + "\n").encode())
     print(f"wrote {args.out}")
 
