@@ -215,14 +215,32 @@ class FreeSpace:
 
 
 def registered_threshold(confidences: np.ndarray, right: np.ndarray) -> float:
-    """The lowest confidence threshold at which the results called registered are right at least
-    TARGET_PRECISION of the time, and stay so at every higher threshold."""
+    """The confidence threshold for `registered`: the lowest one at which the results called
+    registered are right at least TARGET_PRECISION of the time, and stay so at every higher
+    threshold; then moved up to the middle (in log-odds) of the gap below the lowest right result
+    at or above it, whose lower edge is the highest wrong result under that right one. The recall on these rows is the same
+    anywhere in that gap, and its lower edge is where unseen wrong results start to pass: with
+    well-separated classes (outdoor sweeps) the lowest threshold sat just above the worst wrong
+    validation result."""
     threshold = 1.0
     for t in np.sort(np.unique(confidences))[::-1]:
         if right[confidences >= t].mean() < TARGET_PRECISION:
             break
         threshold = float(t)
-    return threshold
+    kept_right = confidences[right & (confidences >= threshold)]
+    if not len(kept_right):
+        return threshold
+    high = float(kept_right.min())
+    wrong_below = confidences[~right & (confidences < high)]
+    if not len(wrong_below):
+        return threshold
+    low = float(wrong_below.max())
+
+    def logit(p: float) -> float:
+        p = min(max(p, 1e-9), 1 - 1e-9)
+        return float(np.log(p / (1 - p)))
+
+    return float(1.0 / (1.0 + np.exp(-0.5 * (logit(low) + logit(high)))))
 
 
 def scale_range(folders: list[str], manifest) -> ScaleRange:
@@ -271,7 +289,7 @@ def fit(args) -> None:
                   "pairs": len(records), "flag_rows": len(flag_rows),
                   "label": LABELS[records[0].get("criterion", "rmse")], "target_precision": TARGET_PRECISION,
                   "date": time.strftime("%Y-%m-%d"), "search_replay": summary,
-                  "registered_precision": precision, "registered_recall": recall}
+                  "registered_precision": precision, "registered_recall": recall, "threshold_rule": "gap-middle"}
     result = Calibration(verdict, threshold, args.accept, screen=screen, flag=flag,
                          scale_range=scale_range(args.scale_from, manifest) if args.scale_from else None,
                          search={"hypotheses": args.hypotheses, "refine_top": args.refine_top},

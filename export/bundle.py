@@ -243,7 +243,9 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
         f" refined, {p.get('flag_rows', '?')} returned results for the flag; never test pairs):"
         f" logistic models over {', '.join(c.verdict.features)}; label: {p.get('label', '?')}.",
         f"- `registered` = confidence >= {c.registered_threshold:.3f}, chosen for"
-        f" {p.get('target_precision', 0):.0%} precision on those results out of fold (there: precision"
+        f" {p.get('target_precision', 0):.0%} precision on those results out of fold"
+        + (" and moved to the middle of the gap below the lowest right result it keeps" if p.get("threshold_rule") == "gap-middle" else "")
+        + " (there: precision"
         f" {p.get('registered_precision', float('nan')):.3f}, recall {p.get('registered_recall', float('nan')):.3f}).",
         f"- Hypothesis search: up to {c.search.get('hypotheses')} source rotations (the tetrahedral group),"
         f" screened by the base head and the screening model; the best {c.search.get('refine_top')} refined by"
@@ -265,7 +267,7 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
     if c.scale_range is not None:
         r = c.scale_range
         lines.append(f"- Automatic scale aims for {r.low:.0f}-{r.high:.0f} superpoints a cloud (median {r.median:.0f}),"
-                     " the spread of the synthetic validation fragments at 2.5 cm, widened by half at each end.")
+                     f" the spread of the synthetic validation fragments at {manifest.reference_voxel:g} m, widened by half at each end.")
     return lines
 
 
