@@ -27,7 +27,7 @@ def test_register_takes_arrays_or_files_and_models_by_name_or_folder():
 def test_the_library_raises_the_packages_own_errors():
     with pytest.raises(amr.OptionsError, match="voxle"):
         amr.register(BUNNY / "source.npy", BUNNY / "target.npy", voxle=0.002)
-    with pytest.raises(amr.BundleError, match="no model 'outdoor'"):
-        amr.load_model("outdoor")
+    with pytest.raises(amr.BundleError, match="no model 'underwater'"):
+        amr.load_model("underwater")
     with pytest.raises(amr.InputError):
         amr.register(np.zeros((50, 3)), BUNNY / "target.npy", voxel_size=0.002)
