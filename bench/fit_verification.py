@@ -217,9 +217,10 @@ class FreeSpace:
 def registered_threshold(confidences: np.ndarray, right: np.ndarray) -> float:
     """The confidence threshold for `registered`: the lowest one at which the results called
     registered are right at least TARGET_PRECISION of the time, and stay so at every higher
-    threshold; then moved up to the middle (in log-odds) of the gap below the lowest right result
-    at or above it, whose lower edge is the highest wrong result under that right one. The recall on these rows is the same
-    anywhere in that gap, and its lower edge is where unseen wrong results start to pass: with
+    threshold; then moved to the middle (in log-odds) of the gap below the lowest right result at
+    or above it, whose lower edge is the highest wrong result under that right one. No wrong row
+    lies inside the gap, so the move keeps the precision and the recall on these rows, and it
+    keeps a margin from the lower edge, where unseen wrong results start to pass: with
     well-separated classes (outdoor sweeps) the lowest threshold sat just above the worst wrong
     validation result."""
     threshold = 1.0
