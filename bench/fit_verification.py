@@ -235,13 +235,10 @@ def registered_threshold(confidences: np.ndarray, right: np.ndarray) -> float:
     wrong_below = confidences[~right & (confidences < high)]
     if not len(wrong_below):
         return threshold
-    low = float(wrong_below.max())
+    from scipy.special import expit, logit
 
-    def logit(p: float) -> float:
-        p = min(max(p, 1e-9), 1 - 1e-9)
-        return float(np.log(p / (1 - p)))
-
-    return float(1.0 / (1.0 + np.exp(-0.5 * (logit(low) + logit(high)))))
+    low, high = np.clip([wrong_below.max(), high], 1e-9, 1 - 1e-9)
+    return float(expit(0.5 * (logit(low) + logit(high))))
 
 
 def scale_range(folders: list[str], manifest) -> ScaleRange:

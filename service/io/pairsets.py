@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -482,18 +482,21 @@ def _homogeneous(poses_3x4: np.ndarray) -> np.ndarray:
 
 
 def kitti_distance_pairs(
-    poses: np.ndarray, min_distance: float = KITTI_MIN_DISTANCE_M
+    poses: np.ndarray, min_distance: float | Sequence[float] = KITTI_MIN_DISTANCE_M
 ) -> list[tuple[int, int]]:
-    """Frame pairs (i, j) by the distance rule of `load_kitti`.
+    """Frame pairs (i, j) by the distance rule of `load_kitti`: from frame i, the first j at least
+    min_distance away, then on from j + 1. Several distances are taken in turn, one a pair
+    (farther pairs for validation, bench/kitti_far_pairs.py).
 
     poses: (F, 4, 4) camera-to-world; distances are between camera centres (metres).
     """
+    steps = [float(min_distance)] if np.isscalar(min_distance) else [float(d) for d in min_distance]
     centres = poses[:, :3, 3]
     pairs = []
     i = 0
     while i < len(centres) - 1:
         distances = np.linalg.norm(centres[i + 1 :] - centres[i], axis=1)
-        far = np.flatnonzero(distances >= min_distance)
+        far = np.flatnonzero(distances >= steps[len(pairs) % len(steps)])
         if far.size == 0:
             i += 1
             continue
