@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -143,8 +144,8 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
             returned)
 
 
-def _logistic(rows: list[dict], key: str, cross_validate: bool = False, names: tuple[str, ...] = CHECK_FEATURES
-              ) -> tuple[LogisticModel, np.ndarray | None]:
+def _logistic(rows: list[dict], key: str, cross_validate: bool = False, names: tuple[str, ...] = CHECK_FEATURES,
+              quiet: bool = False) -> tuple[LogisticModel, np.ndarray | None]:
     """A logistic model of rows' labels over their `key` features `names`; with cross_validate,
     also the 10-fold out-of-fold probabilities of the rows (to choose a threshold on unseen rows)."""
     from sklearn.linear_model import LogisticRegression
@@ -156,8 +157,9 @@ def _logistic(rows: list[dict], key: str, cross_validate: bool = False, names: t
     scale[scale < 1e-9] = 1.0
     standardised = (features - mean) / scale
     model = LogisticRegression(C=1.0, max_iter=1000).fit(standardised, labels)
-    print(f"{key}: {len(rows)} rows, {labels.mean():.1%} right; weights "
-          + ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True)))
+    if not quiet:
+        print(f"{key}: {len(rows)} rows, {labels.mean():.1%} right; weights "
+              + ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True)))
     held_out = None
     if cross_validate:
         held_out = cross_val_predict(LogisticRegression(C=1.0, max_iter=1000), standardised, labels,
@@ -190,6 +192,7 @@ class FreeSpace:
     def __init__(self, runtime: Runtime) -> None:
         self.runtime = runtime
         self.pair_sets: dict[str, dict] = {}
+        self._encoded: tuple | None = None  # the last pair encoded: (key, src, tgt)
 
     def clouds(self, set_path: str, pair_id: str, rotation_deg: float | None, seed: int):
         from amr.evaluation.runner import rotate_source
@@ -206,11 +209,18 @@ class FreeSpace:
         return src, tgt
 
     def features(self, set_path: str, pair_id: str, transform, rotation_deg: float | None = None,
-                 seed: int = 0) -> dict[str, float] | None:
-        src_points, tgt_points = self.clouds(set_path, pair_id, rotation_deg, seed)
-        src_points = self.runtime.check_cloud(src_points, "source")
-        tgt_points = self.runtime.check_cloud(tgt_points, "target")
-        src, tgt, _ = self.runtime.encode_pair(src_points, tgt_points, RegistrationOptions())
+                 seed: int = 0, voxel_size: float | None = None) -> dict[str, float] | None:
+        """The free-space checks of one transform (4, 4, data units) of a pair, encoded at
+        voxel_size (None: the scale the runtime chooses); consecutive calls on one pair share
+        its encoding."""
+        key = (set_path, pair_id, rotation_deg, seed, voxel_size)
+        if self._encoded is None or self._encoded[0] != key:
+            src_points, tgt_points = self.clouds(set_path, pair_id, rotation_deg, seed)
+            src_points = self.runtime.check_cloud(src_points, "source")
+            tgt_points = self.runtime.check_cloud(tgt_points, "target")
+            src, tgt, _ = self.runtime.encode_pair(src_points, tgt_points, RegistrationOptions(voxel_size=voxel_size))
+            self._encoded = (key, src, tgt)
+        _, src, tgt = self._encoded
         return encoded_free_space(src, tgt, transform_to_model_units(np.asarray(transform), src.frame, tgt.frame))
 
 
@@ -296,74 +306,99 @@ def fit(args) -> None:
     print(f"wrote {args.out}")
 
 
-def _stacked_free_space_flag(flag: LogisticModel, rows: list[dict]) -> tuple[LogisticModel, np.ndarray]:
-    """The flag without free space, stacked: logit = a * its logit + b * free_space_src + c *
-    free_space_tgt + d, three weights and a bias (not nine free weights: the seven checks keep the
-    balance the flag found, and free space can only add evidence), with 10-fold out-of-fold
-    probabilities of the rows. Written back as one LogisticModel over the nine features."""
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.model_selection import StratifiedKFold, cross_val_predict
+def _with_free_space(records: list[dict], runtime: Runtime, cache: Path | None) -> list[dict]:
+    """The records with the free-space checks of every refined candidate merged into its
+    features (where both clouds have a viewpoint), computed as the runtime computes them: the
+    pair encoded at the voxel `collect` registered it at. Kept in `cache` (JSON lines, one per
+    pair) so that refitting does not encode the pairs again."""
+    done = {}
+    if cache is not None and cache.is_file():
+        done = {(r["set"], r["id"]): r for r in map(json.loads, cache.read_text().splitlines()) if r}
+    free_space = FreeSpace(runtime)
+    voxel = runtime.manifest.reference_voxel
+    out = []
+    with open(cache, "a") if cache is not None else open(os.devnull, "w") as f:
+        for record in records:
+            key = (record["set"], record["id"])
+            if key not in done:
+                checks = [None if c["transform"] is None else
+                          free_space.features(record["set"], record["id"], c["transform"], voxel_size=voxel)
+                          for c in record["candidates"]]
+                done[key] = {"set": record["set"], "id": record["id"], "checks": checks}
+                f.write(json.dumps(done[key]) + "\n")
+            merged = [dict(c, features={**c["features"], **(checks or {})}) if c["features"] else c
+                      for c, checks in zip(record["candidates"], done[key]["checks"], strict=True)]
+            out.append(dict(record, candidates=merged))
+    return out
 
-    def logit(features: dict) -> float:
-        return flag.bias + sum(w * (features[n] - m) / sc for n, m, sc, w in
-                               zip(flag.features, flag.mean, flag.scale, flag.weights, strict=True))
 
-    free = np.array([[r["features"][n] for n in FREE_SPACE_FEATURES] for r in rows])
-    spread = np.maximum(free.std(axis=0), 1e-6)  # standardised, so the regularisation treats all three alike
-    inputs = np.c_[[logit(r["features"]) for r in rows], free / spread]
-    labels = np.array([r["label"] for r in rows], dtype=int)
-    model = LogisticRegression(C=1.0, max_iter=1000).fit(inputs, labels)
-    held_out = cross_val_predict(LogisticRegression(C=1.0, max_iter=1000), inputs, labels,
-                                 cv=StratifiedKFold(10, shuffle=True, random_state=0), method="predict_proba")[:, 1]
-    a, b, c = model.coef_[0]
-    print(f"stacked free-space flag: {a:+.3f} x flag logit, {b:+.2f} free_space_src and {c:+.2f} free_space_tgt "
-          f"per {spread[0]:.3f} and {spread[1]:.3f}, bias {model.intercept_[0]:+.2f}")
-    if a <= 0 or b > 0 or c > 0:
-        raise SystemExit("the stacked flag does not read the flag and free space the expected way round; not written")
-    names = flag.features + FREE_SPACE_FEATURES
-    stacked = LogisticModel(names, flag.mean + (0.0, 0.0), flag.scale + tuple(map(float, spread)),
-                            tuple(a * w for w in flag.weights) + (b, c), float(a * flag.bias + model.intercept_[0]))
-    assert abs(stacked.probability(rows[0]["features"]) - model.predict_proba(inputs[:1])[0, 1]) < 1e-9
-    return stacked, held_out
+def _has_free_space(features: dict | None) -> bool:
+    return bool(features) and all(name in features for name in FREE_SPACE_FEATURES)
+
+
+def _out_of_fold_selection(records: list[dict], calibration: Calibration, folds: int = 10) -> dict:
+    """Selected RR of the search with the free-space verdict refitted without each tenth of the
+    pairs and replayed on it (pairs it was not fitted on), beside the calibration's own."""
+    import dataclasses
+
+    order = np.random.default_rng(0).permutation(len(records))
+    search = calibration.search
+    policy = (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold)
+    selected = without = 0
+    for fold in range(folds):
+        held = [records[i] for i in order[fold::folds]]
+        train = [records[i] for i in order if i not in set(order[fold::folds])]
+        rows = [c for r in train for c in r["candidates"] if _has_free_space(c["features"])]
+        verdict, _ = _logistic(rows, "features", names=CHECK_FEATURES + FREE_SPACE_FEATURES, quiet=True)
+        trial = dataclasses.replace(calibration, verdict_free_space=verdict)
+        selected += replay(held, trial, *policy)[0]["selected_rr"] * len(held)
+        without += replay(held, dataclasses.replace(calibration, verdict_free_space=None), *policy)[0]["selected_rr"] * len(held)
+    return {"selected_rr_out_of_fold": selected / len(records), "selected_rr_without": without / len(records)}
 
 
 def fit_free_space(args) -> None:
-    """Adds the free-space flag to a fitted calibration: the same search (verdict, screen, accept,
-    so the same results are returned), and a flag over CHECK_FEATURES + FREE_SPACE_FEATURES fitted
-    on the returned results of the validation records and runs, with its own threshold."""
+    """Adds the free-space models to a fitted calibration: the verdict over CHECK_FEATURES +
+    FREE_SPACE_FEATURES on every refined validation candidate whose clouds both have a viewpoint
+    (so the search picks and stops by it there), and the flag over the same features on the
+    results that search returns, with its own threshold (out of fold, as `fit` does). The
+    screen, the accept threshold and the models without free space stay as they were, for
+    candidates without viewpoints."""
     import dataclasses
 
-    calibration = Calibration.load(Path(args.calibration))
+    calibration = dataclasses.replace(Calibration.load(Path(args.calibration)), verdict_free_space=None,
+                                      flag_free_space=None)
     runtime = Runtime.load(args.bundle)
-    records = _records(args.records)
+    records = _with_free_space(_records(args.records), runtime, Path(args.cache) if args.cache else None)
+    rows = [c for r in records for c in r["candidates"] if _has_free_space(c["features"])]
+    refined = sum(1 for r in records for c in r["candidates"] if c["features"])
+    print(f"{len(rows)} of {refined} refined candidates have both viewpoints")
+    names = CHECK_FEATURES + FREE_SPACE_FEATURES
+    verdict, _ = _logistic(rows, "features", names=names)
     search = calibration.search
-    _, returned = replay(records, calibration, search.get("hypotheses", 12), search.get("refine_top", 2),
-                         calibration.accept_threshold)
-    rows = [{"features": c["features"], "label": bool(c["label"]), "set": r["set"], "id": r["id"],
-             "transform": c["transform"], "rotation_deg": None, "seed": 0} for r, c in zip(records, returned, strict=True)]
-    rows += returned_rows(args.returned)
-    free_space = FreeSpace(runtime)
-    kept = []
-    for row in rows:
-        checks = free_space.features(row["set"], row["id"], row["transform"], row["rotation_deg"], row["seed"])
-        if checks is None:
-            continue  # no viewpoint: such results keep the flag without free space
-        kept.append({"features": {**row["features"], **checks}, "label": row["label"]})
-    print(f"{len(kept)} of {len(rows)} validation results have both viewpoints")
-    flag, held_out = _stacked_free_space_flag(calibration.flag or calibration.verdict, kept)
-    right = np.array([r["label"] for r in kept])
-    threshold = registered_threshold(held_out, right)
-    chosen = held_out >= threshold
+    policy = (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold)
+    before, _ = replay(records, calibration, *policy)
+    judged = dataclasses.replace(calibration, verdict_free_space=verdict)
+    after, returned = replay(records, judged, *policy)
+    print(f"search on the records, in sample: {json.dumps(before)}\n  with the free-space verdict: {json.dumps(after)}")
+    held_out = _out_of_fold_selection(records, calibration)
+    print(f"  out of fold (10 folds by pair): {json.dumps(held_out)}")
+    flag_rows = [{"features": c["features"], "label": bool(c["label"])} for c in returned]
+    with_views = [r for r in flag_rows if _has_free_space(r["features"])]
+    flag, flag_held = _logistic(with_views, "features", cross_validate=True, names=names)
+    right = np.array([r["label"] for r in with_views])
+    threshold = registered_threshold(flag_held, right)
+    chosen = flag_held >= threshold
     precision, recall = float(right[chosen].mean()), float(chosen[right].mean())
-    _, without = _logistic(kept, "features", cross_validate=True)
-    old_threshold = registered_threshold(without, right)
-    print(f"free-space flag: threshold {threshold:.3f}, out-of-fold precision {precision:.3f}, recall {recall:.3f} "
-          f"(without the free-space checks on the same rows: recall {(without >= old_threshold)[right].mean():.3f} "
-          f"at threshold {old_threshold:.3f})")
+    _, plain_held = _logistic(with_views, "features", cross_validate=True)
+    plain_threshold = registered_threshold(plain_held, right)
+    print(f"free-space flag on {len(with_views)} of {len(flag_rows)} returned results: threshold {threshold:.3f}, "
+          f"out-of-fold precision {precision:.3f}, recall {recall:.3f} (without the free-space checks on the same "
+          f"rows: recall {(plain_held >= plain_threshold)[right].mean():.3f} at {plain_threshold:.3f})")
     provenance = {**calibration.provenance, "free_space": {
-        "fitted_on": sorted({r["set"] for r in records}) + [str(p) for p in args.returned], "rows": len(kept),
-        "date": time.strftime("%Y-%m-%d"), "registered_precision": precision, "registered_recall": recall}}
-    result = dataclasses.replace(calibration, flag_free_space=flag, registered_threshold_free_space=threshold,
+        "fitted_on": sorted({r["set"] for r in records}), "verdict_rows": len(rows), "flag_rows": len(with_views),
+        "date": time.strftime("%Y-%m-%d"), "search_replay": after, **held_out,
+        "registered_precision": precision, "registered_recall": recall}}
+    result = dataclasses.replace(judged, flag_free_space=flag, registered_threshold_free_space=threshold,
                                  provenance=provenance)
     write_atomically(Path(args.out), (json.dumps(result.to_dict(), indent=1) + "\n").encode())
     print(f"wrote {args.out}")
@@ -434,10 +469,10 @@ def main() -> None:
     p.add_argument("--refine-top", type=int, default=2)
     p.add_argument("--accept", type=float, default=0.9)
     p.set_defaults(func=fit)
-    p = sub.add_parser("fit-free-space", help="add the free-space flag to a fitted calibration")
+    p = sub.add_parser("fit-free-space", help="add the free-space verdict and flag to a fitted calibration")
     p.add_argument("--calibration", required=True)
     p.add_argument("--records", nargs="+", required=True)
-    p.add_argument("--returned", nargs="*", default=[])
+    p.add_argument("--cache", help="JSON lines file keeping the records' free-space checks between fits")
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--out", required=True)
     p.set_defaults(func=fit_free_space)

@@ -110,10 +110,13 @@ def test_free_space_tells_a_symmetric_flip_that_fits_the_surfaces_from_the_truth
     turn = Rotation.from_euler("z", 180, degrees=True).as_matrix()
     flipped = right @ make_transform(turn, centre - turn @ centre)
     good, bad = encoded_free_space(src, tgt, right), encoded_free_space(src, tgt, flipped)
+    violations = ("free_space_src", "free_space_tgt")
     # a fragment fuses frames from several camera poses, its origin is only the first: the
     # truth shows a few violations (0.10 and 0.04 here), the flip many (0.34 and 0.40)
-    assert max(good.values()) < 0.15, good
-    assert min(bad.values()) > 3 * max(good.values()), (good, bad)
+    assert max(good[k] for k in violations) < 0.15, good
+    assert min(bad[k] for k in violations) > 3 * max(good[k] for k in violations), (good, bad)
+    # the overlapping part of each cloud falls where the other's camera saw a surface
+    assert min(good["seen_src"], good["seen_tgt"]) > 0.2, good
 
 
 def test_a_cloud_whose_origin_is_far_away_or_not_its_sensor_has_no_viewpoint(rng):
@@ -127,6 +130,12 @@ def test_a_cloud_whose_origin_is_far_away_or_not_its_sensor_has_no_viewpoint(rng
     assert free_space_checks(points + [4000.0, 0.0, 0.0], np.zeros(3), points, np.zeros(3), np.eye(4)) is None
     checks = free_space_checks(points, np.zeros(3), points, np.zeros(3), np.eye(4))
     assert set(checks) == set(FREE_SPACE_FEATURES) and checks["free_space_src"] == 0.0  # itself: nothing in front
+    assert checks["seen_src"] == checks["seen_tgt"] == 1.0  # ... and all of it where a surface was seen
+    # a dome seen from below, moved out of the other's view (below the origin): nothing is
+    # violated, and the seen share says why
+    dome = points[points[:, 2] > 0.5]
+    aside = free_space_checks(dome, np.zeros(3), dome, np.zeros(3), make_transform(np.eye(3), [0.0, 0.0, -5.0]))
+    assert aside["free_space_src"] == 0.0 and aside["seen_src"] == 0.0
 
 
 def test_exhaustive_search_refines_every_hypothesis_and_the_default_refines_few(runtime, tiny):
@@ -167,15 +176,23 @@ def test_calibration_round_trips_and_refuses_bad_files(tmp_path):
     assert Calibration.from_dict(json.loads(json.dumps(flagged.to_dict()))) == flagged
     # the free-space flag answers when the features have the free-space checks, with its own threshold
     names = CHECK_FEATURES + FREE_SPACE_FEATURES
-    free_flag = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names), (0.0,) * (len(names) - 1) + (-4.0,), 2.0)
+    free_flag = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names),
+                             (0.0,) * (len(names) - 3) + (-4.0, 0.0, 0.0), 2.0)  # on free_space_tgt
     both = dataclasses.replace(flagged, flag_free_space=free_flag, registered_threshold_free_space=0.8)
     assert both.confidence(features) == flagged.confidence(features)  # no viewpoint: the flag without free space
-    clean, violated = {**features, "free_space_src": 0.0, "free_space_tgt": 0.0}, \
-        {**features, "free_space_src": 0.0, "free_space_tgt": 0.5}
+    seen = {"seen_src": 0.5, "seen_tgt": 0.5}
+    clean, violated = {**features, **seen, "free_space_src": 0.0, "free_space_tgt": 0.0}, \
+        {**features, **seen, "free_space_src": 0.0, "free_space_tgt": 0.5}
     assert both.confidence(clean) == free_flag.probability(clean) > 0.8
     assert both.registered(clean) == (free_flag.probability(clean), True)
     assert both.registered(violated)[1] is False
     assert Calibration.from_dict(json.loads(json.dumps(both.to_dict()))) == both
+    # so does the free-space verdict, for the candidates' scores
+    free_verdict = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names), (0.0,) * (len(names) - 3) + (-4.0, 0.0, 0.0), 2.0)
+    judged = dataclasses.replace(both, verdict_free_space=free_verdict)
+    assert judged.candidate_score(features) == both.candidate_score(features) and both.uses_free_space
+    assert judged.candidate_score(clean) > 0.8 > judged.candidate_score(violated)
+    assert Calibration.from_dict(json.loads(json.dumps(judged.to_dict()))) == judged
     with pytest.raises(CalibrationError, match="unknown verification features"):
         LogisticModel(("magic",), (0.0,), (1.0,), (1.0,), 0.0)
     broken = calibration.to_dict()
@@ -207,6 +224,42 @@ def test_a_bundle_with_a_calibration_verifies_it_and_gives_a_verdict(tiny, tmp_p
     (bundle / "calibration.json").write_text(json.dumps(_calibration(registered_threshold=0.0).to_dict()))
     with pytest.raises(BundleError, match="calibration.json is corrupt"):
         Runtime.load(bundle)
+
+
+def test_a_free_space_verdict_scores_every_refined_candidate_by_its_checks(tiny, tmp_path):
+    """With a free-space verdict in the calibration, the search computes each refined candidate's
+    free-space checks in the caller's (unturned) frames, turned hypotheses included, and ranks by
+    that verdict; the returned result's quality carries the checks it was judged by."""
+    import shutil
+
+    from conftest import REPO_ROOT
+
+    names = CHECK_FEATURES + FREE_SPACE_FEATURES
+    # the tiny verdict, plus a strong penalty on the source's violations
+    free_verdict = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names),
+                                 (0.0,) * (len(CHECK_FEATURES) - 1) + (1.0, -20.0, 0.0, 0.0, 0.0), 0.0)
+    bundle = tmp_path / "calibrated"
+    shutil.copytree(tiny.dir, bundle)
+    (bundle / "calibration.json").write_text(json.dumps(_calibration(verdict_free_space=free_verdict).to_dict()))
+    manifest = load_manifest(bundle)
+    files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
+    write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
+    runtime = Runtime.load(bundle)
+    room = REPO_ROOT / "examples" / "synth_room"
+    src, tgt = np.load(room / "source.npy"), np.load(room / "target.npy")
+    result = runtime.register(src, tgt, RegistrationOptions(hypotheses=4, voxel_size=0.025), exhaustive=True)
+    refined = [c for c in result.search.candidates if c.chain is not None]
+    assert len(refined) == 4
+    src_e, tgt_e = runtime.encode(src, 0.025), runtime.encode(tgt, 0.025)
+    for candidate in refined:
+        assert set(FREE_SPACE_FEATURES) <= set(candidate.features)
+        assert candidate.score == pytest.approx(free_verdict.probability(candidate.features))
+        # the checks of the candidate's transform in the caller's frames, whichever frame it ran in
+        expected = encoded_free_space(src_e, tgt_e, transform_to_model_units(candidate.chain.transform,
+                                                                            src_e.frame, tgt_e.frame))
+        assert {k: candidate.features[k] for k in FREE_SPACE_FEATURES} == pytest.approx(expected)
+    assert result.search.best.score == max(c.score for c in refined)
+    assert set(FREE_SPACE_FEATURES) <= set(result.quality)
 
 
 def test_automatic_scale_keeps_units_exact_fits_objects_and_refuses_what_no_scale_suits(runtime, scene):

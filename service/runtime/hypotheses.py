@@ -37,7 +37,7 @@ from .chain import (
     rotate_encoded_cloud,
     run_chain,
 )
-from .verification import Calibration, last_network_step, verification_features
+from .verification import Calibration, encoded_free_space, last_network_step, verification_features
 
 
 def _greedy_order(rotations: Rotation, start: Sequence[int] = ()) -> list[int]:
@@ -124,9 +124,16 @@ class HypothesisSearch:
 
 
 def _verify(src: EncodedCloud, tgt: EncodedCloud, chain: ChainResult, config: ChainConfig,
-            calibration: Calibration | None) -> tuple[dict[str, float], float | None]:
+            calibration: Calibration | None, unturned_src: EncodedCloud | None = None
+            ) -> tuple[dict[str, float], float | None]:
+    """A candidate's features and score. src is the encoding the chain ran on (perhaps turned);
+    with unturned_src (the caller's encoding) and a calibration that reads them, the free-space
+    checks are added, computed in the unturned frames where each cloud's sensor is known."""
     transform_model = transform_to_model_units(chain.transform, src.frame, tgt.frame)
     features = verification_features(src, tgt, transform_model, last_network_step(chain), config.anchor_radius)
+    if calibration is not None and unturned_src is not None and calibration.uses_free_space:
+        features.update(encoded_free_space(unturned_src, tgt, transform_to_model_units(
+            chain.transform, unturned_src.frame, tgt.frame)) or {})
     return features, None if calibration is None else calibration.candidate_score(features)
 
 
@@ -154,7 +161,7 @@ def search_hypotheses(
     timings: dict[str, float] = {}
     start = time.perf_counter()
     first_chain = run_chain(networks, config, src, tgt, schedule, prior)
-    features, score = _verify(src, tgt, first_chain, config, calibration)
+    features, score = _verify(src, tgt, first_chain, config, calibration, src)
     candidates = [Candidate(0, None, None, first_chain, features, score)]
     timings["first_s"] = time.perf_counter() - start
 
@@ -184,7 +191,7 @@ def search_hypotheses(
                                         screen_features, screen_score))
             continue
         chain = run_chain(networks, config, turned, tgt, schedule, resume=base_chain)
-        features, score = _verify(turned, tgt, chain, config, calibration)
+        features, score = _verify(turned, tgt, chain, config, calibration, src)
         candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, score,
                                     screen_features, screen_score))
         stopped = accept is not None and score >= accept

@@ -207,8 +207,8 @@ class Runtime:
         confidence = registered = None
         features = dict(search.best.features or {})
         if self.calibration is not None and search.best.features is not None:
-            if self.calibration.flag_free_space is not None:
-                # the returned result alone is checked against each sensor's free space (cheap)
+            if self.calibration.uses_free_space and "free_space_src" not in features:
+                # the search computes them when its verdict reads them; else the result alone is checked
                 features.update(encoded_free_space(src, tgt, transform_to_model_units(
                     chain.transform, src.frame, tgt.frame)) or {})
             confidence, registered = self.calibration.registered(features)

@@ -32,8 +32,11 @@ CALIBRATION_FORMAT = 1
 # What every candidate is verified by (the search's verdict and screen read these) ...
 CHECK_FEATURES = ("log_inliers", "inlier_ratio", "overlap_src", "overlap_tgt", "residual", "normal_agreement",
                   "feature_agreement")
-# ... and what the returned result is checked by too, when both clouds have a viewpoint (the flag)
-FREE_SPACE_FEATURES = ("free_space_src", "free_space_tgt")
+# ... and, when both clouds have a viewpoint, the free-space checks: the share of each moved cloud
+# that lies in space the other's sensor saw through (free_space_*), and the share that falls
+# where that sensor saw a surface at all (seen_*: a flip that lands outside the other's view
+# violates nothing, so "no violation" means little without it)
+FREE_SPACE_FEATURES = ("free_space_src", "free_space_tgt", "seen_src", "seen_tgt")
 FEATURE_NAMES = CHECK_FEATURES + FREE_SPACE_FEATURES
 NORMAL_NEIGHBOURS = 10
 # Free space: each cloud's range image is taken from its data frame's origin, in bins of
@@ -152,16 +155,18 @@ def _nearest_per_bin(index: np.ndarray, ranges: np.ndarray) -> np.ndarray:
     return depth
 
 
-def free_space_violation(moved_model: np.ndarray, depth: np.ndarray, viewpoint: np.ndarray) -> float:
-    """Share of the moved points (N, 3, in the viewer's model frame) that fall in bins where the
-    viewer saw a surface and lie more than FREE_SPACE_MARGIN in front of it: the viewer's sensor
-    looked through that space and found it empty, so a right alignment puts nothing there."""
+def free_space_violation(moved_model: np.ndarray, depth: np.ndarray, viewpoint: np.ndarray) -> tuple[float, float]:
+    """(violation, seen) of the moved points (N, 3, in the viewer's model frame). seen: the share
+    that falls in bins where the viewer saw a surface; violation: the share of those that lie
+    more than FREE_SPACE_MARGIN in front of it (the viewer's sensor looked through that space and
+    found it empty, so a right alignment puts nothing there)."""
     index, ranges = _bins(moved_model - viewpoint)
     seen_depth = depth[index]
     seen = np.isfinite(seen_depth)
-    if not np.any(seen):
-        return 0.0
-    return float(np.count_nonzero(seen & (ranges < seen_depth - FREE_SPACE_MARGIN)) / np.count_nonzero(seen))
+    count = np.count_nonzero(seen)
+    if not count:
+        return 0.0, 0.0
+    return float(np.count_nonzero(seen & (ranges < seen_depth - FREE_SPACE_MARGIN)) / count), float(count / len(seen))
 
 
 def free_space_checks(src_points: np.ndarray, src_origin: np.ndarray, tgt_points: np.ndarray,
@@ -169,24 +174,40 @@ def free_space_checks(src_points: np.ndarray, src_origin: np.ndarray, tgt_points
     """FREE_SPACE_FEATURES of a candidate transform_model (4, 4), from each cloud's fine points
     (N, 3), (M, 3) in model frames that are not turned (the bins are axis-aligned) and its data
     frame's origin (3,) in the same frame; None when either cloud has no usable viewpoint."""
-    src_view, tgt_view = _sensor_view(src_points, src_origin), _sensor_view(tgt_points, tgt_origin)
+    return _free_space(src_points, _sensor_view(src_points, src_origin), tgt_points,
+                       _sensor_view(tgt_points, tgt_origin), transform_model)
+
+
+def _free_space(src_points: np.ndarray, src_view, tgt_points: np.ndarray, tgt_view,
+                transform_model: np.ndarray) -> dict[str, float] | None:
     if src_view is None or tgt_view is None:
         return None
     rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
     moved_src = src_points @ rotation.T + translation
     moved_tgt = (tgt_points - translation) @ rotation
     (src_viewpoint, src_depth), (tgt_viewpoint, tgt_depth) = src_view, tgt_view
-    return {"free_space_src": free_space_violation(moved_src, tgt_depth, tgt_viewpoint),
-            "free_space_tgt": free_space_violation(moved_tgt, src_depth, src_viewpoint)}
+    free_src, seen_src = free_space_violation(moved_src, tgt_depth, tgt_viewpoint)
+    free_tgt, seen_tgt = free_space_violation(moved_tgt, src_depth, src_viewpoint)
+    return {"free_space_src": free_src, "free_space_tgt": free_tgt, "seen_src": seen_src, "seen_tgt": seen_tgt}
+
+
+def _encoded_view(cloud: EncodedCloud):
+    """_sensor_view of an encoded cloud's fine points from its data frame's origin, kept in the
+    cloud's cache (every candidate of a search reads it); None for a turned frame, whose bins
+    the calibration was not fitted on."""
+    key = ("sensor_view",)
+    if key not in cloud.cache:
+        view = None
+        if cloud.frame.rotation is None:
+            view = _sensor_view(cloud.points_f, cloud.frame.to_model(np.zeros((1, 3)))[0])
+        cloud.cache[key] = view
+    return cloud.cache[key]
 
 
 def encoded_free_space(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray) -> dict[str, float] | None:
-    """free_space_checks of two encoded clouds, whose frames must not be turned."""
-    if src.frame.rotation is not None or tgt.frame.rotation is not None:
-        raise ValueError("free-space checks take encodings whose frames are not turned")
-    origin = np.zeros((1, 3))
-    return free_space_checks(src.points_f, src.frame.to_model(origin)[0], tgt.points_f,
-                             tgt.frame.to_model(origin)[0], transform_model)
+    """free_space_checks of two encoded clouds under transform_model (4, 4, between their model
+    frames); None when either has no usable viewpoint or a turned frame."""
+    return _free_space(src.points_f, _encoded_view(src), tgt.points_f, _encoded_view(tgt), transform_model)
 
 
 def verification_features(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
@@ -254,7 +275,8 @@ class LogisticModel:
 @dataclass(frozen=True)
 class Calibration:
     """verdict: P(right) of a refined candidate, which picks among candidates and ends the search;
-    screen: P(a screened prior refines to a right answer), which orders the rotations to refine
+    verdict_free_space: the same with the free-space checks among its features, used instead for
+    candidates whose clouds both have a viewpoint; screen: P(a screened prior refines to a right answer), which orders the rotations to refine
     (None: by the base head's inliers); flag: P(right) of the result the search returns, the
     `confidence` callers see (fitted on returned results only, so it is calibrated for them; None:
     the verdict's); flag_free_space: the same with the free-space checks among its features, used
@@ -271,6 +293,7 @@ class Calibration:
     registered_threshold: float
     accept_threshold: float
     screen: LogisticModel | None = None
+    verdict_free_space: LogisticModel | None = None
     flag: LogisticModel | None = None
     flag_free_space: LogisticModel | None = None
     registered_threshold_free_space: float = 1.0
@@ -279,7 +302,14 @@ class Calibration:
     provenance: dict[str, Any] = field(default_factory=dict)
     format: int = CALIBRATION_FORMAT
 
+    @property
+    def uses_free_space(self) -> bool:
+        """Whether a search should compute the free-space checks of its candidates."""
+        return self.verdict_free_space is not None or self.flag_free_space is not None
+
     def candidate_score(self, features: dict[str, float]) -> float:
+        if self.verdict_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES):
+            return self.verdict_free_space.probability(features)
         return self.verdict.probability(features)
 
     def _uses_free_space(self, features: dict[str, float]) -> bool:
@@ -302,6 +332,7 @@ class Calibration:
     def to_dict(self) -> dict:
         return {"format": self.format, "verdict": self.verdict.to_dict(),
                 "screen": None if self.screen is None else self.screen.to_dict(),
+                "verdict_free_space": None if self.verdict_free_space is None else self.verdict_free_space.to_dict(),
                 "flag": None if self.flag is None else self.flag.to_dict(),
                 "flag_free_space": None if self.flag_free_space is None else self.flag_free_space.to_dict(),
                 "registered_threshold_free_space": self.registered_threshold_free_space,
@@ -321,6 +352,8 @@ class Calibration:
                 registered_threshold=float(data["registered_threshold"]),
                 accept_threshold=float(data["accept_threshold"]),
                 screen=LogisticModel.from_dict(data["screen"]) if data.get("screen") else None,
+                verdict_free_space=(LogisticModel.from_dict(data["verdict_free_space"])
+                                    if data.get("verdict_free_space") else None),
                 flag=LogisticModel.from_dict(data["flag"]) if data.get("flag") else None,
                 flag_free_space=(LogisticModel.from_dict(data["flag_free_space"])
                                  if data.get("flag_free_space") else None),
