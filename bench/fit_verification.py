@@ -404,6 +404,37 @@ def fit_free_space(args) -> None:
     print(f"wrote {args.out}")
 
 
+def replay_report(args) -> None:
+    """What the search achieves on exhaustive records of (test) pairs, replayed with calibrations
+    fitted elsewhere: the single chain (the first candidate), the selected result, the oracle (any
+    refined hypothesis right), the chains a pair, and `registered` (the calibration's flag on the
+    selected result's features, as the runtime computes it; "over 15 deg": registered results
+    more than 15 degrees off)."""
+    runtime = Runtime.load(args.bundle)
+    records = _with_free_space(_records(args.records), runtime, Path(args.cache) if args.cache else None)
+    truths = {}
+    for folder in sorted({r["set"] for r in records}):
+        truths.update({(folder, p.id): p.T_target_source for p in load_pair_set(folder).pairs})
+    for path in args.calibration:
+        calibration = Calibration.load(Path(path))
+        search = calibration.search
+        summary, returned = replay(records, calibration, search.get("hypotheses", 12), search.get("refine_top", 2),
+                                   calibration.accept_threshold)
+        right = np.array([c["label"] for c in returned])
+        flagged = np.array([calibration.registered(c["features"])[1] for c in returned])
+        far = sum(1 for r, c, f in zip(records, returned, flagged, strict=True)
+                  if f and relative_rotation_error(np.array(c["transform"]), truths[(r["set"], r["id"])]) > 15)
+        print(json.dumps({"calibration": path, "pairs": len(records),
+                          "single_chain_rr": round(float(np.mean([r["candidates"][0]["label"] for r in records])), 4),
+                          "selected_rr": round(summary["selected_rr"], 4), "oracle_rr": round(summary["oracle_rr"], 4),
+                          "chains_per_pair": round(summary["chains_per_pair"], 3),
+                          "with_viewpoints": int(sum(_has_free_space(c["features"]) for c in returned)),
+                          "registered": int(flagged.sum()),
+                          "precision": round(float(right[flagged].mean()), 4) if flagged.any() else None,
+                          "recall": round(float(flagged[right].mean()), 4) if right.any() else None,
+                          "registered_over_15deg": far}), flush=True)
+
+
 def report(args) -> None:
     """Precision and recall of `registered` on finished `amr eval --out` runs of the default
     search, recomputed with a calibration (its free-space flag where both clouds have a
@@ -476,6 +507,12 @@ def main() -> None:
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--out", required=True)
     p.set_defaults(func=fit_free_space)
+    p = sub.add_parser("replay", help="the search replayed on exhaustive records with fitted calibrations")
+    p.add_argument("--calibration", nargs="+", required=True)
+    p.add_argument("--records", nargs="+", required=True)
+    p.add_argument("--cache", help="as fit-free-space's")
+    p.add_argument("--bundle", default="models/indoor")
+    p.set_defaults(func=replay_report)
     p = sub.add_parser("report", help="precision and recall of registered on finished eval runs")
     p.add_argument("--calibration", required=True)
     p.add_argument("--runs", nargs="+", required=True)

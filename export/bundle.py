@@ -254,16 +254,24 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
         f" {replay.get('oracle_rr', float('nan')):.1%} for the best of all hypotheses,"
         f" {replay.get('chains_per_pair', float('nan')):.2f} chains a pair.",
     ]
-    if c.flag_free_space is not None:
+    if c.flag_free_space is not None or c.verdict_free_space is not None:
         fs = p.get("free_space", {})
-        lines.append(
-            f"- Free space: when both clouds' data origins are usable viewpoints (within"
-            f" {VIEWPOINT_MAX_RADII:g} RMS radii of the cloud: scans in their sensor's frame), the returned result is"
-            " also checked for points that land where the other sensor saw empty space, and `confidence` comes"
-            f" from a flag over those checks too; `registered` = that confidence >= {c.registered_threshold_free_space:.3f},"
-            f" fitted {fs.get('date', '?')} on {fs.get('rows', '?')} returned validation results (out of fold:"
-            f" precision {fs.get('registered_precision', float('nan')):.3f}, recall"
-            f" {fs.get('registered_recall', float('nan')):.3f}). Other clouds keep the flag without it.")
+        text = (f"- Free space: when both clouds' data origins are usable viewpoints (within"
+                f" {VIEWPOINT_MAX_RADII:g} RMS radii of the cloud, hiding few of its own points: scans in their sensor's"
+                " frame), each result is also checked for points that land where the other sensor saw empty space, and"
+                " for the share that falls where it saw a surface at all")
+        if c.verdict_free_space is not None:
+            text += (f"; the search picks among its candidates by a verdict over those checks too (fitted on"
+                     f" {fs.get('verdict_rows', '?')} refined validation candidates; the search replayed on pairs it was"
+                     f" not fitted on, 10 folds: {fs.get('selected_rr_out_of_fold', float('nan')):.1%} selected against"
+                     f" {fs.get('selected_rr_without', float('nan')):.1%} without them)")
+        if c.flag_free_space is not None:
+            text += (f"; `confidence` comes from a flag over them, `registered` = confidence >="
+                     f" {c.registered_threshold_free_space:.3f}, fitted {fs.get('date', '?')} on"
+                     f" {fs.get('flag_rows', fs.get('rows', '?'))} returned validation results (out of fold: precision"
+                     f" {fs.get('registered_precision', float('nan')):.3f}, recall"
+                     f" {fs.get('registered_recall', float('nan')):.3f})")
+        lines.append(text + ". Other clouds keep the models without them.")
     if c.scale_range is not None:
         r = c.scale_range
         lines.append(f"- Automatic scale aims for {r.low:.0f}-{r.high:.0f} superpoints a cloud (median {r.median:.0f}),"
