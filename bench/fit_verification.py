@@ -126,9 +126,11 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
         if hypotheses > 1 and not (accept is not None and calibration.candidate_score(first["features"]) >= accept):
             screened = [c for c in candidates[1:] if c["rotation_index"] < hypotheses]
             screens += len(screened)
-            screen = calibration.screen
-            screened.sort(key=lambda c: (-(screen.probability(c["screen_features"]) if screen else
-                                           c["screen_inliers"] or 0), c["rotation_index"]))
+            def screen_key(c: dict) -> tuple:
+                score = calibration.screen_score(c["screen_features"])
+                return -(c["screen_inliers"] or 0) if score is None else -score, c["rotation_index"]
+
+            screened.sort(key=screen_key)
             for candidate in screened[:refine_top]:
                 pool.append(candidate)
                 if accept is not None and calibration.candidate_score(candidate["features"]) >= accept:
@@ -307,10 +309,11 @@ def fit(args) -> None:
 
 
 def _with_free_space(records: list[dict], runtime: Runtime, cache: Path | None) -> list[dict]:
-    """The records with the free-space checks of every refined candidate merged into its
-    features (where both clouds have a viewpoint), computed as the runtime computes them: the
-    pair encoded at the voxel `collect` registered it at. Kept in `cache` (JSON lines, one per
-    pair) so that refitting does not encode the pairs again."""
+    """The records with the free-space checks of every refined candidate and of every screened
+    prior merged into its features and screen features (where both clouds have a viewpoint),
+    computed as the runtime computes them: the pair encoded at the voxel `collect` registered it
+    at. Kept in `cache` (JSON lines, one per pair) so that refitting does not encode the pairs
+    again."""
     done = {}
     if cache is not None and cache.is_file():
         done = {(r["set"], r["id"]): r for r in map(json.loads, cache.read_text().splitlines()) if r}
@@ -320,14 +323,21 @@ def _with_free_space(records: list[dict], runtime: Runtime, cache: Path | None) 
     with open(cache, "a") if cache is not None else open(os.devnull, "w") as f:
         for record in records:
             key = (record["set"], record["id"])
-            if key not in done:
-                checks = [None if c["transform"] is None else
-                          free_space.features(record["set"], record["id"], c["transform"], voxel_size=voxel)
-                          for c in record["candidates"]]
-                done[key] = {"set": record["set"], "id": record["id"], "checks": checks}
+            if key not in done or "screen_checks" not in done[key]:
+                checks = {name: [None if c[f"{kind}transform"] is None else
+                                 free_space.features(record["set"], record["id"], c[f"{kind}transform"], voxel_size=voxel)
+                                 for c in record["candidates"]] for name, kind in (("checks", ""), ("screen_checks", "screen_"))}
+                done[key] = {"set": record["set"], "id": record["id"], **checks}
                 f.write(json.dumps(done[key]) + "\n")
-            merged = [dict(c, features={**c["features"], **(checks or {})}) if c["features"] else c
-                      for c, checks in zip(record["candidates"], done[key]["checks"], strict=True)]
+            merged = []
+            for c, checks, screen_checks in zip(record["candidates"], done[key]["checks"], done[key]["screen_checks"],
+                                                strict=True):
+                c = dict(c)
+                if c["features"]:
+                    c["features"] = {**c["features"], **(checks or {})}
+                if c.get("screen_features"):
+                    c["screen_features"] = {**c["screen_features"], **(screen_checks or {})}
+                merged.append(c)
             out.append(dict(record, candidates=merged))
     return out
 
@@ -336,9 +346,21 @@ def _has_free_space(features: dict | None) -> bool:
     return bool(features) and all(name in features for name in FREE_SPACE_FEATURES)
 
 
+def _free_space_models(records: list[dict], quiet: bool = False) -> tuple[LogisticModel, LogisticModel]:
+    """The verdict and the screen over CHECK_FEATURES + FREE_SPACE_FEATURES, on the refined
+    candidates and the screened priors of records whose clouds both have a viewpoint."""
+    names = CHECK_FEATURES + FREE_SPACE_FEATURES
+    verdict, _ = _logistic([c for r in records for c in r["candidates"] if _has_free_space(c["features"])],
+                           "features", names=names, quiet=quiet)
+    screen, _ = _logistic([c for r in records for c in r["candidates"] if _has_free_space(c.get("screen_features"))],
+                          "screen_features", names=names, quiet=quiet)
+    return verdict, screen
+
+
 def _out_of_fold_selection(records: list[dict], calibration: Calibration, folds: int = 10) -> dict:
-    """Selected RR of the search with the free-space verdict refitted without each tenth of the
-    pairs and replayed on it (pairs it was not fitted on), beside the calibration's own."""
+    """Selected RR of the search with the free-space verdict and screen refitted without each
+    tenth of the pairs and replayed on it (pairs they were not fitted on), beside the
+    calibration's own models."""
     import dataclasses
 
     order = np.random.default_rng(0).permutation(len(records))
@@ -348,36 +370,37 @@ def _out_of_fold_selection(records: list[dict], calibration: Calibration, folds:
     for fold in range(folds):
         held = [records[i] for i in order[fold::folds]]
         train = [records[i] for i in order if i not in set(order[fold::folds])]
-        rows = [c for r in train for c in r["candidates"] if _has_free_space(c["features"])]
-        verdict, _ = _logistic(rows, "features", names=CHECK_FEATURES + FREE_SPACE_FEATURES, quiet=True)
-        trial = dataclasses.replace(calibration, verdict_free_space=verdict)
+        verdict, screen = _free_space_models(train, quiet=True)
+        trial = dataclasses.replace(calibration, verdict_free_space=verdict, screen_free_space=screen)
         selected += replay(held, trial, *policy)[0]["selected_rr"] * len(held)
-        without += replay(held, dataclasses.replace(calibration, verdict_free_space=None), *policy)[0]["selected_rr"] * len(held)
+        plain = dataclasses.replace(calibration, verdict_free_space=None, screen_free_space=None)
+        without += replay(held, plain, *policy)[0]["selected_rr"] * len(held)
     return {"selected_rr_out_of_fold": selected / len(records), "selected_rr_without": without / len(records)}
 
 
 def fit_free_space(args) -> None:
     """Adds the free-space models to a fitted calibration: the verdict over CHECK_FEATURES +
     FREE_SPACE_FEATURES on every refined validation candidate whose clouds both have a viewpoint
-    (so the search picks and stops by it there), and the flag over the same features on the
+    (so the search picks and stops by it there), the screen over the same on every screened prior
+    (so it orders the rotations by it), and the flag over the same features on the
     results that search returns, with its own threshold (out of fold, as `fit` does). The
     screen, the accept threshold and the models without free space stay as they were, for
     candidates without viewpoints."""
     import dataclasses
 
     calibration = dataclasses.replace(Calibration.load(Path(args.calibration)), verdict_free_space=None,
-                                      flag_free_space=None)
+                                      screen_free_space=None, flag_free_space=None)
     runtime = Runtime.load(args.bundle)
     records = _with_free_space(_records(args.records), runtime, Path(args.cache) if args.cache else None)
     rows = [c for r in records for c in r["candidates"] if _has_free_space(c["features"])]
     refined = sum(1 for r in records for c in r["candidates"] if c["features"])
     print(f"{len(rows)} of {refined} refined candidates have both viewpoints")
     names = CHECK_FEATURES + FREE_SPACE_FEATURES
-    verdict, _ = _logistic(rows, "features", names=names)
+    verdict, screen = _free_space_models(records)
     search = calibration.search
     policy = (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold)
     before, _ = replay(records, calibration, *policy)
-    judged = dataclasses.replace(calibration, verdict_free_space=verdict)
+    judged = dataclasses.replace(calibration, verdict_free_space=verdict, screen_free_space=screen)
     after, returned = replay(records, judged, *policy)
     print(f"search on the records, in sample: {json.dumps(before)}\n  with the free-space verdict: {json.dumps(after)}")
     held_out = _out_of_fold_selection(records, calibration)

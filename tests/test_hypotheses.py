@@ -193,6 +193,10 @@ def test_calibration_round_trips_and_refuses_bad_files(tmp_path):
     assert judged.candidate_score(features) == both.candidate_score(features) and both.uses_free_space
     assert judged.candidate_score(clean) > 0.8 > judged.candidate_score(violated)
     assert Calibration.from_dict(json.loads(json.dumps(judged.to_dict()))) == judged
+    screened = dataclasses.replace(judged, screen_free_space=free_verdict)
+    assert screened.screen_score(features) == calibration.screen.probability(features)
+    assert screened.screen_score(clean) == free_verdict.probability(clean)
+    assert Calibration.from_dict(json.loads(json.dumps(screened.to_dict()))) == screened
     with pytest.raises(CalibrationError, match="unknown verification features"):
         LogisticModel(("magic",), (0.0,), (1.0,), (1.0,), 0.0)
     broken = calibration.to_dict()
@@ -226,10 +230,11 @@ def test_a_bundle_with_a_calibration_verifies_it_and_gives_a_verdict(tiny, tmp_p
         Runtime.load(bundle)
 
 
-def test_a_free_space_verdict_scores_every_refined_candidate_by_its_checks(tiny, tmp_path):
-    """With a free-space verdict in the calibration, the search computes each refined candidate's
-    free-space checks in the caller's (unturned) frames, turned hypotheses included, and ranks by
-    that verdict; the returned result's quality carries the checks it was judged by."""
+def test_free_space_models_score_every_candidate_and_prior_by_its_checks(tiny, tmp_path):
+    """With a free-space verdict and screen in the calibration, the search computes the free-space
+    checks of each screened prior and refined candidate in the caller's (unturned) frames,
+    turned hypotheses included, and orders and ranks by those models; the returned result's
+    quality carries the checks it was judged by."""
     import shutil
 
     from conftest import REPO_ROOT
@@ -240,7 +245,9 @@ def test_a_free_space_verdict_scores_every_refined_candidate_by_its_checks(tiny,
                                  (0.0,) * (len(CHECK_FEATURES) - 1) + (1.0, -20.0, 0.0, 0.0, 0.0), 0.0)
     bundle = tmp_path / "calibrated"
     shutil.copytree(tiny.dir, bundle)
-    (bundle / "calibration.json").write_text(json.dumps(_calibration(verdict_free_space=free_verdict).to_dict()))
+    free_screen = dataclasses.replace(free_verdict, bias=-1.0)
+    calibration = _calibration(verdict_free_space=free_verdict, screen_free_space=free_screen)
+    (bundle / "calibration.json").write_text(json.dumps(calibration.to_dict()))
     manifest = load_manifest(bundle)
     files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
     write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
@@ -258,6 +265,9 @@ def test_a_free_space_verdict_scores_every_refined_candidate_by_its_checks(tiny,
         expected = encoded_free_space(src_e, tgt_e, transform_to_model_units(candidate.chain.transform,
                                                                             src_e.frame, tgt_e.frame))
         assert {k: candidate.features[k] for k in FREE_SPACE_FEATURES} == pytest.approx(expected)
+        if candidate.rotation_index:  # screened first, by the free-space screen
+            assert set(FREE_SPACE_FEATURES) <= set(candidate.screen_features)
+            assert candidate.screen_score == pytest.approx(free_screen.probability(candidate.screen_features))
     assert result.search.best.score == max(c.score for c in refined)
     assert set(FREE_SPACE_FEATURES) <= set(result.quality)
 

@@ -170,14 +170,14 @@ def search_hypotheses(
         return HypothesisSearch(tuple(candidates), 0, hypotheses > 1, timings)
 
     start = time.perf_counter()
-    screen = None if calibration is None else calibration.screen
     screened = []
     for index, rotation in enumerate(rotation_hypotheses(hypotheses)[1:], start=1):
         turned = rotate_encoded_cloud(networks, src, rotation, fine_stage)
         base_chain = run_chain(networks, config, turned, tgt, (), "base")
-        screen_features, _ = _verify(turned, tgt, base_chain, config, None)
+        screen_features, _ = _verify(turned, tgt, base_chain, config, calibration, src)
         inliers = int(base_chain.steps[0].num_inliers or 0)
-        screen_score = float(inliers) if screen is None else screen.probability(screen_features)
+        screen_score = None if calibration is None else calibration.screen_score(screen_features)
+        screen_score = float(inliers) if screen_score is None else screen_score
         screened.append((screen_score, index, turned, base_chain, screen_features))
     screened.sort(key=lambda item: (-item[0], item[1]))
     timings["screen_s"] = time.perf_counter() - start

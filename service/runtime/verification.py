@@ -276,7 +276,7 @@ class LogisticModel:
 class Calibration:
     """verdict: P(right) of a refined candidate, which picks among candidates and ends the search;
     verdict_free_space: the same with the free-space checks among its features, used instead for
-    candidates whose clouds both have a viewpoint; screen: P(a screened prior refines to a right answer), which orders the rotations to refine
+    candidates whose clouds both have a viewpoint (so is screen_free_space for screen); screen: P(a screened prior refines to a right answer), which orders the rotations to refine
     (None: by the base head's inliers); flag: P(right) of the result the search returns, the
     `confidence` callers see (fitted on returned results only, so it is calibrated for them; None:
     the verdict's); flag_free_space: the same with the free-space checks among its features, used
@@ -294,6 +294,7 @@ class Calibration:
     accept_threshold: float
     screen: LogisticModel | None = None
     verdict_free_space: LogisticModel | None = None
+    screen_free_space: LogisticModel | None = None
     flag: LogisticModel | None = None
     flag_free_space: LogisticModel | None = None
     registered_threshold_free_space: float = 1.0
@@ -305,12 +306,19 @@ class Calibration:
     @property
     def uses_free_space(self) -> bool:
         """Whether a search should compute the free-space checks of its candidates."""
-        return self.verdict_free_space is not None or self.flag_free_space is not None
+        return any(m is not None for m in (self.verdict_free_space, self.screen_free_space, self.flag_free_space))
 
     def candidate_score(self, features: dict[str, float]) -> float:
         if self.verdict_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES):
             return self.verdict_free_space.probability(features)
         return self.verdict.probability(features)
+
+    def screen_score(self, features: dict[str, float]) -> float | None:
+        """P(a screened prior refines to a right answer), by screen_free_space where the features
+        have the free-space checks; None without a screening model."""
+        if self.screen_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES):
+            return self.screen_free_space.probability(features)
+        return None if self.screen is None else self.screen.probability(features)
 
     def _uses_free_space(self, features: dict[str, float]) -> bool:
         return self.flag_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES)
@@ -333,6 +341,7 @@ class Calibration:
         return {"format": self.format, "verdict": self.verdict.to_dict(),
                 "screen": None if self.screen is None else self.screen.to_dict(),
                 "verdict_free_space": None if self.verdict_free_space is None else self.verdict_free_space.to_dict(),
+                "screen_free_space": None if self.screen_free_space is None else self.screen_free_space.to_dict(),
                 "flag": None if self.flag is None else self.flag.to_dict(),
                 "flag_free_space": None if self.flag_free_space is None else self.flag_free_space.to_dict(),
                 "registered_threshold_free_space": self.registered_threshold_free_space,
@@ -354,6 +363,8 @@ class Calibration:
                 screen=LogisticModel.from_dict(data["screen"]) if data.get("screen") else None,
                 verdict_free_space=(LogisticModel.from_dict(data["verdict_free_space"])
                                     if data.get("verdict_free_space") else None),
+                screen_free_space=(LogisticModel.from_dict(data["screen_free_space"])
+                                   if data.get("screen_free_space") else None),
                 flag=LogisticModel.from_dict(data["flag"]) if data.get("flag") else None,
                 flag_free_space=(LogisticModel.from_dict(data["flag_free_space"])
                                  if data.get("flag_free_space") else None),
