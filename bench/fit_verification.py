@@ -146,12 +146,18 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
             returned)
 
 
+def scene_of(pair_id: str) -> str:
+    """The synthetic scene a pair's id names ("val-s1102-0011_09_03" -> "val-s1102-0011"): pairs
+    of one scene share its rooms, so out-of-fold estimates hold whole scenes out."""
+    return pair_id.rsplit("_", 2)[0]
+
+
 def _logistic(rows: list[dict], key: str, cross_validate: bool = False, names: tuple[str, ...] = CHECK_FEATURES,
-              quiet: bool = False) -> tuple[LogisticModel, np.ndarray | None]:
+              quiet: bool = False, groups: list[str] | None = None) -> tuple[LogisticModel, np.ndarray | None]:
     """A logistic model of rows' labels over their `key` features `names`; with cross_validate,
     also the 10-fold out-of-fold probabilities of the rows (to choose a threshold on unseen rows)."""
     from sklearn.linear_model import LogisticRegression
-    from sklearn.model_selection import StratifiedKFold, cross_val_predict
+    from sklearn.model_selection import GroupKFold, StratifiedKFold, cross_val_predict
 
     features = np.array([[c[key][name] for name in names] for c in rows])
     labels = np.array([c["label"] for c in rows], dtype=int)
@@ -164,8 +170,10 @@ def _logistic(rows: list[dict], key: str, cross_validate: bool = False, names: t
               + ", ".join(f"{n} {w:+.2f}" for n, w in zip(names, model.coef_[0], strict=True)))
     held_out = None
     if cross_validate:
+        folds = (StratifiedKFold(10, shuffle=True, random_state=0) if groups is None
+                 else list(GroupKFold(10).split(standardised, labels, groups)))
         held_out = cross_val_predict(LogisticRegression(C=1.0, max_iter=1000), standardised, labels,
-                                     cv=StratifiedKFold(10, shuffle=True, random_state=0), method="predict_proba")[:, 1]
+                                     cv=folds, method="predict_proba")[:, 1]
     model = LogisticModel(names, tuple(mean), tuple(scale), tuple(model.coef_[0]), float(model.intercept_[0]))
     return model, held_out
 
@@ -359,17 +367,19 @@ def _free_space_models(records: list[dict], quiet: bool = False) -> tuple[Logist
 
 def _out_of_fold_selection(records: list[dict], calibration: Calibration, folds: int = 10) -> dict:
     """Selected RR of the search with the free-space verdict and screen refitted without each
-    tenth of the pairs and replayed on it (pairs they were not fitted on), beside the
+    tenth of the scenes and replayed on their pairs (scenes they were not fitted on), beside the
     calibration's own models."""
     import dataclasses
 
-    order = np.random.default_rng(0).permutation(len(records))
+    scenes = sorted({(r["set"], scene_of(r["id"])) for r in records})
+    fold_of = {scene: i % folds for i, scene in
+               enumerate(scenes[j] for j in np.random.default_rng(0).permutation(len(scenes)))}
     search = calibration.search
     policy = (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold)
     selected = without = 0
     for fold in range(folds):
-        held = [records[i] for i in order[fold::folds]]
-        train = [records[i] for i in order if i not in set(order[fold::folds])]
+        held = [r for r in records if fold_of[(r["set"], scene_of(r["id"]))] == fold]
+        train = [r for r in records if fold_of[(r["set"], scene_of(r["id"]))] != fold]
         verdict, screen = _free_space_models(train, quiet=True)
         trial = dataclasses.replace(calibration, verdict_free_space=verdict, screen_free_space=screen)
         selected += replay(held, trial, *policy)[0]["selected_rr"] * len(held)
@@ -404,18 +414,22 @@ def fit_free_space(args) -> None:
     after, returned = replay(records, judged, *policy)
     print(f"search on the records, in sample: {json.dumps(before)}\n  with the free-space verdict: {json.dumps(after)}")
     held_out = _out_of_fold_selection(records, calibration)
-    print(f"  out of fold (10 folds by pair): {json.dumps(held_out)}")
-    flag_rows = [{"features": c["features"], "label": bool(c["label"])} for c in returned]
+    print(f"  out of fold (10 folds by scene): {json.dumps(held_out)}")
+    flag_rows = [{"features": c["features"], "label": bool(c["label"]), "scene": scene_of(r["id"])}
+                 for r, c in zip(records, returned, strict=True)]
     with_views = [r for r in flag_rows if _has_free_space(r["features"])]
-    flag, flag_held = _logistic(with_views, "features", cross_validate=True, names=names)
+    # its threshold from probabilities of scenes held out whole (10 folds): rows of a scene the
+    # model was fitted on promise more precision than new scenes give
+    scenes = [r["scene"] for r in with_views]
+    flag, flag_held = _logistic(with_views, "features", cross_validate=True, names=names, groups=scenes)
     right = np.array([r["label"] for r in with_views])
     threshold = registered_threshold(flag_held, right)
     chosen = flag_held >= threshold
     precision, recall = float(right[chosen].mean()), float(chosen[right].mean())
-    _, plain_held = _logistic(with_views, "features", cross_validate=True)
+    _, plain_held = _logistic(with_views, "features", cross_validate=True, groups=scenes)
     plain_threshold = registered_threshold(plain_held, right)
     print(f"free-space flag on {len(with_views)} of {len(flag_rows)} returned results: threshold {threshold:.3f}, "
-          f"out-of-fold precision {precision:.3f}, recall {recall:.3f} (without the free-space checks on the same "
+          f"out-of-fold (by scene) precision {precision:.3f}, recall {recall:.3f} (without the free-space checks on the same "
           f"rows: recall {(plain_held >= plain_threshold)[right].mean():.3f} at {plain_threshold:.3f})")
     provenance = {**calibration.provenance, "free_space": {
         "fitted_on": sorted({r["set"] for r in records}), "verdict_rows": len(rows), "flag_rows": len(with_views),

@@ -30,6 +30,7 @@ import numpy as np
 from amr.evaluation.methods import DEFAULT_VOXEL
 from amr.geometry import grid_subsample, registration_rmse
 from amr.io.pairsets import load_pair_set
+from amr.runtime.verification import FREE_SPACE_FEATURES
 
 
 def _merge(paths: list[Path]) -> dict[tuple, dict]:
@@ -50,9 +51,10 @@ def _reflag(rows: list[dict], calibration) -> None:
         search = info.get("hypotheses")
         if calibration is None or not search:
             continue
-        features = search["candidates"][search["chosen"]]["features"]
-        info["confidence"] = calibration.confidence(features)
-        info["registered"] = info["confidence"] >= calibration.registered_threshold
+        features = dict(search["candidates"][search["chosen"]]["features"])
+        # the free-space checks of the result, where the run's runtime computed them (its quality)
+        features.update({k: info[k] for k in FREE_SPACE_FEATURES if info.get(k) is not None})
+        info["confidence"], info["registered"] = calibration.registered(features)
 
 
 def report(group: dict) -> dict:
