@@ -354,14 +354,90 @@ def _has_free_space(features: dict | None) -> bool:
     return bool(features) and all(name in features for name in FREE_SPACE_FEATURES)
 
 
-def _free_space_models(records: list[dict], quiet: bool = False) -> tuple[LogisticModel, LogisticModel]:
-    """The verdict and the screen over CHECK_FEATURES + FREE_SPACE_FEATURES, on the refined
-    candidates and the screened priors of records whose clouds both have a viewpoint."""
-    names = CHECK_FEATURES + FREE_SPACE_FEATURES
-    verdict, _ = _logistic([c for r in records for c in r["candidates"] if _has_free_space(c["features"])],
-                           "features", names=names, quiet=quiet)
-    screen, _ = _logistic([c for r in records for c in r["candidates"] if _has_free_space(c.get("screen_features"))],
-                          "screen_features", names=names, quiet=quiet)
+def _stacked_inputs(base: LogisticModel, features: dict) -> list[float]:
+    """The stacked model's inputs: the base model's logit, the two violation shares, and each
+    moved cloud's share that falls where the other sensor saw a surface but finds none of the
+    other's points near (seen - overlap: in view, unmatched)."""
+    logit = base.bias + sum(w * (features[n] - m) / sc for n, m, sc, w in
+                            zip(base.features, base.mean, base.scale, base.weights, strict=True))
+    return [logit, features["free_space_src"], features["free_space_tgt"],
+            features["seen_src"] - features["overlap_src"], features["seen_tgt"] - features["overlap_tgt"]]
+
+
+def _fit_stacked(inputs: np.ndarray, labels: np.ndarray, penalty: float = 1.0) -> np.ndarray:
+    """(bias, a, b1..b4) of P = sigmoid(bias + a * base logit + b . free-space inputs), by
+    L2-penalised logistic loss with a >= 0 and every b <= 0: free space only takes evidence away
+    (a candidate far from everything violates nothing and must not gain by it)."""
+    from scipy.optimize import minimize
+
+    spread = np.maximum(inputs[:, 1:].std(axis=0), 1e-6)
+    x = np.c_[np.ones(len(inputs)), inputs[:, :1], inputs[:, 1:] / spread]
+    sign = np.where(labels, 1.0, -1.0)
+
+    def loss(w):
+        z = sign * (x @ w)
+        value = np.logaddexp(0.0, -z).sum() + 0.5 * penalty * np.sum(w[2:] ** 2)
+        grad = -(x * (sign * (1.0 - 1.0 / (1.0 + np.exp(-z))))[:, None]).sum(axis=0)
+        grad[2:] += penalty * w[2:]
+        return value, grad
+
+    bounds = [(None, None), (0.0, None)] + [(None, 0.0)] * (x.shape[1] - 2)
+    w = minimize(loss, np.r_[0.0, 1.0, np.zeros(x.shape[1] - 2)], jac=True, method="L-BFGS-B", bounds=bounds).x
+    return np.r_[w[:2], w[2:] / spread]
+
+
+def _stacked_model(base: LogisticModel, coefficients: np.ndarray) -> LogisticModel:
+    """The stacked model as one LogisticModel over base.features + FREE_SPACE_FEATURES (raw
+    coefficients: mean 0, scale 1), which the runtime evaluates as any other."""
+    bias, a, free_src, free_tgt, unmatched_src, unmatched_tgt = coefficients
+    raw = {n: 0.0 for n in base.features + FREE_SPACE_FEATURES}
+    constant = bias + a * base.bias
+    for n, m, sc, w in zip(base.features, base.mean, base.scale, base.weights, strict=True):
+        raw[n] += a * w / sc
+        constant -= a * w * m / sc
+    raw["free_space_src"] += free_src
+    raw["free_space_tgt"] += free_tgt
+    raw["seen_src"] += unmatched_src
+    raw["overlap_src"] -= unmatched_src
+    raw["seen_tgt"] += unmatched_tgt
+    raw["overlap_tgt"] -= unmatched_tgt
+    names = tuple(raw)
+    return LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names), tuple(float(raw[n]) for n in names),
+                         float(constant))
+
+
+def _stacked(base: LogisticModel, rows: list[dict], key: str, quiet: bool = False,
+             groups: list[str] | None = None) -> tuple[LogisticModel, np.ndarray | None]:
+    """The base model stacked with the free-space checks (see _fit_stacked) on rows' `key`
+    features; with groups, also the out-of-fold probabilities of the rows, whole groups held out."""
+    from sklearn.model_selection import GroupKFold
+
+    inputs = np.array([_stacked_inputs(base, r[key]) for r in rows])
+    labels = np.array([bool(r["label"]) for r in rows])
+    coefficients = _fit_stacked(inputs, labels)
+    model = _stacked_model(base, coefficients)
+    assert abs(model.probability(rows[0][key]) - 1.0 / (1.0 + np.exp(-(coefficients[0] + inputs[0] @ coefficients[1:])))) < 1e-6
+    if not quiet:
+        print(f"{key}: {len(rows)} rows stacked: {coefficients[1]:+.3f} x the base logit, free space "
+              + ", ".join(f"{n} {c:+.2f}" for n, c in zip(("src", "tgt", "unmatched_src", "unmatched_tgt"), coefficients[2:],
+                                                           strict=True)) + f", bias {coefficients[0]:+.2f}")
+    held_out = None
+    if groups is not None:
+        held_out = np.zeros(len(rows))
+        for train, test in GroupKFold(10).split(inputs, labels, groups):
+            c = _fit_stacked(inputs[train], labels[train])
+            held_out[test] = 1.0 / (1.0 + np.exp(-(c[0] + inputs[test] @ c[1:])))
+    return model, held_out
+
+
+def _free_space_models(records: list[dict], calibration: Calibration, quiet: bool = False
+                       ) -> tuple[LogisticModel, LogisticModel]:
+    """The verdict and the screen stacked with the free-space checks, on the refined candidates
+    and the screened priors of records whose clouds both have a viewpoint."""
+    verdict, _ = _stacked(calibration.verdict, [c for r in records for c in r["candidates"]
+                                                if _has_free_space(c["features"])], "features", quiet=quiet)
+    screen, _ = _stacked(calibration.screen, [c for r in records for c in r["candidates"]
+                                              if _has_free_space(c.get("screen_features"))], "screen_features", quiet=quiet)
     return verdict, screen
 
 
@@ -380,7 +456,7 @@ def _out_of_fold_selection(records: list[dict], calibration: Calibration, folds:
     for fold in range(folds):
         held = [r for r in records if fold_of[(r["set"], scene_of(r["id"]))] == fold]
         train = [r for r in records if fold_of[(r["set"], scene_of(r["id"]))] != fold]
-        verdict, screen = _free_space_models(train, quiet=True)
+        verdict, screen = _free_space_models(train, calibration, quiet=True)
         trial = dataclasses.replace(calibration, verdict_free_space=verdict, screen_free_space=screen)
         selected += replay(held, trial, *policy)[0]["selected_rr"] * len(held)
         plain = dataclasses.replace(calibration, verdict_free_space=None, screen_free_space=None)
@@ -405,8 +481,7 @@ def fit_free_space(args) -> None:
     rows = [c for r in records for c in r["candidates"] if _has_free_space(c["features"])]
     refined = sum(1 for r in records for c in r["candidates"] if c["features"])
     print(f"{len(rows)} of {refined} refined candidates have both viewpoints")
-    names = CHECK_FEATURES + FREE_SPACE_FEATURES
-    verdict, screen = _free_space_models(records)
+    verdict, screen = _free_space_models(records, calibration)
     search = calibration.search
     policy = (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold)
     before, _ = replay(records, calibration, *policy)
@@ -421,7 +496,7 @@ def fit_free_space(args) -> None:
     # its threshold from probabilities of scenes held out whole (10 folds): rows of a scene the
     # model was fitted on promise more precision than new scenes give
     scenes = [r["scene"] for r in with_views]
-    flag, flag_held = _logistic(with_views, "features", cross_validate=True, names=names, groups=scenes)
+    flag, flag_held = _stacked(calibration.flag or calibration.verdict, with_views, "features", groups=scenes)
     right = np.array([r["label"] for r in with_views])
     threshold = registered_threshold(flag_held, right)
     chosen = flag_held >= threshold
