@@ -305,3 +305,36 @@ def test_hypotheses_option_is_checked():
         RegistrationOptions(hypotheses=25)
     with pytest.raises(OptionsError, match="not both"):
         RegistrationOptions(voxel_size=0.01, unit_scale=1.0)
+
+
+def test_the_stacked_free_space_model_only_takes_evidence_away(rng):
+    """bench/fit_verification.py's stacked verdict: fitted on rows whose label depends on the base
+    logit and on the violation share, it weighs them the right way round, never rewards a
+    candidate for violating nothing or for lying outside the other's view, and the one
+    LogisticModel it writes computes exactly the stacked formula."""
+    import sys
+
+    from conftest import REPO_ROOT
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    base = _calibration().verdict  # its logit is feature_agreement
+    rows = []
+    for _ in range(3000):
+        features = {name: float(rng.uniform(0.0, 1.0)) for name in CHECK_FEATURES + FREE_SPACE_FEATURES}
+        features["feature_agreement"] = float(rng.normal(0.0, 2.0))
+        # right when the base says so and little lies in the other's free space; the seen
+        # share is noise here, so its fitted weight must come out at zero, never positive
+        z = 2.0 * features["feature_agreement"] - 8.0 * features["free_space_src"] + 2.0
+        rows.append({"features": features, "label": bool(rng.uniform() < 1.0 / (1.0 + np.exp(-z)))})
+    model, held_out = fv._stacked(base, rows, "features", quiet=True, groups=[str(i % 30) for i in range(len(rows))])
+    weights = dict(zip(model.features, model.weights, strict=True))
+    assert weights["feature_agreement"] > 0 and weights["free_space_src"] < -4.0
+    assert weights["seen_src"] <= 0 and weights["seen_tgt"] <= 0 and weights["free_space_tgt"] <= 0
+    inputs = np.array(fv._stacked_inputs(base, rows[0]["features"]))
+    coefficients = fv._fit_stacked(np.array([fv._stacked_inputs(base, r["features"]) for r in rows]),
+                                   np.array([r["label"] for r in rows]))
+    assert model.probability(rows[0]["features"]) == pytest.approx(
+        1.0 / (1.0 + np.exp(-(coefficients[0] + inputs @ coefficients[1:]))), abs=1e-9)
+    assert held_out.shape == (len(rows),) and np.all((held_out > 0) & (held_out < 1))
