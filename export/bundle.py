@@ -271,6 +271,8 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
                      f" {fs.get('flag_rows', fs.get('rows', '?'))} returned validation results (out of fold: precision"
                      f" {fs.get('registered_precision', float('nan')):.3f}, recall"
                      f" {fs.get('registered_recall', float('nan')):.3f})")
+        if isinstance(fs.get("flag"), str):
+            text += f"; a free-space flag was measured and {fs['flag']}"
         lines.append(text + ". Other clouds keep the models without them.")
     if c.scale_range is not None:
         r = c.scale_range
