@@ -113,6 +113,12 @@ def _records(paths: list[str]) -> list[dict]:
     return [json.loads(line) for path in paths for line in Path(path).read_text().splitlines() if line.strip()]
 
 
+def search_policy(calibration: Calibration) -> tuple[int, int, float]:
+    """(hypotheses, refine_top, accept) the runtime's search runs with under this calibration."""
+    search = calibration.search
+    return search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold
+
+
 def replay(records: list[dict], calibration: Calibration, hypotheses: int, refine_top: int,
            accept: float | None) -> tuple[dict, list[dict]]:
     """Replays the runtime's search policy on exhaustive records: (summary, the returned candidate
@@ -443,25 +449,21 @@ def _free_space_models(records: list[dict], calibration: Calibration, quiet: boo
 
 def _out_of_fold_selection(records: list[dict], calibration: Calibration, folds: int = 10) -> dict:
     """Selected RR of the search with the free-space verdict and screen refitted without each
-    tenth of the scenes and replayed on their pairs (scenes they were not fitted on), beside the
-    calibration's own models."""
+    tenth of the scenes and replayed on their pairs (scenes they were not fitted on)."""
     import dataclasses
 
     scenes = sorted({(r["set"], scene_of(r["id"])) for r in records})
     fold_of = {scene: i % folds for i, scene in
                enumerate(scenes[j] for j in np.random.default_rng(0).permutation(len(scenes)))}
-    search = calibration.search
-    policy = (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold)
-    selected = without = 0
+    policy = search_policy(calibration)
+    selected = 0
     for fold in range(folds):
         held = [r for r in records if fold_of[(r["set"], scene_of(r["id"]))] == fold]
         train = [r for r in records if fold_of[(r["set"], scene_of(r["id"]))] != fold]
         verdict, screen = _free_space_models(train, calibration, quiet=True)
         trial = dataclasses.replace(calibration, verdict_free_space=verdict, screen_free_space=screen)
         selected += replay(held, trial, *policy)[0]["selected_rr"] * len(held)
-        plain = dataclasses.replace(calibration, verdict_free_space=None, screen_free_space=None)
-        without += replay(held, plain, *policy)[0]["selected_rr"] * len(held)
-    return {"selected_rr_out_of_fold": selected / len(records), "selected_rr_without": without / len(records)}
+    return selected / len(records)
 
 
 def fit_free_space(args) -> None:
@@ -482,13 +484,13 @@ def fit_free_space(args) -> None:
     refined = sum(1 for r in records for c in r["candidates"] if c["features"])
     print(f"{len(rows)} of {refined} refined candidates have both viewpoints")
     verdict, screen = _free_space_models(records, calibration)
-    search = calibration.search
-    policy = (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold)
-    before, _ = replay(records, calibration, *policy)
+    policy = search_policy(calibration)
+    before, _ = replay(records, calibration, *policy)  # the models without free space: not fitted here
     judged = dataclasses.replace(calibration, verdict_free_space=verdict, screen_free_space=screen)
     after, returned = replay(records, judged, *policy)
     print(f"search on the records, in sample: {json.dumps(before)}\n  with the free-space verdict: {json.dumps(after)}")
-    held_out = _out_of_fold_selection(records, calibration)
+    held_out = {"selected_rr_out_of_fold": _out_of_fold_selection(records, calibration),
+                "selected_rr_without": before["selected_rr"]}
     print(f"  out of fold (10 folds by scene): {json.dumps(held_out)}")
     flag_rows = [{"features": c["features"], "label": bool(c["label"]), "scene": scene_of(r["id"])}
                  for r, c in zip(records, returned, strict=True)]
@@ -529,9 +531,7 @@ def replay_report(args) -> None:
         truths.update({(folder, p.id): p.T_target_source for p in load_pair_set(folder).pairs})
     for path in args.calibration:
         calibration = Calibration.load(Path(path))
-        search = calibration.search
-        summary, returned = replay(records, calibration, search.get("hypotheses", 12), search.get("refine_top", 2),
-                                   calibration.accept_threshold)
+        summary, returned = replay(records, calibration, *search_policy(calibration))
         right = np.array([c["label"] for c in returned])
         flagged = np.array([calibration.registered(c["features"])[1] for c in returned])
         far = sum(1 for r, c, f in zip(records, returned, flagged, strict=True)

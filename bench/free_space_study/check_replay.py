@@ -19,9 +19,7 @@ from amr.runtime.verification import Calibration  # noqa: E402
 calibration = Calibration.load(Path(sys.argv[1]))
 run = json.loads(Path(sys.argv[2]).read_text())
 records = fv._with_free_space(fv._records(sys.argv[4:]), Runtime.load("models/indoor"), Path(sys.argv[3]))
-search = calibration.search
-_, returned = fv.replay(records, calibration, search.get("hypotheses", 12), search.get("refine_top", 2),
-                        calibration.accept_threshold)
+_, returned = fv.replay(records, calibration, *fv.search_policy(calibration))
 chosen = {r["id"]: c for r, c in zip(records, returned, strict=True)}
 primary = run["summary"]["primary"]
 same = differ = right_run = right_replay = 0

@@ -22,9 +22,7 @@ calibration = Calibration.load(Path(sys.argv[1] if len(sys.argv) > 1 else "runs/
 records = fv._with_free_space(fv._records(sorted(glob.glob("runs/s13/test_xl_?.jsonl"))), Runtime.load("models/indoor"),
                               Path("runs/s13/fs_cache_test.jsonl"))
 truth = {p.id: p.T_target_source for p in load_pair_set("data/benchmarks/synth-lomatch-xl/test").pairs}
-search = calibration.search
-_, returned = fv.replay(records, calibration, search.get("hypotheses", 12), search.get("refine_top", 2),
-                        calibration.accept_threshold)
+_, returned = fv.replay(records, calibration, *fv.search_policy(calibration))
 right = []
 for record, candidate in zip(records, returned, strict=True):
     f = candidate["features"]
