@@ -78,6 +78,10 @@ def collect(args) -> None:
     pair_set = load_pair_set(args.pairs)
     part, parts = (int(x) for x in args.part.split("/"))
     pairs = [p for i, p in enumerate(pair_set.pairs) if i % parts == part]
+    if args.ids:  # [[set, id], ...]: e.g. only the pairs a calibration searches past the first chain
+        wanted = {pair_id for folder, pair_id in json.loads(Path(args.ids).read_text())
+                  if Path(folder).resolve() == Path(args.pairs).resolve()}
+        pairs = [p for p in pairs if p.id in wanted]
     out = Path(args.out)
     done = set()
     if out.is_file():
@@ -90,7 +94,7 @@ def collect(args) -> None:
             sampled = grid_subsample(src, voxel)
             start = time.perf_counter()
             result = runtime.register(src, tgt, RegistrationOptions(voxel_size=voxel, hypotheses=args.hypotheses),
-                                      exhaustive=True)
+                                      exhaustive=not args.policy, alternatives=args.alternatives)
             elapsed = time.perf_counter() - start
             candidates = result.search.summary()["candidates"]
             for candidate in candidates:
@@ -101,28 +105,44 @@ def collect(args) -> None:
                         candidate[key.replace("transform", "rmse")] = rmse
                         candidate[key.replace("transform", "label")] = label
             record = {"id": pair.id, "set": str(args.pairs), "criterion": args.criterion,
-                      "overlap": pair.overlap, "time_s": elapsed,
+                      "overlap": pair.overlap, "time_s": elapsed, "exhaustive": not args.policy,
+                      "chosen": result.search.chosen,
                       "timings": result.timings, "candidates": candidates}
             f.write(json.dumps(record) + "\n")
             f.flush()
-            print(f"{pair.id}: {sum(c['label'] for c in candidates)}/{len(candidates)} right, "
-                  f"first {'ok' if candidates[0]['label'] else 'wrong'}, {elapsed:.1f} s", flush=True)
+            print(f"{pair.id}: {sum(c.get('label', False) for c in candidates)}/{len(candidates)} right, "
+                  f"first {'ok' if candidates[0]['label'] else 'wrong'}, "
+                  f"returned {'ok' if candidates[result.search.chosen]['label'] else 'wrong'}, {elapsed:.1f} s",
+                  flush=True)
 
 
 def _records(paths: list[str]) -> list[dict]:
-    return [json.loads(line) for path in paths for line in Path(path).read_text().splitlines() if line.strip()]
+    """The records of `collect` runs; a pair recorded again in a later file (collected with more
+    candidates) replaces its earlier record."""
+    records = {}
+    for path in paths:
+        for line in Path(path).read_text().splitlines():
+            if line.strip():
+                record = json.loads(line)
+                records[(record["set"], record["id"])] = record
+    return list(records.values())
 
 
-def search_policy(calibration: Calibration) -> tuple[int, int, float]:
-    """(hypotheses, refine_top, accept) the runtime's search runs with under this calibration."""
+def search_policy(calibration: Calibration) -> tuple[int, int, float, int]:
+    """(hypotheses, refine_top, accept, alternatives) the runtime's search runs with under this
+    calibration."""
     search = calibration.search
-    return search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold
+    return (search.get("hypotheses", 12), search.get("refine_top", 2), calibration.accept_threshold,
+            search.get("alternatives", 0))
 
 
 def replay(records: list[dict], calibration: Calibration, hypotheses: int, refine_top: int,
-           accept: float | None) -> tuple[dict, list[dict]]:
+           accept: float | None, alternatives: int = 0) -> tuple[dict, list[dict]]:
     """Replays the runtime's search policy on exhaustive records: (summary, the returned candidate
-    of each pair)."""
+    of each pair). Candidates beyond `hypotheses` rotations or `alternatives` runners-up (records
+    collected with more) are left out, as the runtime would not have made them. Records of
+    `collect --policy` runs replay too, with the calibration they ran under (their oracle is then
+    a lower bound: only what the runtime refined is labelled)."""
     successes = oracle = chains = screens = 0
     returned = []
     for record in records:
@@ -130,13 +150,13 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
         first = candidates[0]
         pool = [first]
         if hypotheses > 1 and not (accept is not None and calibration.candidate_score(first["features"]) >= accept):
-            screened = [c for c in candidates[1:] if c["rotation_index"] < hypotheses]
+            screened = [c for c in candidates[1:] if _made(c, hypotheses, alternatives)]
             screens += len(screened)
             def screen_key(c: dict) -> tuple:
                 score = calibration.screen_score(c["screen_features"])
                 return -(c["screen_inliers"] or 0) if score is None else -score, c["rotation_index"]
 
-            screened.sort(key=screen_key)
+            screened.sort(key=lambda c: (*screen_key(c), c.get("alternative", 0)))
             for candidate in screened[:refine_top]:
                 pool.append(candidate)
                 if accept is not None and calibration.candidate_score(candidate["features"]) >= accept:
@@ -145,11 +165,16 @@ def replay(records: list[dict], calibration: Calibration, hypotheses: int, refin
         chosen = max(pool, key=lambda c: (calibration.candidate_score(c["features"]), c["num_inliers"]))
         successes += chosen["label"]
         returned.append(chosen)
-        oracle += any(c["label"] for c in candidates if c["rotation_index"] < hypotheses)
+        oracle += any(c.get("label", False) for c in candidates if _made(c, hypotheses, alternatives))
     n = len(records)
-    return ({"hypotheses": hypotheses, "refine_top": refine_top, "accept": accept, "selected_rr": successes / n,
-             "oracle_rr": oracle / n, "chains_per_pair": chains / n, "screens_per_pair": screens / n, "pairs": n},
+    return ({"hypotheses": hypotheses, "refine_top": refine_top, "accept": accept, "alternatives": alternatives,
+             "selected_rr": successes / n, "oracle_rr": oracle / n, "chains_per_pair": chains / n,
+             "screens_per_pair": screens / n, "pairs": n},
             returned)
+
+
+def _made(candidate: dict, hypotheses: int, alternatives: int) -> bool:
+    return candidate["rotation_index"] < hypotheses and candidate.get("alternative", 0) <= alternatives
 
 
 def scene_of(pair_id: str) -> str:
@@ -337,7 +362,8 @@ def _with_free_space(records: list[dict], runtime: Runtime, cache: Path | None) 
     with open(cache, "a") if cache is not None else open(os.devnull, "w") as f:
         for record in records:
             key = (record["set"], record["id"])
-            if key not in done or "screen_checks" not in done[key]:
+            if (key not in done or "screen_checks" not in done[key]
+                    or len(done[key]["checks"]) != len(record["candidates"])):  # recollected with more
                 checks = {name: [None if c[f"{kind}transform"] is None else
                                  free_space.features(record["set"], record["id"], c[f"{kind}transform"], voxel_size=voxel)
                                  for c in record["candidates"]] for name, kind in (("checks", ""), ("screen_checks", "screen_"))}
@@ -518,6 +544,60 @@ def fit_free_space(args) -> None:
     print(f"wrote {args.out}")
 
 
+def fit_screen(args) -> None:
+    """Refits the screening models (the plain one and the free-space one stacked on it) on every
+    screened prior of the records, base-LGR runners-up included, and sets the search's
+    `alternatives` and `refine_top`: the verdict, the flag and the accept threshold stay as they
+    were, so the pairs the first chain settles are settled as before. Prints the search replayed
+    with each setting, the screens refitted without each tenth of the scenes (10 folds by scene)
+    and replayed on their pairs, beside the oracle of the candidates that setting makes."""
+    import dataclasses
+
+    calibration = Calibration.load(Path(args.calibration))
+    runtime = Runtime.load(args.bundle)
+    records = _with_free_space(_records(args.records), runtime, Path(args.cache) if args.cache else None)
+
+    def screens(rows: list[dict]) -> dict:
+        priors = [c for r in rows for c in r["candidates"] if c.get("screen_features")]
+        screen, _ = _logistic(priors, "screen_features", quiet=True)
+        stacked, _ = _stacked(screen, [c for c in priors if _has_free_space(c["screen_features"])],
+                              "screen_features", quiet=True)
+        return {"screen": screen, "screen_free_space": stacked}
+
+    scenes = sorted({(r["set"], scene_of(r["id"])) for r in records})
+    fold_of = {scene: i % 10 for i, scene in
+               enumerate(scenes[j] for j in np.random.default_rng(0).permutation(len(scenes)))}
+    fold_models = [screens([r for r in records if fold_of[(r["set"], scene_of(r["id"]))] != k]) for k in range(10)]
+    hypotheses, _, accept, _ = search_policy(calibration)
+    for alternatives in args.try_alternatives:
+        for refine_top in args.try_refine_top:
+            shipped, _ = replay(records, calibration, hypotheses, refine_top, accept, alternatives)
+            selected = chains = 0
+            for k in range(10):
+                held = [r for r in records if fold_of[(r["set"], scene_of(r["id"]))] == k]
+                trial = dataclasses.replace(calibration, **fold_models[k])
+                summary, _ = replay(held, trial, hypotheses, refine_top, accept, alternatives)
+                selected += summary["selected_rr"] * len(held)
+                chains += summary["chains_per_pair"] * len(held)
+            print(json.dumps({"alternatives": alternatives, "refine_top": refine_top,
+                              "selected_rr_out_of_fold": round(selected / len(records), 4),
+                              "chains_per_pair_out_of_fold": round(chains / len(records), 3),
+                              "selected_rr_with_the_given_screens": round(shipped["selected_rr"], 4),
+                              "oracle_rr": round(shipped["oracle_rr"], 4), "pairs": len(records)}), flush=True)
+    if args.out is None:
+        return
+    fitted = dataclasses.replace(calibration, **screens(records),
+                                 search={**calibration.search, "alternatives": args.alternatives,
+                                         "refine_top": args.refine_top})
+    summary, _ = replay(records, fitted, *search_policy(fitted))
+    fitted = dataclasses.replace(fitted, provenance={**fitted.provenance, "screen": {
+        "fitted_on": sorted({r["set"] for r in records}), "pairs": len(records),
+        "screened_priors": sum(1 for r in records for c in r["candidates"] if c.get("screen_features")),
+        "date": time.strftime("%Y-%m-%d"), "search_replay": summary}})
+    write_atomically(Path(args.out), (json.dumps(fitted.to_dict(), indent=1) + "\n").encode())
+    print(f"in sample {json.dumps(summary)}\nwrote {args.out}")
+
+
 def replay_report(args) -> None:
     """What the search achieves on exhaustive records of (test) pairs, replayed with calibrations
     fitted elsewhere: the single chain (the first candidate), the selected result, the oracle (any
@@ -597,7 +677,14 @@ def main() -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--hypotheses", type=int, default=12)
+    p.add_argument("--alternatives", type=int, default=None,
+                   help="base-LGR runners-up screened (and, exhaustive, refined) beside each frame's winner "
+                        "(default: the bundle calibration's search)")
     p.add_argument("--part", default="0/1", help="K/N: every N-th pair from the K-th, to split a run")
+    p.add_argument("--ids", help="a JSON list of [pair set, pair id]: only those pairs of --pairs")
+    p.add_argument("--policy", action="store_true",
+                   help="run the bundle's search as it is (not exhaustive): the records hold what the runtime "
+                        "refined and returned, and `replay` of them with its calibration returns the same")
     p.add_argument("--criterion", choices=("rmse", "kitti"), default="rmse",
                    help="a candidate's label: 3DMatch's RMSE rule (default) or KITTI's RRE < 5 deg, RTE < 2 m")
     p.set_defaults(func=collect)
@@ -619,6 +706,17 @@ def main() -> None:
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--out", required=True)
     p.set_defaults(func=fit_free_space)
+    p = sub.add_parser("fit-screen", help="refit the screens on records with runners-up; set alternatives, refine_top")
+    p.add_argument("--calibration", required=True)
+    p.add_argument("--records", nargs="+", required=True, help="later files' pairs replace earlier files' records")
+    p.add_argument("--cache", help="as fit-free-space's")
+    p.add_argument("--bundle", default="models/indoor")
+    p.add_argument("--try-alternatives", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--try-refine-top", type=int, nargs="+", default=[2, 3, 4])
+    p.add_argument("--alternatives", type=int, default=2)
+    p.add_argument("--refine-top", type=int, default=2)
+    p.add_argument("--out", help="write the refitted calibration here (else only the table)")
+    p.set_defaults(func=fit_screen)
     p = sub.add_parser("replay", help="the search replayed on exhaustive records with fitted calibrations")
     p.add_argument("--calibration", nargs="+", required=True)
     p.add_argument("--records", nargs="+", required=True)

@@ -211,3 +211,27 @@ def test_anchors_take_points_within_the_radius_and_not_beyond():
     src_mask, tgt_mask = compute_anchors(src, tgt, src_patches, tgt_patches, np.eye(4), radius)
     assert src_mask.tolist() == [True, False, False]
     assert tgt_mask.tolist() == [True, False, False]
+
+
+def test_lgr_keeps_distinct_runners_up_in_order_of_support(rng):
+    # A symmetric scene in miniature: most patches agree on a wrong pose, fewer on the right
+    # one, a few on a third; the runners-up are the other two poses, each once, best first.
+    poses = [random_transform(rng, 180, 2.0) for _ in range(3)]
+    groups = [make_patch_correspondences(rng, pose, count, 8, 0.0)[0] for pose, count in zip(poses, (30, 20, 10), strict=True)]
+    offsets = np.cumsum([0] + [len(np.unique(g.patch_ids)) for g in groups[:-1]])
+    merged = Correspondences(np.concatenate([g.src_points for g in groups]),
+                             np.concatenate([g.tgt_points for g in groups]),
+                             np.concatenate([g.scores for g in groups]),
+                             np.concatenate([g.patch_ids + o for g, o in zip(groups, offsets, strict=True)]))
+    config = LGRConfig(acceptance_radius=0.05)
+    plain = local_to_global_registration(merged, config)
+    result = local_to_global_registration(merged, config, alternatives=3)
+    assert plain.alternatives == ()
+    assert np.array_equal(result.transform, plain.transform)  # the winner is not touched
+    assert relative_rotation_error(result.transform, poses[0]) < 0.5
+    assert len(result.alternatives) == 2  # only two other poses exist: no near-duplicate of one
+    for alternative, pose, patches in zip(result.alternatives, poses[1:], (20, 10), strict=True):
+        assert relative_rotation_error(alternative.transform, pose) < 0.5
+        assert relative_translation_error(alternative.transform, pose) < 0.01
+        assert alternative.num_inliers == pytest.approx(patches * 8, abs=4)
+        assert alternative.inlier_ratio == pytest.approx(alternative.num_inliers / len(merged))

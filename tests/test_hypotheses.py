@@ -155,6 +155,46 @@ def test_exhaustive_search_refines_every_hypothesis_and_the_default_refines_few(
     assert len(one.search.candidates) == 1
 
 
+def test_runners_up_are_screened_in_every_frame_and_refined_like_the_winners(runtime, tiny):
+    """alternatives=2: each frame's base LGR gives up to two distinct runners-up, the first
+    chain's own included; each is screened at its own transform (its own inliers), and refining
+    one resumes it with the step models like a frame's winner. Without them the search is the
+    one it was, bit for bit."""
+    from amr.geometry import rotation_error_deg
+
+    pair = tiny.pair_set.pairs[0]
+    src, tgt = pair.load_source(), pair.load_target()
+    options = RegistrationOptions(hypotheses=4, voxel_size=0.025)
+    plain = runtime.register(src, tgt, options, exhaustive=True)
+    again = runtime.register(src, tgt, options, exhaustive=True, alternatives=0)
+    assert [c.chain.transform.tolist() for c in again.search.candidates] == \
+        [c.chain.transform.tolist() for c in plain.search.candidates]
+    wide = runtime.register(src, tgt, options, exhaustive=True, alternatives=2)
+    runners = [c for c in wide.search.candidates if c.alternative]
+    assert {c.rotation_index for c in runners} <= {0, 1, 2, 3} and 0 in {c.rotation_index for c in runners}
+    assert all(c.alternative in (1, 2) for c in runners)
+    assert len(wide.search.candidates) == len(plain.search.candidates) + len(runners)
+    # the first chain and each frame's winner are what they were without runners-up
+    winners = {c.rotation_index: c for c in wide.search.candidates if not c.alternative}
+    for c in plain.search.candidates:
+        assert np.array_equal(winners[c.rotation_index].chain.transform, c.chain.transform)
+    for frame in {c.rotation_index for c in runners}:
+        poses = [winners[frame].screen_transform if frame else wide.search.candidates[0].chain.steps[0].transform]
+        poses += [c.screen_transform for c in sorted(runners, key=lambda c: c.alternative) if c.rotation_index == frame]
+        for i, a in enumerate(poses):  # distinct from the winner and from each other
+            for b in poses[i + 1:]:
+                assert (rotation_error_deg(a[:3, :3], b[:3, :3]) > 10.0
+                        or np.linalg.norm(a[:3, 3] - b[:3, 3]) > 0.5)  # data = model units at 2.5 cm
+    for c in runners:
+        assert c.chain is not None and c.chain.steps[0].model == 0
+        assert np.array_equal(c.chain.steps[0].transform, c.screen_transform)
+        assert c.chain.steps[0].num_inliers == c.screen_inliers
+        assert len(c.chain.steps) > 1 and all(s.model for s in c.chain.steps[1:])
+    assert wide.search.summary()["candidates"][-1]["alternative"] in (0, 1, 2)
+    one = runtime.register(src, tgt, RegistrationOptions(hypotheses=1, voxel_size=0.025), alternatives=2)
+    assert len(one.search.candidates) == 1  # a single chain screens nothing
+
+
 def _calibration(**changes) -> Calibration:
     model = LogisticModel(CHECK_FEATURES, (0.0,) * len(CHECK_FEATURES), (1.0,) * len(CHECK_FEATURES),
                           (0.0,) * (len(CHECK_FEATURES) - 1) + (1.0,), 0.0)
@@ -338,3 +378,31 @@ def test_the_stacked_free_space_model_only_takes_evidence_away(rng):
     assert model.probability(rows[0]["features"]) == pytest.approx(
         1.0 / (1.0 + np.exp(-(coefficients[0] + inputs @ coefficients[1:]))), abs=1e-9)
     assert held_out.shape == (len(rows),) and np.all((held_out > 0) & (held_out < 1))
+
+
+def test_the_replay_makes_only_the_candidates_the_policy_would_make():
+    """bench/fit_verification.py's replay on exhaustive records: a runner-up (alternative 1) or a
+    rotation beyond `hypotheses` is neither screened, refined nor counted in the oracle unless
+    the policy makes it; with alternatives=1 the right runner-up is screened first and chosen."""
+    import sys
+
+    from conftest import REPO_ROOT
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    calibration = _calibration()  # verdict and screen: sigmoid(feature_agreement); accept 0.9
+
+    def candidate(rotation, alternative, agreement, label):
+        features = {name: 0.0 for name in CHECK_FEATURES} | {"feature_agreement": agreement}
+        return {"rotation_index": rotation, "alternative": alternative, "features": features,
+                "screen_features": features, "screen_inliers": 10, "num_inliers": 10, "label": label}
+
+    record = {"candidates": [candidate(0, 0, 0.0, False), candidate(1, 0, 0.5, False),
+                             candidate(1, 1, 1.5, True), candidate(5, 0, 3.0, True)]}
+    plain, (chosen,) = fv.replay([record], calibration, 4, 2, 0.9, alternatives=0)
+    assert plain["oracle_rr"] == 0.0 and plain["screens_per_pair"] == 1 and not chosen["label"]
+    wide, (chosen,) = fv.replay([record], calibration, 4, 2, 0.9, alternatives=1)
+    assert wide["oracle_rr"] == 1.0 and wide["screens_per_pair"] == 2 and wide["chains_per_pair"] == 3
+    assert chosen["alternative"] == 1 and chosen["label"]
+    assert fv.search_policy(dataclasses.replace(calibration, search={"alternatives": 2}))[3] == 2

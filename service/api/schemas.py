@@ -184,6 +184,8 @@ class LevellingReport(BaseModel):
 
 class CandidateReport(BaseModel):
     rotation_index: int = Field(description="the source frame's turn (0: none)")
+    alternative: int = Field(0, description="0: the base head's best pose in that frame; k: its k-th distinct "
+                                            "runner-up (screened when the bundle's search asks for them)")
     screen_inliers: int | None = Field(description="the base head's inliers in that frame (None: not screened)")
     refined: bool
     num_inliers: int
@@ -199,6 +201,7 @@ class HypothesesReport(BaseModel):
     refined: int
     chosen: int = Field(description="index into candidates of the result returned")
     chosen_rotation_index: int
+    chosen_alternative: int = Field(0, description="the returned candidate's `alternative`")
     stopped_after_first: bool = Field(description="the first chain was confidently right, nothing else ran")
     candidates: list[CandidateReport]
 

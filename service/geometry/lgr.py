@@ -2,7 +2,10 @@
 
 Each patch pair proposes a transform from its own fine correspondences; the
 hypothesis with the most inliers over all correspondences wins and is then
-refined by re-solving on its inliers.
+refined by re-solving on its inliers. On request the runners-up are kept too:
+the next best hypotheses, refined the same way, that differ from the winner and
+from each other (at low overlap the right pose is often the second or third
+distinct one, behind a symmetric wall or corner).
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .kabsch import weighted_kabsch_batch
-from .transforms import apply
+from .transforms import apply, rotation_error_deg
 
 
 @dataclass(frozen=True)
@@ -50,15 +53,37 @@ class Correspondences:
         return len(self.scores)
 
 
+# Runners-up count as distinct from the winner and from each other beyond either bound (model
+# units: metres at the 2.5 cm reference voxel): closer ones refine to the same pose.
+ALTERNATIVE_MIN_ROTATION_DEG = 10.0
+ALTERNATIVE_MIN_TRANSLATION = 0.5
+# Hypotheses examined (by raw inlier count) when looking for runners-up.
+ALTERNATIVE_SEARCH_LIMIT = 64
+# A hypothesis that shares more than this share of its inliers with a kept pose is that pose
+# again (refining re-solves on those inliers) and is passed over without refining.
+ALTERNATIVE_MAX_SHARED = 0.5
+
+
+@dataclass(frozen=True)
+class Alternative:
+    """A runner-up hypothesis: transform (4, 4) refined, with its inliers over all correspondences."""
+
+    transform: np.ndarray
+    num_inliers: int
+    inlier_ratio: float
+
+
 @dataclass(frozen=True)
 class LGRResult:
     """transform: (4, 4) source into target; num_inliers / inlier_ratio over all
-    correspondences under it; num_hypotheses tried."""
+    correspondences under it; num_hypotheses tried; alternatives: the distinct runners-up
+    asked for, best first (fewer when the hypotheses hold fewer distinct poses)."""
 
     transform: np.ndarray
     num_inliers: int
     inlier_ratio: float
     num_hypotheses: int
+    alternatives: tuple[Alternative, ...] = ()
 
 
 def extract_patch_correspondences(
@@ -117,16 +142,24 @@ def _group_by_patch(correspondences: Correspondences, min_count: int):
     return src[valid], tgt[valid], weights[valid]
 
 
-def count_inliers(
+def inlier_masks(
     transforms: np.ndarray, src_points: np.ndarray, tgt_points: np.ndarray, radius: float
 ) -> np.ndarray:
-    """Inlier counts (H,) of transforms (H, 4, 4) over correspondences (C, 3) -> (C, 3).
+    """(H, C) bool: which correspondences (C, 3) -> (C, 3) each of transforms (H, 4, 4) maps
+    within radius.
 
     A batched matmul and squared distances: about 10x faster than an einsum over (h, i, j, c)
     and a norm, and this runs for every hypothesis of every chain step."""
     moved = np.matmul(src_points[None], np.swapaxes(transforms[:, :3, :3], 1, 2)) + transforms[:, None, :3, 3]
     offsets = moved - tgt_points[None]
-    return (np.einsum("hci,hci->hc", offsets, offsets) < radius * radius).sum(axis=1)
+    return np.einsum("hci,hci->hc", offsets, offsets) < radius * radius
+
+
+def count_inliers(
+    transforms: np.ndarray, src_points: np.ndarray, tgt_points: np.ndarray, radius: float
+) -> np.ndarray:
+    """Inlier counts (H,) of transforms (H, 4, 4) over correspondences (C, 3) -> (C, 3)."""
+    return inlier_masks(transforms, src_points, tgt_points, radius).sum(axis=1)
 
 
 def refine_transform(
@@ -148,12 +181,46 @@ def refine_transform(
     return transform
 
 
+def _distinct(transform: np.ndarray, kept: list[np.ndarray]) -> bool:
+    return all(float(rotation_error_deg(transform[:3, :3], other[:3, :3])) > ALTERNATIVE_MIN_ROTATION_DEG
+               or float(np.linalg.norm(transform[:3, 3] - other[:3, 3])) > ALTERNATIVE_MIN_TRANSLATION
+               for other in kept)
+
+
+def _alternatives(hypotheses: np.ndarray, inlier_counts: np.ndarray, best: np.ndarray,
+                  correspondences: Correspondences, config: LGRConfig, count: int) -> tuple[Alternative, ...]:
+    """Up to `count` runners-up: hypotheses in order of raw inliers, each refined, kept when
+    distinct from the refined winner `best` and from those kept before it. A hypothesis whose
+    inliers are mostly a kept pose's is passed over unrefined: on a well-matched pair most
+    hypotheses are the winner's, and refining each of them cost 3-7x the LGR itself."""
+    src, tgt, radius = correspondences.src_points, correspondences.tgt_points, config.acceptance_radius
+    order = np.argsort(-inlier_counts, kind="stable")[1:ALTERNATIVE_SEARCH_LIMIT]
+    masks = inlier_masks(hypotheses[order], src, tgt, radius)
+    kept, kept_masks, out = [best], [inlier_masks(best[None], src, tgt, radius)[0]], []
+    for index, mask in zip(order, masks, strict=True):
+        if len(out) == count:
+            break
+        inliers = int(mask.sum())
+        if inliers == 0 or any((mask & other).sum() > ALTERNATIVE_MAX_SHARED * inliers for other in kept_masks):
+            continue
+        refined = refine_transform(hypotheses[int(index)], correspondences, config)
+        if _distinct(refined, kept):
+            refined_mask = inlier_masks(refined[None], src, tgt, radius)[0]
+            kept.append(refined)
+            kept_masks.append(refined_mask)
+            num_inliers = int(refined_mask.sum())
+            out.append(Alternative(refined, num_inliers, num_inliers / max(len(correspondences), 1)))
+    return tuple(out)
+
+
 def local_to_global_registration(
-    correspondences: Correspondences, config: LGRConfig = LGRConfig(), chunk_size: int = 64
+    correspondences: Correspondences, config: LGRConfig = LGRConfig(), chunk_size: int = 64,
+    alternatives: int = 0,
 ) -> LGRResult | None:
     """Best transform from patch-wise hypotheses, refined; None when no patch pair has enough matches.
 
-    chunk_size bounds the (hypotheses x correspondences) residual matrix in memory.
+    chunk_size bounds the (hypotheses x correspondences) residual matrix in memory;
+    alternatives: how many distinct runners-up to keep as well (0: none, the winner's cost alone).
     """
     grouped = _group_by_patch(correspondences, config.min_correspondences)
     if grouped is None:
@@ -169,4 +236,7 @@ def local_to_global_registration(
     best = hypotheses[int(np.argmax(inlier_counts))]
     refined = refine_transform(best, correspondences, config)
     num_inliers = int(count_inliers(refined[None], src, tgt, config.acceptance_radius)[0])
-    return LGRResult(refined, num_inliers, num_inliers / max(len(correspondences), 1), len(hypotheses))
+    runners_up = (_alternatives(hypotheses, inlier_counts, refined, correspondences, config, alternatives)
+                  if alternatives > 0 else ())
+    return LGRResult(refined, num_inliers, num_inliers / max(len(correspondences), 1), len(hypotheses),
+                     runners_up)

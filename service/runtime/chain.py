@@ -165,6 +165,9 @@ class StepResult:
     model: the step model that ran (None for a prior not made by a network).
     src_anchor_points, tgt_anchor_points: (A_s, 3), (A_t, 3) the anchor superpoints the step read,
     each in its own cloud's data frame (None at step 0); for display, not in to_dict().
+    alternatives: the LGR's distinct runners-up when the chain asked for them (a base step
+    screening rotations), each (transform (4, 4) data units, num_inliers, inlier_ratio); not in
+    to_dict() (the hypothesis search reports the ones it verified).
     """
 
     step: int
@@ -181,6 +184,7 @@ class StepResult:
     failure: str | None = None
     src_anchor_points: np.ndarray | None = field(default=None, repr=False, compare=False)
     tgt_anchor_points: np.ndarray | None = field(default=None, repr=False, compare=False)
+    alternatives: tuple[tuple[np.ndarray, int, float], ...] = field(default=(), repr=False, compare=False)
 
     def to_dict(self) -> dict:
         return {
@@ -279,25 +283,27 @@ def step_anchors(config: ChainConfig, src: EncodedCloud, tgt: EncodedCloud,
 
 def match_and_register(networks: StepNetworks, config: ChainConfig, step_model: int, src: EncodedCloud,
                        tgt: EncodedCloud, src_anchor_mask: np.ndarray | None,
-                       tgt_anchor_mask: np.ndarray | None) -> StepOutput:
-    """The step model's matching under the given anchor masks (None for the base), then LGR."""
+                       tgt_anchor_mask: np.ndarray | None, alternatives: int = 0) -> StepOutput:
+    """The step model's matching under the given anchor masks (None for the base), then LGR
+    (keeping `alternatives` distinct runners-up)."""
     matches = networks.match(step_model, src, tgt, src_anchor_mask, tgt_anchor_mask)
     correspondences = extract_patch_correspondences(
         matches.score_matrices, matches.src_patch_points, matches.tgt_patch_points,
         matches.src_patch_masks, matches.tgt_patch_masks, config.lgr,
     )
-    result = local_to_global_registration(correspondences, config.lgr)
+    result = local_to_global_registration(correspondences, config.lgr, alternatives=alternatives)
     return StepOutput(result, correspondences, matches, src_anchor_mask, tgt_anchor_mask)
 
 
 def register_step(networks: StepNetworks, config: ChainConfig, step_model: int, src: EncodedCloud,
-                  tgt: EncodedCloud, prior_model: np.ndarray | None) -> StepOutput:
+                  tgt: EncodedCloud, prior_model: np.ndarray | None, alternatives: int = 0) -> StepOutput:
     """One network step: anchors from prior_model (4, 4, model units; None for the base model,
-    which reads no anchors), the step model's matching, then LGR."""
+    which reads no anchors), the step model's matching, then LGR (with `alternatives` runners-up)."""
     src_anchor_mask = tgt_anchor_mask = None
     if prior_model is not None:
         src_anchor_mask, tgt_anchor_mask = step_anchors(config, src, tgt, prior_model)
-    return match_and_register(networks, config, step_model, src, tgt, src_anchor_mask, tgt_anchor_mask)
+    return match_and_register(networks, config, step_model, src, tgt, src_anchor_mask, tgt_anchor_mask,
+                              alternatives)
 
 
 def _network_step_result(step: int, step_model: int, output: StepOutput, current: np.ndarray,
@@ -316,6 +322,9 @@ def _network_step_result(step: int, step_model: int, output: StepOutput, current
         failure=None if result else "no patch pair had enough fine correspondences",
         src_anchor_points=_anchor_points(src, output.src_anchor_mask),
         tgt_anchor_points=_anchor_points(tgt, output.tgt_anchor_mask),
+        alternatives=() if result is None else tuple(
+            (transform_to_data_units(a.transform, src.frame, tgt.frame), a.num_inliers, a.inlier_ratio)
+            for a in result.alternatives),
     )
 
 
@@ -334,6 +343,7 @@ def run_chain(
     schedule: Sequence[int],
     prior: str | np.ndarray = "base",
     resume: ChainResult | None = None,
+    alternatives: int = 0,
 ) -> ChainResult:
     """Runs X_0 = prior, then the step models of `schedule` in order, on two encoded clouds.
 
@@ -343,6 +353,7 @@ def run_chain(
         guess or a classical estimate).
     resume: a chain already run on these two clouds (a prior screened alone); its steps are
         kept and the schedule runs after them, so its prior is not computed twice.
+    alternatives: distinct LGR runners-up the base prior keeps (its StepResult.alternatives).
     A step whose LGR finds no hypothesis keeps the previous estimate and says so.
     """
     start = time.perf_counter()
@@ -351,7 +362,7 @@ def run_chain(
         steps.extend(resume.steps)
         current = transform_to_model_units(resume.transform, src.frame, tgt.frame)
     elif isinstance(prior, str) and prior == "base":
-        output = register_step(networks, config, 0, src, tgt, None)
+        output = register_step(networks, config, 0, src, tgt, None, alternatives)
         current = output.result.transform if output.result is not None else np.eye(4)
         steps.append(_network_step_result(0, 0, output, current, src, tgt, start))
     else:

@@ -9,8 +9,10 @@ The search:
    calibration is confident in is returned at once, so easy pairs cost what they cost before;
 2. otherwise encodes the source under each further rotation of a well-spread set (only the
    backbone runs again; the target is encoded once, the structure codes are shared), screens
-   each with the base head alone and verifies its estimate; the calibration's screening model
-   ranks them (without one: by the base head's LGR inliers);
+   each with the base head alone and verifies its estimate, and, when asked, the base LGR's
+   distinct runners-up in every frame too (the first chain's included: at low overlap the
+   right pose is often the second or third distinct hypothesis, behind a symmetric wall); the
+   calibration's screening model ranks them all (without one: by the base head's LGR inliers);
 3. refines the best `refine_top` of them with the K-step chain, verifies each, and stops as soon
    as one is confidently right;
 4. returns the candidate with the highest score (without a calibration: the most inliers).
@@ -18,6 +20,7 @@ The search:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -71,7 +74,8 @@ def rotation_hypotheses(count: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Candidate:
-    """One hypothesis. rotation_index: the source's frame turn (0: none); screen_inliers,
+    """One hypothesis. rotation_index: the source's frame turn (0: none); alternative: 0 for the
+    base LGR's winner in that frame, k for its k-th distinct runner-up; screen_inliers,
     screen_transform, screen_features, screen_score: the base head's estimate in that frame and its
     verification (None for the first candidate, which is not screened); chain: the refined chain
     (None when screened only); features, score: its verification and the calibration's candidate
@@ -85,6 +89,7 @@ class Candidate:
     score: float | None
     screen_features: dict[str, float] | None = None
     screen_score: float | None = None
+    alternative: int = 0
 
     @property
     def num_inliers(self) -> int:
@@ -94,7 +99,8 @@ class Candidate:
 
     def to_dict(self) -> dict:
         return {
-            "rotation_index": self.rotation_index, "screen_inliers": self.screen_inliers,
+            "rotation_index": self.rotation_index, "alternative": self.alternative,
+            "screen_inliers": self.screen_inliers,
             "refined": self.chain is not None, "num_inliers": self.num_inliers,
             "score": self.score, "features": self.features,
             "transform": None if self.chain is None else self.chain.transform.tolist(),
@@ -119,7 +125,8 @@ class HypothesisSearch:
     def summary(self) -> dict:
         refined = sum(c.chain is not None for c in self.candidates)
         return {"tried": len(self.candidates), "refined": refined, "chosen": self.chosen,
-                "chosen_rotation_index": self.best.rotation_index, "stopped_after_first": self.stopped_early,
+                "chosen_rotation_index": self.best.rotation_index, "chosen_alternative": self.best.alternative,
+                "stopped_after_first": self.stopped_early,
                 "candidates": [c.to_dict() for c in self.candidates]}
 
 
@@ -135,6 +142,16 @@ def _verify(src: EncodedCloud, tgt: EncodedCloud, chain: ChainResult, config: Ch
         features.update(encoded_free_space(unturned_src, tgt, transform_to_model_units(
             chain.transform, unturned_src.frame, tgt.frame)) or {})
     return features, None if calibration is None else calibration.candidate_score(features)
+
+
+def _runner_up_chains(chain: ChainResult) -> list[ChainResult]:
+    """A screened chain's base runners-up as chains of their own (the base step with the
+    runner-up's transform and inliers), so that refining one resumes it like the winner."""
+    base = chain.steps[0]
+    return [ChainResult(transform, (dataclasses.replace(base, transform=transform, num_inliers=inliers,
+                                                        inlier_ratio=ratio, alternatives=()),),
+                        float("nan"), False, {})  # the overlap of a prior is never read
+            for transform, inliers, ratio in base.alternatives]
 
 
 def _rank_key(candidate: Candidate) -> tuple[float, int]:
@@ -154,13 +171,16 @@ def search_hypotheses(
     calibration: Calibration | None,
     fine_stage: int,
     exhaustive: bool = False,
+    alternatives: int = 0,
 ) -> HypothesisSearch:
     """See the module docstring. hypotheses: rotations tried, the unturned frame included (1:
-    today's single chain); refine_top: screened rotations refined with the chain; exhaustive:
-    never stop early and refine every screened rotation (for measuring the oracle)."""
+    today's single chain); refine_top: screened priors refined with the chain; exhaustive:
+    never stop early and refine every screened prior (for measuring the oracle); alternatives:
+    distinct base-LGR runners-up screened beside each frame's winner (0: the winners alone)."""
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    first_chain = run_chain(networks, config, src, tgt, schedule, prior)
+    alternatives = alternatives if hypotheses > 1 else 0
+    first_chain = run_chain(networks, config, src, tgt, schedule, prior, alternatives=alternatives)
     features, score = _verify(src, tgt, first_chain, config, calibration, src)
     candidates = [Candidate(0, None, None, first_chain, features, score)]
     timings["first_s"] = time.perf_counter() - start
@@ -171,29 +191,37 @@ def search_hypotheses(
 
     start = time.perf_counter()
     screened = []
-    for index, rotation in enumerate(rotation_hypotheses(hypotheses)[1:], start=1):
-        turned = rotate_encoded_cloud(networks, src, rotation, fine_stage)
-        base_chain = run_chain(networks, config, turned, tgt, (), "base")
+
+    def screen(index: int, alternative: int, turned: EncodedCloud, base_chain: ChainResult) -> None:
         screen_features, _ = _verify(turned, tgt, base_chain, config, calibration, src)
         inliers = int(base_chain.steps[0].num_inliers or 0)
         screen_score = None if calibration is None else calibration.screen_score(screen_features)
         screen_score = float(inliers) if screen_score is None else screen_score
-        screened.append((screen_score, index, turned, base_chain, screen_features))
-    screened.sort(key=lambda item: (-item[0], item[1]))
+        screened.append((screen_score, index, alternative, turned, base_chain, screen_features))
+
+    if first_chain.steps[0].model == 0:  # the first chain's own prior came from the base head
+        for rank, runner_up in enumerate(_runner_up_chains(first_chain), start=1):
+            screen(0, rank, src, runner_up)
+    for index, rotation in enumerate(rotation_hypotheses(hypotheses)[1:], start=1):
+        turned = rotate_encoded_cloud(networks, src, rotation, fine_stage)
+        base_chain = run_chain(networks, config, turned, tgt, (), "base", alternatives=alternatives)
+        for rank, chain in enumerate([base_chain, *_runner_up_chains(base_chain)]):
+            screen(index, rank, turned, chain)
+    screened.sort(key=lambda item: (-item[0], item[1], item[2]))
     timings["screen_s"] = time.perf_counter() - start
 
     start = time.perf_counter()
     stopped = False
-    for rank, (screen_score, index, turned, base_chain, screen_features) in enumerate(screened):
+    for rank, (screen_score, index, alternative, turned, base_chain, screen_features) in enumerate(screened):
         screen_inliers = int(base_chain.steps[0].num_inliers or 0)
         if rank >= (len(screened) if exhaustive else refine_top) or stopped:
             candidates.append(Candidate(index, screen_inliers, base_chain.transform, None, None, None,
-                                        screen_features, screen_score))
+                                        screen_features, screen_score, alternative))
             continue
         chain = run_chain(networks, config, turned, tgt, schedule, resume=base_chain)
         features, score = _verify(turned, tgt, chain, config, calibration, src)
         candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, score,
-                                    screen_features, screen_score))
+                                    screen_features, screen_score, alternative))
         stopped = accept is not None and score >= accept
     timings["refine_s"] = time.perf_counter() - start
 

@@ -171,20 +171,25 @@ class Runtime:
     def register_encoded(self, src: EncodedCloud, tgt: EncodedCloud, options: RegistrationOptions,
                          src_points: np.ndarray | None = None, tgt_points: np.ndarray | None = None,
                          timings: dict[str, float] | None = None, scale: ScaleChoice | None = None,
-                         exhaustive: bool = False) -> RegistrationResult:
+                         exhaustive: bool = False, alternatives: int | None = None) -> RegistrationResult:
         """Runs the hypothesis search and its chains on two encoded clouds (refinement needs the
-        raw points too). exhaustive: refine every hypothesis (measuring the oracle; slow)."""
+        raw points too). exhaustive: refine every hypothesis (measuring the oracle; slow);
+        alternatives: base-LGR runners-up screened per frame (None: the calibration's search)."""
         manifest = self.manifest
         schedule = self.check_options(options)
         prior: str | np.ndarray = "base"
         if options.init is not None:
             prior = options.init_matrix  # validated rigid by RegistrationOptions
         hypotheses = self.default_hypotheses() if options.hypotheses is None else int(options.hypotheses)
-        refine_top = 2 if self.calibration is None else int(self.calibration.search.get("refine_top", 2))
+        search_settings = {} if self.calibration is None else self.calibration.search
+        refine_top = int(search_settings.get("refine_top", 2))
+        if alternatives is None:
+            alternatives = int(search_settings.get("alternatives", 0))
         start = time.perf_counter()
         try:
             search = search_hypotheses(self.networks, manifest.chain, src, tgt, schedule, prior, hypotheses,
-                                       refine_top, self.calibration, manifest.preprocess.fine_stage, exhaustive)
+                                       refine_top, self.calibration, manifest.preprocess.fine_stage, exhaustive,
+                                       alternatives)
         except np.linalg.LinAlgError as exc:  # an SVD or solve that the clouds' geometry defeats
             raise RegistrationError(f"these clouds cannot be registered ({exc}); check their units "
                                     "(voxel_size or unit_scale) and extent") from exc
@@ -241,8 +246,10 @@ class Runtime:
         return src, tgt, dataclasses.replace(scale, superpoints=(len(src.points_c), len(tgt.points_c)))
 
     def register(self, src_points: np.ndarray, tgt_points: np.ndarray,
-                 options: RegistrationOptions | None = None, exhaustive: bool = False) -> RegistrationResult:
-        """Registers source (N, 3) onto target (M, 3), both in the caller's units."""
+                 options: RegistrationOptions | None = None, exhaustive: bool = False,
+                 alternatives: int | None = None) -> RegistrationResult:
+        """Registers source (N, 3) onto target (M, 3), both in the caller's units (exhaustive,
+        alternatives: see `register_encoded`; for measurements)."""
         start = time.perf_counter()
         options = options or RegistrationOptions()
         self.check_options(options)  # before any work: a refused option costs nothing
@@ -250,7 +257,8 @@ class Runtime:
         tgt_points = self.check_cloud(tgt_points, "target")
         src, tgt, scale = self.encode_pair(src_points, tgt_points, options)
         timings = {"encode_s": time.perf_counter() - start}
-        result = self.register_encoded(src, tgt, options, src_points, tgt_points, timings, scale, exhaustive)
+        result = self.register_encoded(src, tgt, options, src_points, tgt_points, timings, scale, exhaustive,
+                                       alternatives)
         result.timings["total_s"] = time.perf_counter() - start
         return result
 
