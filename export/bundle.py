@@ -247,13 +247,22 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
         + (" and moved to the middle of the gap below the lowest right result it keeps" if p.get("threshold_rule") == "gap-middle" else "")
         + " (there: precision"
         f" {p.get('registered_precision', float('nan')):.3f}, recall {p.get('registered_recall', float('nan')):.3f}).",
+    ]
+    alternatives = int(c.search.get("alternatives", 0))
+    screen = p.get("screen", {})
+    if alternatives:
+        replay = screen.get("search_replay", replay)
+    lines.append(
         f"- Hypothesis search: up to {c.search.get('hypotheses')} source rotations (the tetrahedral group),"
-        f" screened by the base head and the screening model; the best {c.search.get('refine_top')} refined by"
+        + (f" each with the base LGR's best pose and its {alternatives} best distinct runners-up (more than 10 deg"
+           " or 0.5 m apart; the first chain's own included)," if alternatives else "")
+        + f" screened by the base head and the screening model; the best {c.search.get('refine_top')} refined by"
         f" the chain; a candidate scoring >= {c.accept_threshold:g} ends the search. On the validation pairs:"
         f" {replay.get('selected_rr', float('nan')):.1%} selected against"
         f" {replay.get('oracle_rr', float('nan')):.1%} for the best of all hypotheses,"
-        f" {replay.get('chains_per_pair', float('nan')):.2f} chains a pair.",
-    ]
+        f" {replay.get('chains_per_pair', float('nan')):.2f} chains a pair"
+        + (f" (screening model refitted {screen.get('date', '?')} on {screen.get('screened_priors', '?')} screened"
+           f" priors of {screen.get('pairs', '?')} validation pairs)" if alternatives else "") + ".")
     if c.flag_free_space is not None or c.verdict_free_space is not None:
         fs = p.get("free_space", {})
         text = (f"- Free space: when both clouds' data origins are usable viewpoints (within"

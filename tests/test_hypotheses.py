@@ -247,15 +247,20 @@ def test_calibration_round_trips_and_refuses_bad_files(tmp_path):
         Calibration.from_dict({**calibration.to_dict(), "format": 99})
 
 
-def test_a_bundle_with_a_calibration_verifies_it_and_gives_a_verdict(tiny, tmp_path):
+def _calibrated_bundle(tiny, directory, calibration: Calibration):
+    """A copy of the tiny bundle in directory with the calibration installed."""
     import shutil
 
-    bundle = tmp_path / "calibrated"
-    shutil.copytree(tiny.dir, bundle)
-    (bundle / "calibration.json").write_text(json.dumps(_calibration().to_dict()))
-    manifest = load_manifest(bundle)
-    files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
-    write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
+    shutil.copytree(tiny.dir, directory)
+    (directory / "calibration.json").write_text(json.dumps(calibration.to_dict()))
+    manifest = load_manifest(directory)
+    files = {**manifest.files, "calibration.json": sha256_of(directory / "calibration.json")}
+    write_manifest(directory, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
+    return directory
+
+
+def test_a_bundle_with_a_calibration_verifies_it_and_gives_a_verdict(tiny, tmp_path):
+    bundle = _calibrated_bundle(tiny, tmp_path / "calibrated", _calibration())
     runtime = Runtime.load(bundle)
     pair = tiny.pair_set.pairs[0]
     result = runtime.register(pair.load_source(), pair.load_target())
@@ -270,28 +275,38 @@ def test_a_bundle_with_a_calibration_verifies_it_and_gives_a_verdict(tiny, tmp_p
         Runtime.load(bundle)
 
 
+def test_the_calibrations_search_screens_runners_up_and_refines_the_best_of_all_priors(tiny, tmp_path):
+    """A calibration whose search asks for alternatives gets them in the default search: every
+    frame's runners-up screened beside its winner, the best `refine_top` of all those priors
+    refined by the screening model's order, whichever frame or rank they come from."""
+    calibration = _calibration(accept_threshold=1.0, search={"hypotheses": 4, "refine_top": 3, "alternatives": 2})
+    runtime = Runtime.load(_calibrated_bundle(tiny, tmp_path / "calibrated", calibration))
+    pair = tiny.pair_set.pairs[0]
+    result = runtime.register(pair.load_source(), pair.load_target(), RegistrationOptions(voxel_size=0.025))
+    candidates = result.search.candidates
+    assert any(c.alternative for c in candidates) and len(candidates) > 4
+    assert sum(c.chain is not None for c in candidates) == 1 + 3  # the first chain + refine_top
+    screened = sorted(candidates[1:], key=lambda c: -c.screen_score)
+    assert [c.chain is not None for c in screened] == [True] * 3 + [False] * (len(screened) - 3)
+    for c in screened:
+        assert c.screen_score == pytest.approx(calibration.screen.probability(c.screen_features))
+    assert result.search.summary()["chosen_alternative"] == result.search.best.alternative
+
+
 def test_free_space_models_score_every_candidate_and_prior_by_its_checks(tiny, tmp_path):
     """With a free-space verdict and screen in the calibration, the search computes the free-space
     checks of each screened prior and refined candidate in the caller's (unturned) frames,
     turned hypotheses included, and orders and ranks by those models; the returned result's
     quality carries the checks it was judged by."""
-    import shutil
-
     from conftest import REPO_ROOT
 
     names = CHECK_FEATURES + FREE_SPACE_FEATURES
     # the tiny verdict, plus a strong penalty on the source's violations
     free_verdict = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names),
                                  (0.0,) * (len(CHECK_FEATURES) - 1) + (1.0, -20.0, 0.0, 0.0, 0.0), 0.0)
-    bundle = tmp_path / "calibrated"
-    shutil.copytree(tiny.dir, bundle)
     free_screen = dataclasses.replace(free_verdict, bias=-1.0)
     calibration = _calibration(verdict_free_space=free_verdict, screen_free_space=free_screen)
-    (bundle / "calibration.json").write_text(json.dumps(calibration.to_dict()))
-    manifest = load_manifest(bundle)
-    files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
-    write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
-    runtime = Runtime.load(bundle)
+    runtime = Runtime.load(_calibrated_bundle(tiny, tmp_path / "calibrated", calibration))
     room = REPO_ROOT / "examples" / "synth_room"
     src, tgt = np.load(room / "source.npy"), np.load(room / "target.npy")
     result = runtime.register(src, tgt, RegistrationOptions(hypotheses=4, voxel_size=0.025), exhaustive=True)
