@@ -30,20 +30,27 @@ def support(record, c, deg, m):
     others += [record["candidates"][0]["transform"]]
     return sum(close(c["transform"], o, deg, m) for o in others)
 
+def pool_of(record, cal, top, accept):
+    """The candidates the search refines on a session-13 record: the first, then the screened
+    rotations in screen order until `top` or one scores >= accept."""
+    cs = record["candidates"]
+    pool = [cs[0]]
+    if not (accept is not None and cal.candidate_score(cs[0]["features"]) >= accept):
+        scr = sorted(cs[1:], key=lambda c: (-cal.screen_score(c["screen_features"]), c["rotation_index"]))
+        for c in scr[:top]:
+            pool.append(c)
+            if accept is not None and cal.candidate_score(c["features"]) >= accept:
+                break
+    return pool
+
+
 def run(recs, cal, w, deg, m, top=None, acc="cal"):
-    h, t, a = search_policy(cal)
+    h, t, a = search_policy(cal)[:3]
     top = t if top is None else top
     a = a if acc == "cal" else acc
     ok = 0
     for r in recs:
-        cs = r["candidates"]
-        pool = [cs[0]]
-        if not (a is not None and cal.candidate_score(cs[0]["features"]) >= a):
-            scr = sorted(cs[1:], key=lambda c: (-cal.screen_score(c["screen_features"]), c["rotation_index"]))
-            for c in scr[:top]:
-                pool.append(c)
-                if a is not None and cal.candidate_score(c["features"]) >= a:
-                    break
+        pool = pool_of(r, cal, top, a)
         def key(c, r=r, pool=pool):
             p = np.clip(cal.candidate_score(c["features"]), 1e-6, 1 - 1e-6)
             return np.log(p / (1 - p)) + (w * support(r, c, deg, m) if len(pool) > 1 else 0)

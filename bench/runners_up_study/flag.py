@@ -22,7 +22,7 @@ from amr.runtime.runtime import Runtime
 from amr.runtime.verification import FREE_SPACE_FEATURES, Calibration
 
 cal = Calibration.load(Path("runs/s14/calibration_s13.json"))  # session 13's, see README.md
-h, top, acc = search_policy(cal)
+h, top, acc = search_policy(cal)[:3]
 
 def logit(p):
     p = np.clip(p, 1e-6, 1 - 1e-6)

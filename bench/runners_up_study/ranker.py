@@ -5,6 +5,7 @@ sys.path.insert(0, "bench/runners_up_study")
 sys.path.insert(0, "bench")
 from pathlib import Path
 
+import consensus
 import numpy as np
 from consensus import load
 from fit_verification import _records, _with_free_space, scene_of, search_policy
@@ -29,15 +30,7 @@ def vec(c, pool):
     return np.array(x)
 
 def pool_of(r, top, acc):
-    cs = r["candidates"]
-    pool = [cs[0]]
-    if not (acc is not None and cal.candidate_score(cs[0]["features"]) >= acc):
-        scr = sorted(cs[1:], key=lambda c: (-cal.screen_score(c["screen_features"]), c["rotation_index"]))
-        for c in scr[:top]:
-            pool.append(c)
-            if acc is not None and cal.candidate_score(c["features"]) >= acc:
-                break
-    return pool
+    return consensus.pool_of(r, cal, top, acc)
 
 def fit(recs, l2):
     groups = []
@@ -72,7 +65,7 @@ def select(recs, score, top, acc):
 
 val = _with_free_space(_records([f"runs/s13/verif_{s}_val_{k}.jsonl" for s in ("lomatch", "lo_extra", "match") for k in (0, 1)]),
                        Runtime.load("models/indoor"), Path("runs/s13/fs_cache.jsonl"))
-h, top, acc = search_policy(cal)
+h, top, acc = search_policy(cal)[:3]
 
 
 def base(x):
