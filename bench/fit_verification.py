@@ -362,12 +362,15 @@ def _with_free_space(records: list[dict], runtime: Runtime, cache: Path | None) 
     with open(cache, "a") if cache is not None else open(os.devnull, "w") as f:
         for record in records:
             key = (record["set"], record["id"])
-            if (key not in done or "screen_checks" not in done[key]
-                    or len(done[key]["checks"]) != len(record["candidates"])):  # recollected with more
+            fingerprint = _fingerprint(record)
+            cached = done.get(key)
+            if (cached is None or "screen_checks" not in cached
+                    or cached.get("fingerprint", fingerprint) != fingerprint  # recollected (entries before
+                    or len(cached["checks"]) != len(record["candidates"])):   # fingerprints: by length)
                 checks = {name: [None if c[f"{kind}transform"] is None else
                                  free_space.features(record["set"], record["id"], c[f"{kind}transform"], voxel_size=voxel)
                                  for c in record["candidates"]] for name, kind in (("checks", ""), ("screen_checks", "screen_"))}
-                done[key] = {"set": record["set"], "id": record["id"], **checks}
+                done[key] = {"set": record["set"], "id": record["id"], "fingerprint": fingerprint, **checks}
                 f.write(json.dumps(done[key]) + "\n")
             merged = []
             for c, checks, screen_checks in zip(record["candidates"], done[key]["checks"], done[key]["screen_checks"],
@@ -380,6 +383,14 @@ def _with_free_space(records: list[dict], runtime: Runtime, cache: Path | None) 
                 merged.append(c)
             out.append(dict(record, candidates=merged))
     return out
+
+
+def _fingerprint(record: dict) -> str:
+    """What a record's free-space checks depend on: its candidates' transforms, in order."""
+    import hashlib
+
+    transforms = [[c["transform"], c["screen_transform"]] for c in record["candidates"]]
+    return hashlib.sha256(json.dumps(transforms).encode()).hexdigest()[:16]
 
 
 def _has_free_space(features: dict | None) -> bool:
@@ -713,8 +724,8 @@ def main() -> None:
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--try-alternatives", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--try-refine-top", type=int, nargs="+", default=[2, 3, 4])
-    p.add_argument("--alternatives", type=int, default=2)
-    p.add_argument("--refine-top", type=int, default=2)
+    p.add_argument("--alternatives", type=int, default=2, help="the search written (default: the shipped one's)")
+    p.add_argument("--refine-top", type=int, default=3)
     p.add_argument("--out", help="write the refitted calibration here (else only the table)")
     p.set_defaults(func=fit_screen)
     p = sub.add_parser("replay", help="the search replayed on exhaustive records with fitted calibrations")
