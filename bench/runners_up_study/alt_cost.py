@@ -1,12 +1,21 @@
-"""What the runners-up cost the base LGR on pairs the first chain settles (synth-match test)."""
+"""What the runners-up cost the base LGR on pairs the first chain settles (synth-match test).
+
+    python bench/runners_up_study/alt_cost.py N [--no-filter]
+
+--no-filter refines every hypothesis examined (no pass over those sharing a kept pose's inliers):
+the cost before the filter.
+"""
 import sys
 import time
 
+import amr.geometry.lgr as lgr
 from amr.geometry import local_to_global_registration
 from amr.io.pairsets import load_pair_set
 from amr.runtime.chain import register_step
 from amr.runtime.runtime import Runtime
 
+if "--no-filter" in sys.argv:
+    lgr.ALTERNATIVE_MAX_SHARED = 1.0  # a share never above the whole: nothing is passed over
 rt = Runtime.load("models/indoor")
 cfg = rt.manifest.chain
 ratios = []

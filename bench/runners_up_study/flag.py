@@ -8,7 +8,7 @@ sys.path.insert(0, "bench")
 from pathlib import Path
 
 import numpy as np
-from consensus import close, load
+from consensus import close, load, pool_of
 from fit_verification import (
     _records,
     _with_free_space,
@@ -32,15 +32,8 @@ def rows_of(recs):
     out = []
     for r in recs:
         cs = r["candidates"]
-        pool = [cs[0]]
         first_ok = cal.candidate_score(cs[0]["features"]) >= acc
-        scr = []
-        if not first_ok:
-            scr = sorted(cs[1:], key=lambda c: (-cal.screen_score(c["screen_features"]), c["rotation_index"]))
-            for c in scr[:top]:
-                pool.append(c)
-                if cal.candidate_score(c["features"]) >= acc:
-                    break
+        pool = pool_of(r, cal, top, acc)
         chosen = max(pool, key=lambda c: (cal.candidate_score(c["features"]), c["num_inliers"]))
         scores = sorted((logit(cal.candidate_score(c["features"])) for c in pool), reverse=True)
         margin = scores[0] - scores[1] if len(scores) > 1 else 5.0

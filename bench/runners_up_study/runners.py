@@ -13,15 +13,12 @@ from fit_verification import VOXEL, candidate_label
 from amr.geometry import grid_subsample
 from amr.geometry.frames import transform_to_data_units
 from amr.geometry.lgr import _group_by_patch, count_inliers, refine_transform, weighted_kabsch_batch
+from amr.geometry.transforms import rotation_error_deg
 from amr.io.pairsets import load_pair_set
 from amr.runtime.chain import register_step, rotate_encoded_cloud
 from amr.runtime.hypotheses import rotation_hypotheses
 from amr.runtime.runtime import Runtime
 
-
-def rot_deg(a, b):
-    r = a[:3, :3].T @ b[:3, :3]
-    return np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
 
 def distinct_top(corr, cfg, k, deg=10.0, metres=0.5):
     grouped = _group_by_patch(corr, cfg.min_correspondences)
@@ -33,7 +30,7 @@ def distinct_top(corr, cfg, k, deg=10.0, metres=0.5):
     out = []
     for i in np.argsort(-counts, kind="stable"):
         t = refine_transform(hyps[i], corr, cfg)
-        if all(rot_deg(t, o) > deg or np.linalg.norm(t[:3, 3] - o[:3, 3]) > metres for o, _ in out):
+        if all(rotation_error_deg(t[:3, :3], o[:3, :3]) > deg or np.linalg.norm(t[:3, 3] - o[:3, 3]) > metres for o, _ in out):
             n = int(count_inliers(t[None], corr.src_points, corr.tgt_points, cfg.acceptance_radius)[0])
             out.append((t, n))
         if len(out) == k:

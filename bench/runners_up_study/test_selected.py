@@ -1,7 +1,15 @@
 """Selected RR of a search on the 1000 low-overlap test pairs: the `collect --policy` records of
 the pairs the first chain does not settle, the session-13 exhaustive records of the others (their
 first chain is the same computation), replayed with the calibration; and the check that the
-replay returns what the runtime returned on every policy record."""
+replay returns what the runtime returned on every policy record.
+
+    python bench/runners_up_study/test_selected.py CALIBRATION [--refine-top N] POLICY_RECORDS...
+
+--refine-top replays the calibration with another refine_top (at most the one the policy records
+ran with: the priors it refines are then a prefix of theirs).
+"""
+import argparse
+import dataclasses
 import json
 import sys
 
@@ -10,16 +18,24 @@ from pathlib import Path
 
 import fit_verification as fv
 import numpy as np
+from scipy.stats import binomtest
 
 from amr.runtime.runtime import Runtime
 from amr.runtime.verification import Calibration
 
-cal_path, policy_files = sys.argv[1], sys.argv[2:]
+parser = argparse.ArgumentParser()
+parser.add_argument("calibration")
+parser.add_argument("--refine-top", type=int)
+parser.add_argument("policy_files", nargs="+")
+args = parser.parse_args()
+cal_path, policy_files = args.calibration, args.policy_files
 rt = Runtime.load("models/indoor")
 old = fv._with_free_space(fv._records([f"runs/s13/test_{s}_{k}.jsonl" for s in ("lomatch", "xl") for k in (0, 1)]),
                           rt, Path("runs/s13/fs_cache_test.jsonl"))
 new = fv._with_free_space(fv._records(policy_files), rt, Path("runs/s14/fs_cache_test_policy.jsonl"))
 cal = Calibration.load(Path(cal_path))
+if args.refine_top is not None:
+    cal = dataclasses.replace(cal, search={**cal.search, "refine_top": args.refine_top})
 by_key = {(r["set"], r["id"]): r for r in old}
 by_key.update({(r["set"], r["id"]): r for r in new})
 records = list(by_key.values())
@@ -53,7 +69,11 @@ for name in ("synth-lomatch/test", "synth-lomatch-xl/test", ""):
     print(json.dumps({"set": name or "both", "pairs": len(idx), "single": round(single, 4), "shipped": round(b, 4),
                       "selected": round(sel, 4), "gained": int(gained), "lost": int(lost),
                       "registered": int(flagged.sum()), "precision": round(float(right[flagged].mean()), 4),
-                      "recall": round(float(flagged[right].mean()), 4)}))
+                      "recall": round(float(flagged[right].mean()), 4),
+                      # paired against session 13's search: the standard error of the difference and the
+                      # sign test over the pairs only one of them registers
+                      "paired_se": round(float(np.sqrt(gained + lost) / len(idx)), 4),
+                      "sign_test_p": float(binomtest(int(gained), int(gained + lost)).pvalue) if gained + lost else None}))
 refined = [sum(1 for c in r["candidates"] if c.get("features")) for r in new]
 print("searched pairs", len(new), "chains a searched pair", round(float(np.mean(refined)), 3),
       "mean s a searched pair", round(float(np.mean([r["time_s"] for r in new])), 2))

@@ -187,16 +187,17 @@ def _distinct(transform: np.ndarray, kept: list[np.ndarray]) -> bool:
                for other in kept)
 
 
-def _alternatives(hypotheses: np.ndarray, inlier_counts: np.ndarray, best: np.ndarray,
+def _alternatives(hypotheses: np.ndarray, inlier_counts: np.ndarray, best: np.ndarray, best_mask: np.ndarray,
                   correspondences: Correspondences, config: LGRConfig, count: int) -> tuple[Alternative, ...]:
     """Up to `count` runners-up: hypotheses in order of raw inliers, each refined, kept when
-    distinct from the refined winner `best` and from those kept before it. A hypothesis whose
-    inliers are mostly a kept pose's is passed over unrefined: on a well-matched pair most
-    hypotheses are the winner's, and refining each of them cost 3-7x the LGR itself."""
+    distinct from the refined winner `best` (inliers `best_mask`) and from those kept before it.
+    A hypothesis whose inliers are mostly a kept pose's is passed over unrefined: on a
+    well-matched pair most hypotheses are the winner's, and refining each of them cost 3-7x the
+    LGR itself."""
     src, tgt, radius = correspondences.src_points, correspondences.tgt_points, config.acceptance_radius
     order = np.argsort(-inlier_counts, kind="stable")[1:ALTERNATIVE_SEARCH_LIMIT]
     masks = inlier_masks(hypotheses[order], src, tgt, radius)
-    kept, kept_masks, out = [best], [inlier_masks(best[None], src, tgt, radius)[0]], []
+    kept, kept_masks, out = [best], [best_mask], []
     for index, mask in zip(order, masks, strict=True):
         if len(out) == count:
             break
@@ -235,8 +236,9 @@ def local_to_global_registration(
     )
     best = hypotheses[int(np.argmax(inlier_counts))]
     refined = refine_transform(best, correspondences, config)
-    num_inliers = int(count_inliers(refined[None], src, tgt, config.acceptance_radius)[0])
-    runners_up = (_alternatives(hypotheses, inlier_counts, refined, correspondences, config, alternatives)
-                  if alternatives > 0 else ())
+    refined_mask = inlier_masks(refined[None], src, tgt, config.acceptance_radius)[0]
+    num_inliers = int(refined_mask.sum())
+    runners_up = (_alternatives(hypotheses, inlier_counts, refined, refined_mask, correspondences, config,
+                                alternatives) if alternatives > 0 else ())
     return LGRResult(refined, num_inliers, num_inliers / max(len(correspondences), 1), len(hypotheses),
                      runners_up)
