@@ -1,5 +1,6 @@
-"""A bundle whose backbone computes KPConv's kernel distances one coordinate at a time: the same
-numbers, bit for bit, with the distance blocks about 3x and the whole backbone about 0.8x the time.
+"""A bundle whose backbone computes KPConv's kernel distances one coordinate at a time, and once per
+stage: the same numbers, bit for bit, with the whole backbone about 0.6x the time (0.8x for the
+split, 0.75x of that for the sharing).
 
     .venv/bin/python bench/split_kpconv_distances.py --bundle models/indoor --out models/indoor-split \\
         [--check-pairs data/benchmarks/synth-match/test]
@@ -16,9 +17,16 @@ on the clouds of --check-pairs must equal the original's exactly, else nothing i
 transpose optimiser moves the layout back. What is left is memory traffic: every elementwise
 pass over the (N, H, P) tensors streams them through memory.)
 
-Only backbone.onnx changes; the manifest gets its new sha256, a `+split` version suffix and a
-provenance note, and the bundle is sealed again (bundle.sha256). Needs the `onnx` package
-(the train extra), not the runtime.
+Then identical constants are made one (onnxoptimizer's `eliminate_duplicate_initializer`): the
+KPConv blocks of a stage read the same neighbours and the same kernel disposition (the export
+shares it through Identity nodes), but the split gives each block its own kernel columns, so
+onnxruntime computed each stage's (N, H, P) distances once per block. With one initializer, its common-subexpression
+elimination computes them once per stage (the backbone about 0.75x again, the same numbers).
+A bundle already split gets only this step.
+
+Only backbone.onnx changes; the manifest gets its new sha256, a `+split` and/or `+shared` version
+suffix and a provenance note, and the bundle is sealed again (bundle.sha256). Needs the `onnx` and
+`onnxoptimizer` packages (the train extra), not the runtime.
 """
 
 from __future__ import annotations
@@ -126,6 +134,15 @@ def split_kernel_distances(model: onnx.ModelProto) -> int:
     return count
 
 
+def share_identical_initializers(model: onnx.ModelProto) -> int:
+    """Makes initializers of equal dtype, shape and value one, in place; returns how many went."""
+    import onnxoptimizer
+
+    before = len(model.graph.initializer)
+    model.CopyFrom(onnxoptimizer.optimize(model, ["eliminate_duplicate_initializer"]))
+    return before - len(model.graph.initializer)
+
+
 def backbone_outputs(path: Path, clouds, manifest) -> list[np.ndarray]:
     from amr.runtime.onnx_networks import backbone_feed, make_session
 
@@ -152,6 +169,9 @@ def main() -> None:
     manifest = load_manifest(args.bundle)
     model = onnx.load(str(args.bundle / manifest.backbone.file))
     count = split_kernel_distances(model)
+    shared = share_identical_initializers(model)
+    if not count and not shared:
+        raise SystemExit(f"{args.bundle}: nothing to rewrite (no broadcast kernel distances, no equal constants)")
     onnx.checker.check_model(model)
     if args.out.exists():
         raise SystemExit(f"{args.out} exists; remove it first")
@@ -175,15 +195,22 @@ def main() -> None:
 
     from amr.runtime.bundle import sha256_of
 
-    provenance = {**manifest.provenance, "split_kpconv_distances": {
-        "from": str(args.bundle), "rewritten": count, "original_backbone_sha256": manifest.files[manifest.backbone.file],
-        "check": f"backbone outputs equal bit for bit on {len(clouds)} clouds of {args.check_pairs}"}}
+    record = {"from": str(args.bundle), "original_backbone_sha256": manifest.files[manifest.backbone.file],
+              "check": f"backbone outputs equal bit for bit on {len(clouds)} clouds of {args.check_pairs}"}
+    provenance = dict(manifest.provenance)
+    suffix = ""
+    if count:
+        provenance["split_kpconv_distances"] = {**record, "rewritten": count}
+        suffix += "+split"
+    if shared:
+        provenance["shared_initializers"] = {**record, "removed": shared}
+        suffix += "+shared"
     files = {**manifest.files, manifest.backbone.file: sha256_of(backbone_path)}
-    write_manifest(args.out, dataclasses.replace(manifest, version=f"{manifest.version}+split", files=files,
+    write_manifest(args.out, dataclasses.replace(manifest, version=f"{manifest.version}{suffix}", files=files,
                                                  provenance=provenance))
     load_manifest(args.out)  # sealed and verifiable
-    print(f"{count} KPConv distance blocks rewritten; backbone outputs equal bit for bit on {len(clouds)} clouds; "
-          f"-> {args.out}")
+    print(f"{count} KPConv distance blocks rewritten, {shared} duplicate initializers removed; backbone outputs "
+          f"equal bit for bit on {len(clouds)} clouds; -> {args.out}")
 
 
 if __name__ == "__main__":

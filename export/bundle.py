@@ -339,6 +339,16 @@ def render_model_card(manifest: Manifest, results: Path | None, directory: Path 
     lines += ["", "## Export parity (torch vs onnxruntime)", ""]
     for key, value in p.get("parity", {}).items():
         lines.append(f"- {key}: {value:.3g}" if isinstance(value, float) else f"- {key}: {value}")
+    rewrites = []
+    if "split_kpconv_distances" in p:
+        r = p["split_kpconv_distances"]
+        rewrites.append(f"- KPConv's kernel distances computed one coordinate at a time ({r['rewritten']} blocks): {r['check']}.")
+    if "shared_initializers" in p:
+        r = p["shared_initializers"]
+        rewrites.append(f"- Equal constants made one ({r['removed']} removed), so that each stage's kernel distances are"
+                        f" computed once, not once per KPConv block: {r['check']}.")
+    if rewrites:
+        lines += ["", "## Backbone rewrites (bench/split_kpconv_distances.py; faster, the same numbers)", "", *rewrites]
     lines += _calibration_lines(manifest, directory)
     lines += ["", "## Measured results", ""]
     lines += [results.read_text().strip()] if results else ["See docs/RESULTS.md for the measured tables."]

@@ -295,11 +295,13 @@ def test_a_step_whose_anchors_were_seen_replays_its_output_instead_of_running_th
     assert all(np.array_equal(a.transform, b.transform) for a, b in zip(fresh.steps, result.steps[:3], strict=True))
 
 
-def test_kpconv_distances_split_by_coordinate_give_the_same_backbone_bit_for_bit(tiny_bundle, tmp_path):
+def test_kpconv_distances_split_by_coordinate_and_shared_per_stage_give_the_same_backbone_bit_for_bit(
+        tiny_bundle, tmp_path):
     import importlib.util
     from pathlib import Path
 
     import onnx
+    import onnxruntime as ort
 
     from amr.geometry import prepare_cloud
     from amr.runtime.onnx_networks import backbone_feed, make_session
@@ -313,8 +315,16 @@ def test_kpconv_distances_split_by_coordinate_give_the_same_backbone_bit_for_bit
     kernels = sum(node.op_type == "ReduceL2" for node in model.graph.node)
     assert split.split_kernel_distances(model) == kernels > 0
     assert not any(node.op_type == "ReduceL2" for node in model.graph.node)
+    # the blocks of a stage read one neighbour table and one kernel disposition
+    assert split.share_identical_initializers(model) > 0
     onnx.checker.check_model(model)
     onnx.save(model, str(tmp_path / "backbone.onnx"))
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    ort.InferenceSession(str(tmp_path / "backbone.onnx"), options, providers=["CPUExecutionProvider"])
+    distances = sum(node.op_type == "Sqrt" for node in onnx.load(str(tmp_path / "optimized.onnx")).graph.node)
+    assert distances < kernels  # onnxruntime now computes a stage's distances once, not once per block
     original, rewritten = (make_session(path, 1) for path in (tiny_bundle.dir / manifest.backbone.file,
                                                              tmp_path / "backbone.onnx"))
     for pair in tiny_bundle.pair_set.pairs[:2]:
