@@ -5,7 +5,7 @@
         --num-pairs 20 --side before=/tmp/before:models/indoor --side after=.:models/indoor \\
         [--side after-h1=.:models/indoor:1]
 
-Each --side is NAME=TREE:BUNDLE[:HYPOTHESES]: a worker process imports `service` from TREE (a
+Each --side is NAME=TREE:BUNDLE[:HYPOTHESES]: a worker process imports the package (`amr`) from TREE/service (TREE a
 checkout or an extracted archive) and loads BUNDLE; every pair (the 3DMatch-size merged
 fragments of bench/latency.py, default options at the 2.5 cm voxel) goes to every worker in
 turn, the order rotating from pair to pair, so machine load hits all sides alike. Prints the
@@ -20,6 +20,7 @@ import json
 import statistics
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,8 @@ hypotheses = int(sys.argv[4]) or None
 pair_set = load_pair_set(sys.argv[6])
 fragments = json.loads((pair_set.root / "fragments.json").read_text())
 fragments = fragments.get("fragments", fragments)
-print(json.dumps({"ready": True}), flush=True)
+import amr
+print(json.dumps({"ready": True, "amr": amr.__file__}), flush=True)
 for line in sys.stdin:
     pair = pair_set.pairs[int(line)]
     src = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
@@ -61,16 +63,25 @@ def main() -> None:
     args = parser.parse_args()
 
     bench_dir = str(Path(__file__).resolve().parent)
-    workers = {}
+    shims = tempfile.TemporaryDirectory()
+    workers, trees = {}, {}
     for spec in args.side:
         name, _, rest = spec.partition("=")
         tree, bundle, *hypotheses = rest.split(":")
+        # the package is `amr`, its sources are TREE/service: a directory with an `amr` link to them
+        # puts the tree's code ahead of the installed (editable) package on the worker's path
+        trees[name] = (Path(tree) / "service").resolve()
+        shim = Path(shims.name) / name
+        shim.mkdir()
+        (shim / "amr").symlink_to(trees[name], target_is_directory=True)
         workers[name] = subprocess.Popen(
-            [sys.executable, "-c", WORKER, str(Path(tree).resolve()), bench_dir, bundle,
+            [sys.executable, "-c", WORKER, str(shim), bench_dir, bundle,
              hypotheses[0] if hypotheses else "0", str(args.threads), str(args.pairs)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    for worker in workers.values():
-        json.loads(worker.stdout.readline())  # loaded
+    for name, worker in workers.items():
+        loaded = Path(json.loads(worker.stdout.readline())["amr"]).resolve()
+        if loaded.parent != trees[name]:
+            raise SystemExit(f"side {name}: imported amr from {loaded.parent}, not {trees[name]}")
     names = list(workers)
     times: dict[str, list[float]] = {name: [] for name in names}
     steps: dict[str, list[int]] = {name: [] for name in names}

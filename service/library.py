@@ -36,21 +36,22 @@ def read_point_cloud(path: str | os.PathLike) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_model(directory: str, threads: int) -> Runtime:
-    return Runtime.load(directory, threads=threads)
+def _cached_model(directory: str, threads: int, tune_allocator: bool) -> Runtime:
+    return Runtime.load(directory, threads=threads, tune_allocator=tune_allocator)
 
 
-def load_model(bundle: str | os.PathLike | None = None, threads: int = 1) -> Runtime:
+def load_model(bundle: str | os.PathLike | None = None, threads: int = 1, tune_allocator: bool = True) -> Runtime:
     """A model bundle, loaded and verified once per process and directory: a bundle folder, or
     the name of a model of the shipped repository (`amr.models`, e.g. "indoor"); default the
-    shipped `indoor`. `threads`: onnxruntime threads per graph."""
+    shipped `indoor`. `threads`: onnxruntime threads per graph; `tune_allocator`: see
+    amr.runtime.allocator (process-wide malloc thresholds)."""
     if bundle is None:
         directory = DEFAULT_BUNDLE
     elif Path(bundle).is_dir():
         directory = Path(bundle)
     else:
         directory = bundle_named(str(bundle))  # BundleError names the models there are
-    return _cached_model(str(directory.resolve()), int(threads))
+    return _cached_model(str(directory.resolve()), int(threads), bool(tune_allocator))
 
 
 def _points(cloud: Cloud, name: str, model: Runtime) -> np.ndarray:

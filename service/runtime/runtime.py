@@ -25,6 +25,7 @@ from amr.io.errors import InvalidPointCloudError
 from amr.io.validate import validate_points
 from amr.options import REFINE_METHODS, RegistrationOptions, missing_refine_library
 
+from .allocator import keep_freed_memory
 from .bundle import DEFAULT_BUNDLE, BundleError, Manifest, load_manifest
 from .chain import ChainResult, EncodedCloud, encode_cloud, transform_change
 from .hypotheses import HypothesisSearch, search_hypotheses
@@ -108,7 +109,12 @@ class Runtime:
         self.calibration = calibration
 
     @classmethod
-    def load(cls, directory: Path | str | None = None, threads: int = 1, verify: bool = True) -> Runtime:
+    def load(cls, directory: Path | str | None = None, threads: int = 1, verify: bool = True,
+             tune_allocator: bool = True) -> Runtime:
+        """tune_allocator: keep freed memory in the process for the next pass (process-wide glibc
+        malloc thresholds, see amr.runtime.allocator); about 0.95x the time of a registration (docs/RESULTS.md, "Issue 22")."""
+        if tune_allocator:
+            keep_freed_memory()
         directory = Path(directory) if directory is not None else DEFAULT_BUNDLE
         manifest = load_manifest(directory, verify=verify)
         networks = OnnxStepNetworks(directory, manifest, threads)
