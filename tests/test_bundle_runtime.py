@@ -55,6 +55,22 @@ def test_both_clouds_codes_in_two_threads_equal_the_serial_ones(tiny_bundle):
         assert np.array_equal(cached, structure_codes(cloud.points_c, manifest.structure))
 
 
+def test_two_threads_encode_both_clouds_at_once_as_one_after_the_other_would(tiny_bundle, monkeypatch):
+    import threading
+
+    runtime = Runtime.load(tiny_bundle.dir, threads=2)
+    pair = tiny_bundle.pair_set.pairs[0]
+    src_points, tgt_points = pair.load_source(), pair.load_target()
+    encode, threads = runtime.encode, set()
+    monkeypatch.setattr(runtime, "encode", lambda *a, **k: threads.add(threading.get_ident()) or encode(*a, **k))
+    src, tgt = runtime._encode_both(src_points, tgt_points, 0.025)
+    assert len(threads) == 2 and threading.get_ident() not in threads  # each cloud in a worker thread
+    for together, alone in ((src, encode(src_points, 0.025, validated=True)),
+                            (tgt, encode(tgt_points, 0.025, validated=True))):
+        for name in ("points_f", "points_c", "feats_c", "feats_f"):
+            assert np.array_equal(getattr(together, name), getattr(alone, name))
+
+
 def test_structure_codes_in_row_chunks_equal_the_whole(tiny_bundle):
     manifest = load_manifest(tiny_bundle.dir)
     whole, chunked = (OnnxStepNetworks(tiny_bundle.dir, manifest, codes_chunk_rows=rows) for rows in (4096, 7))

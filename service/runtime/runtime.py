@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -240,8 +241,7 @@ class Runtime:
         scale = self.choose_scale(src_points, tgt_points, options)
         for attempt in range(OVERFLOW_RETRIES + 1):
             try:
-                src = self.encode(src_points, scale.voxel_size, "source", validated=True)
-                tgt = self.encode(tgt_points, scale.voxel_size, "target", validated=True)
+                src, tgt = self._encode_both(src_points, tgt_points, scale.voxel_size)
                 break
             except TooManySuperpointsError:
                 # the scale was chosen on a sample of the points; the full cloud has a few more
@@ -250,6 +250,19 @@ class Runtime:
                 scale = ScaleChoice(scale.voxel_size * OVERFLOW_COARSENING, "coarsened", scale.superpoints)
         # report what the network saw (the choice counted on a sample of at most 100k points)
         return src, tgt, dataclasses.replace(scale, superpoints=(len(src.points_c), len(tgt.points_c)))
+
+    def _encode_both(self, src_points: np.ndarray, tgt_points: np.ndarray, voxel_size: float
+                     ) -> tuple[EncodedCloud, EncodedCloud]:
+        """Both clouds encoded; with more than one thread, at once (the voxel grid, neighbour
+        searches and backbone release the GIL): 0.96x the mean time of a two-thread registration
+        on synth-match pairs, medians alike (docs/RESULTS.md, "Issue 22", session 15)."""
+        if int(getattr(self.networks, "threads", 1)) < 2:
+            return (self.encode(src_points, voxel_size, "source", validated=True),
+                    self.encode(tgt_points, voxel_size, "target", validated=True))
+        with ThreadPoolExecutor(2) as pool:
+            src = pool.submit(self.encode, src_points, voxel_size, "source", validated=True)
+            tgt = pool.submit(self.encode, tgt_points, voxel_size, "target", validated=True)
+            return src.result(), tgt.result()
 
     def register(self, src_points: np.ndarray, tgt_points: np.ndarray,
                  options: RegistrationOptions | None = None, exhaustive: bool = False,
