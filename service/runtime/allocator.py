@@ -2,15 +2,14 @@
 
 Every graph run and every numpy pass of a registration allocates its intermediate arrays afresh
 (onnxruntime's memory arena is off: it held a 100k-point pair's peak at 1.2 GB instead of 885 MB).
-glibc serves blocks from 128 kB up with mmap and gives them back at free, so every run
-faults its working set in again, page by page: 2400-3500 minor page faults per backbone run of a
-4.5k-point cloud, a quarter of its time on the development VM (4 us a fault), and a registration
-0.95x the time with the settings below (docs/RESULTS.md, "Issue 22", session 15). Raising the mmap
-threshold to its 32 MiB maximum and the trim threshold to 256 MiB keeps freed blocks in the heap
-for the next pass to reuse (130 faults per run). The cost: up to 256 MiB of freed memory stays
-with the process after a request instead of going back to the kernel; blocks above 32 MiB (the
-structure codes of a cloud with more than about 350 superpoints) are mapped and returned as
-before.
+glibc serves blocks from 128 kB up with mmap and gives them back at free, so every run faults its
+working set in again, page by page: 2400-3500 minor page faults per backbone run of a 4.5k-point
+cloud, a quarter of its time on the development VM (4 us a fault). Raising the mmap threshold to
+its 32 MiB maximum and the trim threshold to 256 MiB keeps freed blocks in the heap for the next
+pass to reuse (130 faults per run; a registration 0.95x the time, docs/RESULTS.md "Issue 22:
+speed, session 15"). The cost: up to 256 MiB of freed memory stays with the process after a
+request instead of going back to the kernel; blocks above 32 MiB (the structure codes of a cloud
+with more than about 350 superpoints) are mapped and returned as before.
 
 The settings are process-wide; `Runtime.load` applies them unless told not to
 (`Runtime.load(..., tune_allocator=False)`).

@@ -113,7 +113,8 @@ class Runtime:
     def load(cls, directory: Path | str | None = None, threads: int = 1, verify: bool = True,
              tune_allocator: bool = True) -> Runtime:
         """tune_allocator: keep freed memory in the process for the next pass (process-wide glibc
-        malloc thresholds, see amr.runtime.allocator); about 0.95x the time of a registration (docs/RESULTS.md, "Issue 22")."""
+        malloc thresholds, see amr.runtime.allocator): about 0.95x the time of a registration
+        (docs/RESULTS.md, "Issue 22: speed, session 15")."""
         if tune_allocator:
             keep_freed_memory()
         directory = Path(directory) if directory is not None else DEFAULT_BUNDLE
@@ -255,7 +256,7 @@ class Runtime:
                      ) -> tuple[EncodedCloud, EncodedCloud]:
         """Both clouds encoded; with more than one thread, at once (the voxel grid, neighbour
         searches and backbone release the GIL): 0.96x the mean time of a two-thread registration
-        on synth-match pairs, medians alike (docs/RESULTS.md, "Issue 22", session 15)."""
+        on synth-match pairs, medians alike (docs/RESULTS.md, "Issue 22: speed, session 15")."""
         if int(getattr(self.networks, "threads", 1)) < 2:
             return (self.encode(src_points, voxel_size, "source", validated=True),
                     self.encode(tgt_points, voxel_size, "target", validated=True))
