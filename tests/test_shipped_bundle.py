@@ -199,7 +199,8 @@ def test_the_verdict_reaches_the_cli_json_and_the_batch_summary(tmp_path):
 
 def test_the_shipped_pairs_overlap_and_early_stop_are_pinned(runtime):
     """Pinned on the committed pairs, so a change to the anchors, the overlap radius or the stopping
-    rule shows: the steps move 0.63 and then 0.05 deg, and the 0.25 deg tolerance stops after two."""
+    rule shows: the steps move 0.63 and then 0.05 deg; the shipped 1 deg tolerance stops after the
+    first, the 0.25 deg one of before after the second."""
     import dataclasses
 
     from amr.runtime.chain import run_chain
@@ -207,16 +208,20 @@ def test_the_shipped_pairs_overlap_and_early_stop_are_pinned(runtime):
     src, tgt, _ = load_example("synth_room")
     result = runtime.register(src, tgt, RegistrationOptions(hypotheses=1))
     assert result.quality["estimated_overlap"] == pytest.approx(0.626, abs=0.015)
-    assert len(result.chain.steps) - 1 == 2 and result.chain.stopped_early
-    moves = [step.moved_rotation_deg for step in result.chain.steps[1:]]
-    assert moves[0] > 0.25 > moves[1]
+    assert runtime.manifest.chain.stop_rotation_deg == 1.0
+    assert len(result.chain.steps) - 1 == 1 and result.chain.stopped_early
     bunny = runtime.register(*load_example("bunny")[:2], RegistrationOptions(hypotheses=1))
     assert bunny.quality["estimated_overlap"] == pytest.approx(0.900, abs=0.015)
-    # a tolerance between the two measured movements stops at the same step; one below both runs on
     encoded = [runtime.encode(points, result.scale.voxel_size) for points in (src, tgt)]
     schedule = runtime.manifest.schedule(5)
+    before = dataclasses.replace(runtime.manifest.chain, stop_rotation_deg=0.25, stop_translation=0.01)
+    chain = run_chain(runtime.networks, before, *encoded, schedule)
+    moves = [step.moved_rotation_deg for step in chain.steps[1:]]
+    assert len(moves) == 2 and moves[0] > 0.25 > moves[1]
+    assert moves[0] == result.chain.steps[1].moved_rotation_deg < 1.0  # the same first step
+    # a tolerance between the two measured movements stops at the same step; one below both runs on
     for tolerance, steps in ((0.5 * (moves[0] + moves[1]), 2), (0.5 * moves[1], None)):
-        config = dataclasses.replace(runtime.manifest.chain, stop_rotation_deg=tolerance)
+        config = dataclasses.replace(before, stop_rotation_deg=tolerance)
         chain = run_chain(runtime.networks, config, *encoded, schedule)
         if steps is not None:
             assert len(chain.steps) - 1 == steps
