@@ -5,10 +5,10 @@
         --num-pairs 20 --side before=/tmp/before:models/indoor --side after=.:models/indoor \\
         [--side after-h1=.:models/indoor:1]
 
-Each --side is NAME=TREE:BUNDLE[:HYPOTHESES]: a worker process imports the package (`amr`) from TREE/service (TREE a
-checkout or an extracted archive) and loads BUNDLE; every pair (the 3DMatch-size merged
-fragments of bench/latency.py, default options at the 2.5 cm voxel) goes to every worker in
-turn, the order rotating from pair to pair, so machine load hits all sides alike. Prints the
+Each --side is NAME=TREE:BUNDLE[:HYPOTHESES]: a worker process imports the package (`amr`) from
+TREE/service (TREE a checkout or an extracted archive) and loads BUNDLE; every pair (the
+3DMatch-size merged fragments of bench/latency.py, default options at the 2.5 cm voxel) goes to
+every worker in turn, the order rotating from pair to pair, so machine load hits all sides alike. Prints the
 median and mean time per pair of each side, its ratio to the first side, and the largest
 difference between its transforms and the first side's.
 """

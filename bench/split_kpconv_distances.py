@@ -20,9 +20,9 @@ pass over the (N, H, P) tensors streams them through memory.)
 Then identical constants are made one (onnxoptimizer's `eliminate_duplicate_initializer`): the
 KPConv blocks of a stage read the same neighbours and the same kernel disposition (the export
 shares it through Identity nodes), but the split gives each block its own kernel columns, so
-onnxruntime computed each stage's (N, H, P) distances once per block. With one initializer, its common-subexpression
-elimination computes them once per stage (the backbone about 0.75x again, the same numbers).
-A bundle already split gets only this step.
+onnxruntime computed each stage's (N, H, P) distances once per block. With one initializer, its
+common-subexpression elimination computes them once per stage (the backbone 0.64-0.75x again,
+the same numbers). A bundle already split gets only this step.
 
 Only backbone.onnx changes; the manifest gets its new sha256, a `+split` and/or `+shared` version
 suffix and a provenance note, and the bundle is sealed again (bundle.sha256). Needs the `onnx` and
