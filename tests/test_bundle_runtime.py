@@ -348,3 +348,16 @@ def test_kpconv_distances_split_by_coordinate_and_shared_per_stage_give_the_same
         feed = backbone_feed(prepare_cloud(points - points.mean(axis=0), manifest.preprocess), manifest.backbone.inputs)
         for a, b in zip(original.run(None, feed), rewritten.run(None, feed), strict=True):
             assert np.array_equal(a, b)
+
+
+def test_idle_onnxruntime_threads_sleep_between_runs_unless_told_to_spin(tiny_bundle):
+    from amr.runtime.onnx_networks import SessionSettings, session_options
+
+    key = "session.intra_op.allow_spinning"
+    assert session_options(2).get_session_config_entry(key) == "0"
+    assert session_options(2, SessionSettings(allow_spinning=True)).get_session_config_entry(key) == "1"
+    # onnxruntime accepts them: a two-thread runtime loads and registers
+    runtime = Runtime.load(tiny_bundle.dir, threads=2)
+    pair = tiny_bundle.pair_set.pairs[0]
+    result = runtime.register(pair.load_source(), pair.load_target(), RegistrationOptions(voxel_size=0.025))
+    assert result.transform.shape == (4, 4) and np.isfinite(result.transform).all()

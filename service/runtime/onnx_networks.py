@@ -24,7 +24,8 @@ class SessionSettings:
 
     graph_optimization: "disable", "basic", "extended" or "all"; execution_mode: "sequential"
     or "parallel" (inter-op threads run independent nodes at once); cpu_mem_arena: keep freed
-    buffers for the next run; mem_pattern: plan one allocation per run from the shapes seen.
+    buffers for the next run; mem_pattern: plan one allocation per run from the shapes seen;
+    allow_spinning: let idle intra-op threads spin for the next op instead of sleeping.
     """
 
     graph_optimization: str = "all"
@@ -37,6 +38,11 @@ class SessionSettings:
     cpu_mem_arena: bool = False
     mem_pattern: bool = True
     disabled_optimizers: tuple[str, ...] = ()
+    # onnxruntime's intra-op threads spin after each run by default; between runs the chain's
+    # numpy stages (and, with two threads, the other cloud's codes) need that core: without the
+    # spinning a two-thread registration took 0.94x the time (docs/RESULTS.md, "Issue 22: speed,
+    # session 15"). One thread has no pool to spin.
+    allow_spinning: bool = False
 
 
 GRAPH_OPTIMIZATION_LEVELS = {
@@ -57,6 +63,7 @@ def session_options(threads: int, settings: SessionSettings = SessionSettings())
     options.graph_optimization_level = GRAPH_OPTIMIZATION_LEVELS[settings.graph_optimization]
     options.enable_cpu_mem_arena = settings.cpu_mem_arena
     options.enable_mem_pattern = settings.mem_pattern
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if settings.allow_spinning else "0")
     return options
 
 
