@@ -40,8 +40,8 @@ class SessionSettings:
     disabled_optimizers: tuple[str, ...] = ()
     # onnxruntime's intra-op threads spin after each run by default; between runs the chain's
     # numpy stages (and, with two threads, the other cloud's codes) need that core: without the
-    # spinning a two-thread registration took 0.93x the time, median (docs/RESULTS.md, "Issue 22: speed,
-    # session 15"). One thread has no pool to spin.
+    # spinning a two-thread registration took 0.93x the time, median (docs/RESULTS.md, "Issue
+    # 22: speed, session 15"). One thread has no pool to spin.
     allow_spinning: bool = False
 
 
