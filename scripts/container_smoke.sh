@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds the service image and registers a pair through a container of it.
 #
-#   scripts/container_smoke.sh            # podman if present, else docker
+#   scripts/container_smoke.sh            # podman if present, else a running docker, else podman
 #   ENGINE=docker PORT=18080 scripts/container_smoke.sh
 #
 # Works offline: pip wheels are downloaded on the host into build/container/wheels, and when
@@ -12,7 +12,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-ENGINE=${ENGINE:-$(command -v podman >/dev/null && echo podman || echo docker)}
+# podman if present; docker only when its daemon answers (a docker CLI without one is common);
+# otherwise podman, installed below
+if [ -z "${ENGINE:-}" ]; then
+    if command -v podman >/dev/null; then ENGINE=podman
+    elif command -v docker >/dev/null && docker info >/dev/null 2>&1; then ENGINE=docker
+    else ENGINE=podman; fi
+fi
 BASE_IMAGE=${BASE_IMAGE:-python:3.11-slim-bookworm}
 IMAGE=${IMAGE:-localhost/amr-registration:smoke}
 NAME=${NAME:-amr-smoke-$$}
