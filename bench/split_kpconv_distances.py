@@ -1,6 +1,6 @@
 """A bundle whose backbone computes KPConv's kernel distances one coordinate at a time, and once per
 stage: the same numbers, bit for bit, with the whole backbone about 0.6x the time (0.8x for the
-split, 0.75x of that for the sharing).
+split, 0.64-0.74x of that for the sharing).
 
     .venv/bin/python bench/split_kpconv_distances.py --bundle models/indoor --out models/indoor-split \\
         [--check-pairs data/benchmarks/synth-match/test]
@@ -21,7 +21,7 @@ Then identical constants are made one (onnxoptimizer's `eliminate_duplicate_init
 KPConv blocks of a stage read the same neighbours and the same kernel disposition (the export
 shares it through Identity nodes), but the split gives each block its own kernel columns, so
 onnxruntime computed each stage's (N, H, P) distances once per block. With one initializer, its
-common-subexpression elimination computes them once per stage (the backbone 0.64-0.75x again,
+common-subexpression elimination computes them once per stage (the backbone 0.64-0.74x again,
 the same numbers). A bundle already split gets only this step.
 
 Only backbone.onnx changes; the manifest gets its new sha256, a `+split` and/or `+shared` version

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import subprocess
 import sys
 
 import pytest
 
-glibc = sys.platform.startswith("linux") and hasattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"),
-                                                      "gnu_get_libc_version")
+from amr.runtime.allocator import glibc
+
+on_glibc = glibc() is not None
 
 # sets the allocator up as argv[1] says, then runs ten passes that each hold six 8 MB arrays at
 # once (a graph run's intermediates) and free them, and prints the minor page faults of the passes
@@ -42,13 +41,13 @@ def _faults(mode: str, bundle: str = "") -> int:
     return int(result.stdout.strip())
 
 
-@pytest.mark.skipif(not glibc, reason="the settings are glibc's; elsewhere they are left alone")
+@pytest.mark.skipif(not on_glibc, reason="the settings are glibc's; elsewhere they are left alone")
 def test_freed_blocks_are_reused_instead_of_faulted_in_again():
     assert _faults("default") > 2 * PAGES_PER_PASS  # glibc gives freed heap tops back, so passes fault in again
     assert _faults("tuned") < 100
 
 
-@pytest.mark.skipif(not glibc, reason="the settings are glibc's; elsewhere they are left alone")
+@pytest.mark.skipif(not on_glibc, reason="the settings are glibc's; elsewhere they are left alone")
 def test_the_runtime_tunes_the_allocator_on_load_unless_told_not_to(shared_tiny_bundle):
     assert _faults("runtime", str(shared_tiny_bundle.dir)) < 100
     assert _faults("runtime-untuned", str(shared_tiny_bundle.dir)) > 2 * PAGES_PER_PASS

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import sys
 
 # mallopt parameter numbers of glibc's malloc.h
@@ -27,28 +28,26 @@ M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 32 * 1024 * 1024  # glibc's largest on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX)
 TRIM_THRESHOLD = 256 * 1024 * 1024
 
-_applied: bool | None = None
 
-
-def keep_freed_memory() -> bool:
-    """Sets glibc's mmap and trim thresholds (once per process); True when they are in effect.
-    False on other C libraries and platforms (musl's mallopt does nothing; macOS has none)."""
-    global _applied
-    if _applied is None:
-        _applied = _mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD) and _mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD)
-    return _applied
-
-
-def _mallopt(parameter: int, value: int) -> bool:
+def glibc() -> ctypes.CDLL | None:
+    """The process's C library when it is glibc, else None (musl's mallopt is a stub; macOS and
+    Windows have none)."""
     if not sys.platform.startswith("linux"):
-        return False
+        return None
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        if not hasattr(libc, "gnu_get_libc_version"):  # not glibc: musl's mallopt is a stub
-            return False
-        return libc.mallopt(ctypes.c_int(parameter), ctypes.c_int(value)) == 1
-    except (OSError, AttributeError):
-        return False
+    except OSError:
+        return None
+    return libc if hasattr(libc, "gnu_get_libc_version") else None
 
 
-__all__ = ["keep_freed_memory"]
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Sets glibc's mmap and trim thresholds (once per process); True when they are in effect."""
+    libc = glibc()
+    return libc is not None and all(libc.mallopt(ctypes.c_int(parameter), ctypes.c_int(value)) == 1
+                                    for parameter, value in ((M_MMAP_THRESHOLD, MMAP_THRESHOLD),
+                                                             (M_TRIM_THRESHOLD, TRIM_THRESHOLD)))
+
+
+__all__ = ["glibc", "keep_freed_memory"]
