@@ -37,7 +37,10 @@ from .chain import ChainConfig
 # recomputing them from points_c in every step.
 # 3: the codes come from numpy (amr.geometry.structure, settings under "structure"), about
 # 4x faster than codes.onnx; the graph is gone.
-FORMAT_VERSION = 3
+# 4: "structure" may carry a code_basis: the heads read the codes projected onto it
+# (bench/project_structure_codes.py). Version 3 bundles read as before (no basis).
+FORMAT_VERSION = 4
+READABLE_FORMAT_VERSIONS = (3, 4)
 MANIFEST_NAME = "manifest.json"
 # sha256 of every file of the bundle, the manifest included (sha256sum's format), rewritten with
 # the manifest: an edited manifest (limits, chain settings) is refused like an edited graph
@@ -127,8 +130,9 @@ class Manifest:
     @classmethod
     def from_dict(cls, data: dict) -> Manifest:
         version = data.get("format_version")
-        if version != FORMAT_VERSION:
-            raise BundleError(f"bundle format version {version!r}; this runtime reads version {FORMAT_VERSION}: "
+        if version not in READABLE_FORMAT_VERSIONS:
+            raise BundleError(f"bundle format version {version!r}; this runtime reads versions "
+                              f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))}: "
                               "re-export the bundle with `amr export` from this checkout")
         try:
             preprocess = dict(data["preprocess"])
@@ -143,7 +147,7 @@ class Manifest:
                 reference_voxel=float(data.get("reference_voxel", 0.025)),
                 level_clouds=bool(data.get("level_clouds", False)),
                 preprocess=preprocess, chain=ChainConfig(preprocess=preprocess, lgr=lgr, **chain),
-                structure=StructureConfig(**data["structure"]),
+                structure=_structure(data["structure"], version),
                 limits=Limits(**data.get("limits", {})),
                 backbone=GraphSpec(graphs["backbone"]["file"], tuple(graphs["backbone"]["inputs"])),
                 steps=tuple(GraphSpec(g["file"], tuple(g["inputs"]), g["step_model"]) for g in graphs["steps"]),
@@ -152,6 +156,12 @@ class Manifest:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"the manifest is malformed ({type(exc).__name__}: {exc})") from exc
+
+
+def _structure(data: dict, version: int) -> StructureConfig:
+    if version < 4 and data.get("code_basis") is not None:
+        raise ValueError("a code_basis needs format version 4")
+    return StructureConfig(**data)
 
 
 def write_manifest(directory: Path, manifest: Manifest) -> Path:
