@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -314,7 +315,6 @@ def test_a_step_whose_anchors_were_seen_replays_its_output_instead_of_running_th
 def test_kpconv_distances_split_by_coordinate_and_shared_per_stage_give_the_same_backbone_bit_for_bit(
         tiny_bundle, tmp_path):
     import importlib.util
-    from pathlib import Path
 
     import onnx
     import onnxruntime as ort
@@ -348,6 +348,56 @@ def test_kpconv_distances_split_by_coordinate_and_shared_per_stage_give_the_same
         feed = backbone_feed(prepare_cloud(points - points.mean(axis=0), manifest.preprocess), manifest.backbone.inputs)
         for a, b in zip(original.run(None, feed), rewritten.run(None, feed), strict=True):
             assert np.array_equal(a, b)
+
+
+def test_heads_projected_onto_a_code_basis_register_as_the_full_codes_do(tiny_bundle, tmp_path):
+    import onnx
+
+    from amr.geometry.metrics import rotation_error_deg
+
+    out = tmp_path / "projected"
+    script = Path(__file__).resolve().parents[1] / "bench" / "project_structure_codes.py"
+    pairs = str(tiny_bundle.pair_set.root)
+    run = subprocess.run([sys.executable, str(script), "--bundle", str(tiny_bundle.dir), "--out", str(out),
+                          "--fit-pairs", pairs, "--pairs-per-set", "3", "--no-merged", "--check-pairs", pairs,
+                          "--check-count", "2"], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    original, manifest = load_manifest(tiny_bundle.dir), load_manifest(out)
+    rank = manifest.structure.head_code_dim
+    assert manifest.format_version == 4 and manifest.version == f"{original.version}+codes{rank}"
+    assert rank < original.structure.code_dim == 33  # fewer codes than the exact ones
+    assert manifest.structure.without_basis() == original.structure
+    for spec in manifest.steps:
+        widths = {i.name: i.type.tensor_type.shape.dim[-1].dim_value for i in onnx.load(str(out / spec.file)).graph.input
+                  if i.name.endswith("_codes")}
+        assert widths == {"src_codes": rank, "tgt_codes": rank}
+    full, projected = Runtime.load(tiny_bundle.dir), Runtime.load(out)
+    assert full.networks.heads.keys() == projected.networks.heads.keys()
+    for pair in tiny_bundle.pair_set.pairs[2:5]:  # pairs the basis was not fitted on
+        src, tgt = pair.load_source(), pair.load_target()
+        a = full.register(src, tgt, RegistrationOptions(voxel_size=0.025)).transform
+        b = projected.register(src, tgt, RegistrationOptions(voxel_size=0.025)).transform
+        assert rotation_error_deg(a[:3, :3], b[:3, :3]) < 1e-3 and np.abs(a[:3, 3] - b[:3, 3]).max() < 1e-4
+
+
+def test_a_format_3_bundle_reads_without_a_basis_and_may_not_declare_one(tiny_bundle, tmp_path):
+    import shutil
+
+    from amr.runtime.bundle import MANIFEST_NAME, seal_bundle
+
+    bundle = tmp_path / "v3"
+    shutil.copytree(tiny_bundle.dir, bundle)
+    data = json.loads((bundle / MANIFEST_NAME).read_text())
+    data["format_version"] = 3
+    data["structure"].pop("code_basis", None)
+    (bundle / MANIFEST_NAME).write_text(json.dumps(data))
+    seal_bundle(bundle)
+    assert load_manifest(bundle).structure.code_basis is None
+    data["structure"]["code_basis"] = [[1.0]] * 33
+    (bundle / MANIFEST_NAME).write_text(json.dumps(data))
+    seal_bundle(bundle)
+    with pytest.raises(BundleError, match="format version 4"):
+        load_manifest(bundle)
 
 
 def test_idle_onnxruntime_threads_sleep_between_runs_unless_told_to_spin(tiny_bundle):

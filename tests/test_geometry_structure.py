@@ -110,3 +110,42 @@ def test_config_is_validated():
         StructureConfig(angle_k=0)
     with pytest.raises(ValueError, match="positive"):
         StructureConfig(sigma_d=0.0)
+
+
+def random_basis(config: StructureConfig, rank: int, seed: int = 0) -> np.ndarray:
+    """(code_dim, rank) float32 orthonormal columns."""
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(config.code_dim, rank)))
+    return q.astype(np.float32)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 45])
+def test_projected_codes_equal_the_codes_times_the_basis(n):
+    # the tables interpolate the projected sinusoids; the angles go through the pseudo-angle
+    basis = random_basis(CONFIG, 6)
+    projected_config = StructureConfig(0.2, 15.0, 3, 8, code_basis=basis.tolist())
+    assert projected_config.head_code_dim == 6 and projected_config.without_basis() == CONFIG
+    points = superpoints(n, seed=10 + n) * 4.0  # a 12 m box: distances up to 100 sigma_d
+    expected = structure_codes(points, CONFIG).astype(np.float64) @ basis.astype(np.float64)
+    projected = structure_codes(points, projected_config, chunk_rows=16)
+    assert projected.shape == (n, n, 6) and projected.dtype == np.float32
+    assert np.abs(projected - expected).max() < 2e-5  # float32 scalars of up to ~100: ulps of 1e-5
+    rows = np.array([n - 1, 0])
+    assert np.array_equal(structure_codes(points, projected_config, rows=rows, chunk_rows=16), projected[rows])
+
+
+def test_projected_codes_keep_collinear_angles_and_the_diagonal():
+    # 0 and 180 deg, and j = i (a zero vector), read as the exact codes do
+    basis = random_basis(CONFIG, 5, seed=1)
+    config = StructureConfig(0.2, 15.0, 3, 8, code_basis=basis)
+    points = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3.5, 0, 0], [5, 0, 0]], dtype=np.float32) * 0.7
+    expected = structure_codes(points, CONFIG).astype(np.float64) @ basis
+    assert np.abs(structure_codes(points, config) - expected).max() < 1e-5
+
+
+def test_a_code_basis_must_fit_the_codes():
+    with pytest.raises(ValueError, match="code_basis"):
+        StructureConfig(0.2, 15.0, 3, 8, code_basis=np.ones((16, 4)))
+    with pytest.raises(ValueError, match="code_basis"):
+        StructureConfig(0.2, 15.0, 3, 8, code_basis=np.ones((17, 18)))
+    config = StructureConfig(0.2, 15.0, 3, 8, code_basis=np.ones((17, 4)))
+    assert hash(config) == hash(StructureConfig(0.2, 15.0, 3, 8, code_basis=[[1.0] * 4] * 17))
