@@ -23,8 +23,9 @@ nearest other one (the 3DMatch-size clouds of bench/latency.py): the basis must 
 largest distances a cloud presents. Fit on validation pairs only. The check registers
 --check-pairs with both bundles and reports the largest difference in the returned transforms.
 
-Only the step graphs and the manifest change (`structure.code_basis`, format version 4, a
-`+codes<r>` version suffix, a provenance note); the bundle is sealed again. Needs `onnx`.
+Only the step graphs, the manifest (`structure.code_basis`, format version 4, a `+codes<r>`
+version suffix, a provenance note) and the model card (its measured results kept) change; the
+bundle is sealed again. Needs the train extra (`onnx`, the card's renderer).
 """
 
 from __future__ import annotations
@@ -128,6 +129,20 @@ def transform_differences(original, projected, pair_set_root: Path, num_pairs: i
     return differences
 
 
+def refresh_model_card(directory: Path) -> None:
+    """MODEL_CARD.md rendered again for the new version and rewrite, its measured results kept."""
+    import tempfile
+
+    from amr.export.bundle import CARD_NAME, rewrite_model_card
+
+    card = (directory / CARD_NAME).read_text()
+    results = card.split("## Measured results", 1)[1].split("\n## Limits", 1)[0].strip()
+    with tempfile.TemporaryDirectory() as scratch:
+        path = Path(scratch) / "results.md"
+        path.write_text(results + "\n")
+        rewrite_model_card(directory, path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
@@ -199,6 +214,7 @@ def main() -> None:
         f"{len(differences)} pairs of {args.check_pairs}: transforms differ by at most {worst_rotation:.2g} deg "
         f"and {worst_translation:.2g} data units")
     write_manifest(args.out, dataclasses.replace(new_manifest, provenance=provenance))
+    refresh_model_card(args.out)
     load_manifest(args.out)
     print(f"-> {args.out}: {provenance['projected_structure_codes']['check']}")
     if worst_rotation > 0.5:

@@ -349,6 +349,16 @@ def render_model_card(manifest: Manifest, results: Path | None, directory: Path 
                         f" computed once, not once per KPConv block: {r['check']}.")
     if rewrites:
         lines += ["", "## Backbone rewrites (bench/split_kpconv_distances.py; faster, the same numbers)", "", *rewrites]
+    if "projected_structure_codes" in p:
+        r = p["projected_structure_codes"]
+        fit = r["fit"]
+        lines += ["", "## Head rewrites (bench/project_structure_codes.py; faster, the same scores to float32 rounding)", "",
+                  f"- The heads read the structure codes projected onto {r['rank']} of their {r['code_dim']} principal"
+                  f" directions (`structure.code_basis` in the manifest), fitted on {fit['clouds']} clouds of"
+                  f" {', '.join(fit['pair_sets'])} (validation pairs), and the runtime computes the projected codes"
+                  " from tables of the projected sinusoids. What each head reads of the codes through its embedding"
+                  f" weight is off by at most {max(r['read_error'].values()):.1g} relative (tolerance"
+                  f" {r['tolerance']:g}); {r.get('check', 'not checked')}."]
     lines += _calibration_lines(manifest, directory)
     lines += ["", "## Measured results", ""]
     lines += [results.read_text().strip()] if results else ["See docs/RESULTS.md for the measured tables."]
