@@ -98,6 +98,7 @@ def test_pyramid_indices_point_where_they_should(scene):
         covered = up[:, 0] < lengths[i + 1]
         assert covered.mean() > 0.99
         assert np.array_equal(up[covered, 0], nearest[covered])
+        assert np.all(up[:, 1:] == lengths[i + 1])  # only the nearest is searched: the decoder reads no other
 
 
 def test_pyramid_of_a_cloud_does_not_depend_on_anything_else(scene, rng):

@@ -235,3 +235,24 @@ def test_lgr_keeps_distinct_runners_up_in_order_of_support(rng):
         assert relative_translation_error(alternative.transform, pose) < 0.01
         assert alternative.num_inliers == pytest.approx(patches * 8, abs=4)
         assert alternative.inlier_ratio == pytest.approx(alternative.num_inliers / len(merged))
+
+
+def test_inlier_masks_by_the_expanded_product_match_moving_every_point():
+    from amr.geometry.lgr import inlier_masks
+
+    rng = np.random.default_rng(7)
+    src = rng.uniform(-4.0, 4.0, (3000, 3))
+    transforms = []
+    for _ in range(40):
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        rotation = q * np.sign(np.diag(r))
+        rotation *= np.linalg.det(rotation)  # proper
+        transforms.append(make_transform(rotation, rng.normal(0.0, 2.0, 3)))
+    transforms = np.stack(transforms)
+    tgt = src @ transforms[0, :3, :3].T + transforms[0, :3, 3] + rng.normal(0.0, 0.04, src.shape)
+    moved = np.einsum("hij,cj->hci", transforms[:, :3, :3], src) + transforms[:, None, :3, 3]
+    distances = np.linalg.norm(moved - tgt[None], axis=-1)
+    masks = inlier_masks(transforms, src, tgt, 0.1)
+    assert masks.shape == (40, 3000) and masks[0].mean() > 0.5
+    decided = np.abs(distances - 0.1) > 1e-9  # away from the radius itself both ways agree
+    assert np.array_equal(masks[decided], (distances < 0.1)[decided])

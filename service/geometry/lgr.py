@@ -145,14 +145,28 @@ def _group_by_patch(correspondences: Correspondences, min_count: int):
 def inlier_masks(
     transforms: np.ndarray, src_points: np.ndarray, tgt_points: np.ndarray, radius: float
 ) -> np.ndarray:
-    """(H, C) bool: which correspondences (C, 3) -> (C, 3) each of transforms (H, 4, 4) maps
-    within radius.
+    """(H, C) bool: which correspondences (C, 3) -> (C, 3) each of the rigid transforms (H, 4, 4)
+    maps within radius.
 
-    A batched matmul and squared distances: about 10x faster than an einsum over (h, i, j, c)
-    and a norm, and this runs for every hypothesis of every chain step."""
-    moved = np.matmul(src_points[None], np.swapaxes(transforms[:, :3, :3], 1, 2)) + transforms[:, None, :3, 3]
-    offsets = moved - tgt_points[None]
-    return np.einsum("hci,hci->hc", offsets, offsets) < radius * radius
+    |R p + t - q|^2 = |p|^2 + |q|^2 + |t|^2 + 2 (R^T t) . p - 2 t . q - 2 vec(R) . vec(q p^T) for a
+    rotation R: one (H, 16) @ (16, C) product in float64 instead of moving every point under
+    every hypothesis ((H, C, 3) arrays: 6-8x the time). The expansion is off by about 1e-14 in
+    squared model units (|p|^2 ~ 25 at most), far below radius^2."""
+    rotations, translations = transforms[:, :3, :3], transforms[:, :3, 3]
+    src, tgt = np.asarray(src_points, dtype=np.float64), np.asarray(tgt_points, dtype=np.float64)
+    left = np.empty((len(transforms), 16))
+    left[:, :9] = rotations.reshape(-1, 9)
+    left[:, 9:12] = np.einsum("hji,hj->hi", rotations, translations)
+    left[:, 12:15] = translations
+    left[:, 15] = np.einsum("hi,hi->h", translations, translations)
+    right = np.empty((16, len(src)))
+    right[:9] = -2.0 * (tgt[:, :, None] * src[:, None, :]).reshape(-1, 9).T
+    right[9:12] = 2.0 * src.T
+    right[12:15] = -2.0 * tgt.T
+    right[15] = 1.0
+    squared = left @ right
+    squared += np.einsum("ci,ci->c", src, src) + np.einsum("ci,ci->c", tgt, tgt)
+    return squared < radius * radius
 
 
 def count_inliers(

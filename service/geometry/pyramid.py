@@ -61,7 +61,10 @@ class Pyramid:
     subsampling[i]: (S_{i+1}, limit_i) int64 indices into points[i] (pooling
         stage i into stage i+1), shadow S_i; i < num_stages - 1.
     upsampling[i]: (S_i, limit_{i+1}) int64 indices into points[i+1] (stage
-        i+1 up to stage i), shadow S_{i+1}; column 0 is the nearest.
+        i+1 up to stage i): column 0 the nearest within 2 r_i, the other columns the
+        shadow S_{i+1}. The decoder reads only the nearest (nearest upsampling), so only
+        it is searched (the full search was 0.6x of a cloud's neighbour searches); the
+        width stays the bundle graphs' input shape.
     """
 
     points: tuple[np.ndarray, ...]
@@ -99,10 +102,11 @@ def build_pyramid(points: np.ndarray, config: PyramidConfig, workers: int = 1) -
             subsampling.append(
                 radius_neighbors(stages[i + 1], stage, radius, limits[i], support_tree=trees[i], workers=workers)
             )
-            upsampling.append(
-                radius_neighbors(stage, stages[i + 1], 2.0 * radius, limits[i + 1], support_tree=trees[i + 1],
-                                 workers=workers)
-            )
+            nearest = radius_neighbors(stage, stages[i + 1], 2.0 * radius, 1, support_tree=trees[i + 1],
+                                       workers=workers)
+            padded = np.full((len(stage), limits[i + 1]), len(stages[i + 1]), dtype=np.int64)
+            padded[:, :1] = nearest
+            upsampling.append(padded)
     return Pyramid(tuple(stages), tuple(neighbors), tuple(subsampling), tuple(upsampling))
 
 
