@@ -153,6 +153,8 @@ def main() -> None:
     parser.add_argument("--tolerance", type=float, default=1e-6, help="largest relative read error a head may have")
     parser.add_argument("--check-pairs", type=Path, default=Path("data/benchmarks/synth-match/val"))
     parser.add_argument("--check-count", type=int, default=6)
+    parser.add_argument("--spectrum", action="store_true",
+                        help="also print each rank's residual variance and largest read error")
     args = parser.parse_args()
 
     from amr.geometry.structure import structure_codes
@@ -180,6 +182,14 @@ def main() -> None:
     weights = {file: numpy_helper.to_array(next(i for i in model.graph.initializer
                                                 if i.name == code_weight_name(model, code_dim)))
                for file, model in models.items()}
+    if args.spectrum:
+        print("rank  residual variance  largest read error")
+        for r in range(1, code_dim + 1):
+            residual = float(variances[r:].sum() / variances.sum())
+            worst = max(read_error(w, covariance, directions[:, :r]) for w in weights.values())
+            print(f"{r:4d}  {residual:17.2e}  {worst:18.2e}")
+            if worst < 1e-9:
+                break
     rank = next(r for r in range(1, code_dim + 1)
                 if max(read_error(w, covariance, directions[:, :r]) for w in weights.values()) <= args.tolerance)
     basis = directions[:, :rank].astype(np.float32)
