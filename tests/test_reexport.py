@@ -1,6 +1,7 @@
 """A shipped step graph, exported again from the torch checkpoints committed beside it, is the
 shipped graph: the same matching on a fixture pair. So the bundle can be rebuilt (and retrained)
-from the repository alone.
+from the repository alone. A bundle whose heads read projected codes gets the re-exported graph
+projected onto the basis in its manifest, as bench/project_structure_codes.py did.
 
 A bundle's manifest names the base and step checkpoints it was exported from (provenance) with
 their sha256; bundles whose checkpoints are not committed (the shipped `indoor`, exported before
@@ -32,6 +33,21 @@ def _committed(entry: dict) -> Path | None:
     return path
 
 
+def _project(path: Path, basis: np.ndarray) -> None:
+    """The head graph at `path` rewritten as bench/project_structure_codes.py rewrites a bundle's."""
+    import importlib.util
+
+    import onnx
+
+    spec = importlib.util.spec_from_file_location("project_structure_codes",
+                                                  REPO_ROOT / "bench" / "project_structure_codes.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    model = onnx.load(str(path))
+    tool.project_head(model, basis)
+    onnx.save(onnx.shape_inference.infer_shapes(model), str(path))
+
+
 @pytest.mark.parametrize("name", BUNDLES)
 def test_a_step_graph_reexported_from_its_committed_checkpoint_matches_the_shipped_one(name, tmp_path):
     from amr.export.networks import head_inputs
@@ -57,6 +73,8 @@ def test_a_step_graph_reexported_from_its_committed_checkpoint_matches_the_shipp
     (src_t, src_feats), (tgt_t, tgt_feats) = head_inputs(src), head_inputs(tgt)
     graph = next(spec.file for spec in manifest.steps if spec.step_model == step_model)
     export_head(heads[0], step_model, src_t, tgt_t, src_feats, tgt_feats, tmp_path / graph)
+    if manifest.structure.code_basis is not None:  # the shipped heads read projected codes: project it too
+        _project(tmp_path / graph, np.asarray(manifest.structure.code_basis, dtype=np.float32))
 
     # the same bundle with the re-exported graph in place of the shipped one
     for spec in [manifest.backbone, *manifest.steps]:

@@ -35,6 +35,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 
 
 @dataclass(frozen=True)
@@ -229,8 +230,6 @@ def _projected_codes(points: np.ndarray, config: StructureConfig, rows: np.ndarr
     2 (1 + valid slots) table rows (two per interpolated scalar), i.e. one row of a sparse
     (R N, table rows) matrix times the table: scipy's sparse product runs that in one C loop,
     3x faster than the same gathers and sums as numpy passes (inner loops only r long)."""
-    from scipy import sparse
-
     r, num_points = config.head_code_dim, len(points)
     codes = np.empty((len(rows), num_points, r), dtype=np.float32)
     if len(rows) == 0:
