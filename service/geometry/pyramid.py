@@ -63,7 +63,7 @@ class Pyramid:
     upsampling[i]: (S_i, limit_{i+1}) int64 indices into points[i+1] (stage
         i+1 up to stage i): column 0 the nearest within 2 r_i, the other columns the
         shadow S_{i+1}. The decoder reads only the nearest (nearest upsampling), so only
-        it is searched (the full search was 0.6x of a cloud's neighbour searches); the
+        it is searched (the full search was 0.4x of a cloud's neighbour searches); the
         width stays the bundle graphs' input shape.
     """
 
