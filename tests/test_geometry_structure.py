@@ -149,3 +149,14 @@ def test_a_code_basis_must_fit_the_codes():
         StructureConfig(0.2, 15.0, 3, 8, code_basis=np.ones((17, 18)))
     config = StructureConfig(0.2, 15.0, 3, 8, code_basis=np.ones((17, 4)))
     assert hash(config) == hash(StructureConfig(0.2, 15.0, 3, 8, code_basis=[[1.0] * 4] * 17))
+
+
+def test_a_stray_far_point_gets_the_exact_codes_projected_not_a_huge_table():
+    # 1 km away, at sigma_d = 0.2 and 256 samples a unit, a table would need 1.3 M rows
+    basis = random_basis(CONFIG, 6, seed=2)
+    config = StructureConfig(0.2, 15.0, 3, 8, code_basis=basis)
+    points = np.concatenate([superpoints(20, seed=4), [[1000.0, 0.0, 0.0]]]).astype(np.float32)
+    expected = structure_codes(points, CONFIG).astype(np.float64) @ basis
+    projected = structure_codes(points, config, chunk_rows=8)
+    assert projected.shape == (21, 21, 6)
+    assert np.abs(projected - expected).max() < 1e-4

@@ -205,6 +205,11 @@ def structure_indices(points: np.ndarray, config: StructureConfig, rows: np.ndar
 _DISTANCE_STEP = 1.0 / 256.0
 _PSEUDO_ANGLE_STEP = 1.0 / 4096.0
 _PSEUDO_ANGLE_SAMPLES = int(round(2.0 / _PSEUDO_ANGLE_STEP)) + 2  # p = 1 itself has a right neighbour
+# A cloud wider than 1024 sigma_d (205 model units at sigma_d = 0.2: one stray point far from a
+# scan is enough) would need a table of millions of rows: such clouds get the exact codes times B
+# instead (slower, memory bounded by the row chunks). Real scans need 4k-16k rows.
+_MAX_DISTANCE_SAMPLES = 1 << 18
+_TABLE_BLOCK = 1 << 15  # rows of the float64 sinusoids at a time while a table is built (8 MB)
 
 
 @functools.lru_cache(maxsize=8)
@@ -215,14 +220,30 @@ def _projected_table(config: StructureConfig, distance_samples: int, num_valid: 
     s = config.sinusoid_dim
     basis = np.asarray(config.code_basis, dtype=np.float64)
     frequencies, phases = (a.astype(np.float64) for a in _sinusoid_table(s))
-    x = np.arange(distance_samples) * _DISTANCE_STEP
-    distance = np.sin(x[:, None] * frequencies + phases) @ basis[:s] + (basis[2 * s] if num_valid else 0.0)
+    table = np.empty((distance_samples + _PSEUDO_ANGLE_SAMPLES, basis.shape[1]), dtype=np.float32)
+
+    def fill(out: np.ndarray, scalars: np.ndarray, rows: np.ndarray, offset) -> None:
+        for start in range(0, len(scalars), _TABLE_BLOCK):
+            block = scalars[start : start + _TABLE_BLOCK]
+            out[start : start + len(block)] = np.sin(block[:, None] * frequencies + phases) @ rows + offset
+
+    fill(table[:distance_samples], np.arange(distance_samples) * _DISTANCE_STEP, basis[:s],
+         basis[2 * s] if num_valid else 0.0)
     p = np.arange(_PSEUDO_ANGLE_SAMPLES) * _PSEUDO_ANGLE_STEP - 1.0
-    angles = np.degrees(np.arctan2(1.0 - np.abs(p), p)) / config.sigma_a_deg
-    angle = (np.sin(angles[:, None] * frequencies + phases) @ basis[s : 2 * s]) / max(num_valid, 1)
-    table = np.concatenate([distance, angle]).astype(np.float32)
+    fill(table[distance_samples:], np.degrees(np.arctan2(1.0 - np.abs(p), p)) / config.sigma_a_deg,
+         basis[s : 2 * s] / max(num_valid, 1), 0.0)
     table.setflags(write=False)
     return table
+
+
+def _exact_codes_projected(points: np.ndarray, config: StructureConfig, rows: np.ndarray, chunk_rows: int,
+                           out: np.ndarray) -> np.ndarray:
+    """out (R, N, r) = the exact codes of `rows` times B, `chunk_rows` rows at a time."""
+    exact, basis = config.without_basis(), np.asarray(config.code_basis, dtype=np.float32)
+    for start in range(0, len(rows), chunk_rows):
+        chunk = rows[start : start + chunk_rows]
+        np.matmul(structure_codes(points, exact, rows=chunk), basis, out=out[start : start + len(chunk)])
+    return out
 
 
 def _projected_codes(points: np.ndarray, config: StructureConfig, rows: np.ndarray, chunk_rows: int) -> np.ndarray:
@@ -236,6 +257,8 @@ def _projected_codes(points: np.ndarray, config: StructureConfig, rows: np.ndarr
         return codes
     extent = float(np.linalg.norm(points.max(0) - points.min(0)))
     needed = int(math.ceil(extent / config.sigma_d / _DISTANCE_STEP * 1.001)) + 2
+    if needed > _MAX_DISTANCE_SAMPLES:
+        return _exact_codes_projected(points, config, rows, chunk_rows, codes)
     distance_samples = max(1024, 1 << (needed - 1).bit_length())  # clouds of similar extent share a table
     num_valid = min(config.angle_k, num_points - 1)
     table = _projected_table(config, distance_samples, num_valid)
