@@ -73,9 +73,10 @@ def project_head(model: onnx.ModelProto, basis: np.ndarray) -> np.ndarray:
     return weight
 
 
-def principal_directions(mean_sum: np.ndarray, outer_sum: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Centred covariance (c, c) of the codes from their sums -> (variances descending (c,),
-    directions (c, c) as columns), float64."""
+def principal_directions(mean_sum: np.ndarray, outer_sum: np.ndarray, count: int
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The codes' sums -> (variances descending (c,), principal directions (c, c) as columns, the
+    centred covariance (c, c)), float64."""
     mean = mean_sum / count
     covariance = outer_sum / count - np.outer(mean, mean)
     variances, directions = np.linalg.eigh(covariance)
@@ -228,7 +229,9 @@ def main() -> None:
     load_manifest(args.out)
     print(f"-> {args.out}: {provenance['projected_structure_codes']['check']}")
     if worst_rotation > 0.5:
-        raise SystemExit("the projected heads change a registration by more than 0.5 deg: check the fit")
+        shutil.rmtree(args.out)
+        raise SystemExit("the projected heads change a registration by more than 0.5 deg: check the fit; "
+                         "nothing written")
 
 
 if __name__ == "__main__":
