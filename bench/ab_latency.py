@@ -30,21 +30,19 @@ import json, sys, time
 sys.path.insert(0, sys.argv[1])
 sys.path.insert(1, sys.argv[2])
 import numpy as np
-from latency import merged_fragment
+from latency import merged_pair, scene_fragments
 from amr.io.pairsets import load_pair_set
 from amr.options import RegistrationOptions
 from amr.runtime.runtime import Runtime
 runtime = Runtime.load(sys.argv[3], threads=int(sys.argv[5]))
 hypotheses = int(sys.argv[4]) or None
 pair_set = load_pair_set(sys.argv[6])
-fragments = json.loads((pair_set.root / "fragments.json").read_text())
-fragments = fragments.get("fragments", fragments)
+fragments = scene_fragments(pair_set)
 import amr
 print(json.dumps({"ready": True, "amr": amr.__file__}), flush=True)
 for line in sys.stdin:
     pair = pair_set.pairs[int(line)]
-    src = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
-    tgt = merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025)
+    src, tgt = merged_pair(pair_set, fragments, pair)
     start = time.perf_counter()
     result = runtime.register(src, tgt, RegistrationOptions(voxel_size=0.025, hypotheses=hypotheses))
     seconds = time.perf_counter() - start

@@ -57,6 +57,25 @@ def merged_fragment(root: Path, path: Path, partner: Path, fragments: dict, voxe
     return grid_subsample(points.astype(np.float32), voxel).astype(np.float64)
 
 
+def scene_fragments(pair_set) -> dict:
+    """The pair set's fragments.json: each fragment's scene, index and pose in its scene."""
+    data = json.loads((pair_set.root / "fragments.json").read_text())
+    return data["fragments"] if isinstance(data, dict) and "fragments" in data else data
+
+
+def merged_pair(pair_set, fragments: dict, pair) -> tuple[np.ndarray, np.ndarray]:
+    """A pair's source and target, each merged with its scene's nearest other fragment at 2.5 cm."""
+    return (merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025),
+            merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025))
+
+
+def merged_pairs(root: Path, count: int, offset: int = 0) -> list[tuple[object, np.ndarray, np.ndarray]]:
+    """(pair, source, target) of the pairs offset .. offset + count of the pair set at root, merged."""
+    pair_set = load_pair_set(Path(root))
+    fragments = scene_fragments(pair_set)
+    return [(pair, *merged_pair(pair_set, fragments, pair)) for pair in pair_set.pairs[offset : offset + count]]
+
+
 def _classical_setting(text: str) -> tuple[str, object]:
     """KEY=VALUE of a classical method's spec, the value as an int, float or bool when it reads as one."""
     key, _, value = text.partition("=")
@@ -135,9 +154,7 @@ def main() -> None:
     args = parser.parse_args()
 
     pair_set = load_pair_set(args.pairs)
-    fragments = json.loads((pair_set.root / "fragments.json").read_text())
-    if isinstance(fragments, dict) and "fragments" in fragments:
-        fragments = fragments["fragments"]
+    fragments = scene_fragments(pair_set)
     torch_extra = {"threads": args.threads}
     if args.checkpoint:
         torch_extra["checkpoint"] = str(args.checkpoint)
@@ -180,8 +197,7 @@ def main() -> None:
     steps: dict[str, list[int]] = {name: [] for name in methods}
     sizes, clouds = [], []
     for pair in pair_set.pairs[args.offset: args.offset + args.num_pairs]:
-        src = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
-        tgt = merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025)
+        src, tgt = merged_pair(pair_set, fragments, pair)
         sizes += [len(src), len(tgt)]
         clouds.append((src, tgt))
         for name, method in methods.items():

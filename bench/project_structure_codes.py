@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shutil
 from pathlib import Path
 
@@ -51,9 +50,8 @@ def code_weight_name(model: onnx.ModelProto, code_dim: int) -> str:
     return candidates[0]
 
 
-def project_head(model: onnx.ModelProto, basis: np.ndarray) -> np.ndarray:
-    """Rewrites a head graph in place: E -> E @ basis (c, r), codes inputs (M, M, c) -> (M, M, r).
-    Returns the original E (d, c)."""
+def project_head(model: onnx.ModelProto, basis: np.ndarray) -> None:
+    """Rewrites a head graph in place: E -> E @ basis (c, r), codes inputs (M, M, c) -> (M, M, r)."""
     code_dim, rank = basis.shape
     name = code_weight_name(model, code_dim)
     init = next(i for i in model.graph.initializer if i.name == name)
@@ -70,7 +68,6 @@ def project_head(model: onnx.ModelProto, basis: np.ndarray) -> np.ndarray:
         last.dim_value = rank
     # value_info of the rewritten tensors would carry the old width: let onnx infer them again
     del model.graph.value_info[:]
-    return weight
 
 
 def principal_directions(mean_sum: np.ndarray, outer_sum: np.ndarray, count: int
@@ -95,20 +92,18 @@ def read_error(weight: np.ndarray, covariance: np.ndarray, directions: np.ndarra
 
 def fit_clouds(runtime, pair_sets: list[Path], pairs_per_set: int, merged: bool):
     """The superpoints (M, 3, model units) of every fitting cloud, encoded as `register` does."""
-    from latency import merged_fragment
+    from latency import merged_pair, scene_fragments
 
     from amr.io.pairsets import load_cloud, load_pair_set
     from amr.options import RegistrationOptions
 
     for root in pair_sets:
         pair_set = load_pair_set(root)
-        fragments_file = pair_set.root / "fragments.json"
-        fragments = json.loads(fragments_file.read_text())["fragments"] if merged and fragments_file.is_file() else None
+        fragments = scene_fragments(pair_set) if merged and (pair_set.root / "fragments.json").is_file() else None
         for pair in pair_set.pairs[:pairs_per_set]:
             clouds = [(load_cloud(pair.source), load_cloud(pair.target))]
             if fragments is not None:
-                clouds.append((merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025),
-                               merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025)))
+                clouds.append(merged_pair(pair_set, fragments, pair))
             for src_points, tgt_points in clouds:
                 src, tgt, _ = runtime.encode_pair(src_points, tgt_points, RegistrationOptions())
                 yield root, src.points_c

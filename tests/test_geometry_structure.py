@@ -151,8 +151,14 @@ def test_a_code_basis_must_fit_the_codes():
     assert hash(config) == hash(StructureConfig(0.2, 15.0, 3, 8, code_basis=[[1.0] * 4] * 17))
 
 
-def test_a_stray_far_point_gets_the_exact_codes_projected_not_a_huge_table():
+def test_a_stray_far_point_gets_the_exact_codes_projected_not_a_huge_table(monkeypatch):
     # 1 km away, at sigma_d = 0.2 and 256 samples a unit, a table would need 1.3 M rows
+    from amr.geometry import structure
+
+    def no_table(*args):
+        raise AssertionError("a table was built for a cloud too wide for one")
+
+    monkeypatch.setattr(structure, "_projected_table", no_table)
     basis = random_basis(CONFIG, 6, seed=2)
     config = StructureConfig(0.2, 15.0, 3, 8, code_basis=basis)
     points = np.concatenate([superpoints(20, seed=4), [[1000.0, 0.0, 0.0]]]).astype(np.float32)

@@ -3,7 +3,6 @@ bench/latency.py, all anchors on for the step head), alternated 12 times: best a
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/head_ab.py BUNDLE_A BUNDLE_B [PAIR_INDEX]
 """
-import json
 import sys
 import time
 from pathlib import Path
@@ -11,21 +10,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, "bench")
-from latency import merged_fragment  # noqa: E402
+from latency import merged_pairs  # noqa: E402
 
-from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.options import RegistrationOptions  # noqa: E402
 from amr.runtime.onnx_networks import cloud_feed  # noqa: E402
 from amr.runtime.runtime import Runtime  # noqa: E402
 
 runtimes = {name: Runtime.load(name) for name in sys.argv[1:3]}
 first = runtimes[sys.argv[1]]
-pair_set = load_pair_set(Path("data/benchmarks/synth-match/test"))
-fragments = json.loads((pair_set.root / "fragments.json").read_text())["fragments"]
-pair = pair_set.pairs[int(sys.argv[3]) if len(sys.argv) > 3 else 3]
-src, tgt, _ = first.encode_pair(merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025),
-                                merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025),
-                                RegistrationOptions())
+[(_, src_points, tgt_points)] = merged_pairs(Path("data/benchmarks/synth-match/test"), 1,
+                                            int(sys.argv[3]) if len(sys.argv) > 3 else 3)
+src, tgt, _ = first.encode_pair(src_points, tgt_points, RegistrationOptions())
 print(f"superpoints {len(src.points_c)}, {len(tgt.points_c)}")
 # each bundle's own codes (the cache is keyed by the structure settings, projected or not)
 feeds = {name: {**cloud_feed("src", src, r.networks.structure_codes(src)),

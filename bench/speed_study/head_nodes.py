@@ -10,9 +10,8 @@ from pathlib import Path
 
 sys.path.insert(0, "bench")
 import stage_profile  # noqa: E402
-from latency import merged_fragment  # noqa: E402
+from latency import merged_pairs  # noqa: E402
 
-from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.options import RegistrationOptions  # noqa: E402
 from amr.runtime import onnx_networks  # noqa: E402
 
@@ -22,12 +21,8 @@ onnx_networks.make_session = stage_profile.profiling_session_factory(prefix)
 from amr.runtime.runtime import Runtime  # noqa: E402  (after the patch: its sessions profile)
 
 runtime = Runtime.load("models/indoor")
-pair_set = load_pair_set(Path("data/benchmarks/synth-match/test"))
-fragments = json.loads((pair_set.root / "fragments.json").read_text())["fragments"]
-for pair in pair_set.pairs[:4]:
-    runtime.register(merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025),
-                     merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025),
-                     RegistrationOptions(voxel_size=0.025))
+for _, src, tgt in merged_pairs(Path("data/benchmarks/synth-match/test"), 4):
+    runtime.register(src, tgt, RegistrationOptions(voxel_size=0.025))
 for step_model, session in runtime.networks.heads.items():
     events = json.loads(Path(session.end_profiling()).read_text())
     runs = sum(1 for e in events if e.get("cat") == "Session" and e["name"] == "model_run")

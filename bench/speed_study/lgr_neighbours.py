@@ -6,7 +6,6 @@ hypothesis against the expanded product of amr.geometry.lgr) and the pyramid's u
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/lgr_neighbours.py
 """
-import json
 import sys
 import time
 from pathlib import Path
@@ -15,13 +14,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, "bench")
-from latency import merged_fragment  # noqa: E402
+from latency import merged_pairs  # noqa: E402
 
 from amr.geometry.kabsch import weighted_kabsch_batch  # noqa: E402
 from amr.geometry.lgr import inlier_masks  # noqa: E402
 from amr.geometry.neighbors import radius_neighbors  # noqa: E402
 from amr.geometry.pyramid import stage_points  # noqa: E402
-from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.options import RegistrationOptions  # noqa: E402
 from amr.runtime.runtime import Runtime  # noqa: E402
 
@@ -43,12 +41,8 @@ def moved_masks(transforms, src, tgt, radius):
 
 
 runtime = Runtime.load("models/indoor")
-pair_set = load_pair_set(Path("data/benchmarks/synth-match/test"))
-fragments = json.loads((pair_set.root / "fragments.json").read_text())["fragments"]
-pair = pair_set.pairs[0]
-src_cloud, _, _ = runtime.encode_pair(merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025),
-                                      merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025),
-                                      RegistrationOptions())
+[(_, src_points, tgt_points)] = merged_pairs(Path("data/benchmarks/synth-match/test"), 1)
+src_cloud, _, _ = runtime.encode_pair(src_points, tgt_points, RegistrationOptions())
 rng = np.random.default_rng(0)
 src = src_cloud.points_f.astype(np.float64)
 tgt = src + rng.normal(0.0, 0.05, src.shape)

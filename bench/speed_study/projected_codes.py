@@ -4,7 +4,6 @@ per cloud and how far the projected codes are from the exact ones times the basi
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/projected_codes.py [BUNDLE] [CLOUDS]
 """
-import json
 import statistics
 import sys
 import time
@@ -13,10 +12,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, "bench")
-from latency import merged_fragment  # noqa: E402
+from latency import merged_pairs  # noqa: E402
 
 from amr.geometry.structure import structure_codes  # noqa: E402
-from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.options import RegistrationOptions  # noqa: E402
 from amr.runtime.runtime import Runtime  # noqa: E402
 
@@ -26,14 +24,10 @@ runtime = Runtime.load(bundle)
 projected_config = runtime.manifest.structure
 exact_config = projected_config.without_basis()
 basis = np.asarray(projected_config.code_basis, dtype=np.float64)
-pair_set = load_pair_set(Path("data/benchmarks/synth-match/val"))
-fragments = json.loads((pair_set.root / "fragments.json").read_text())["fragments"]
 ratios = []
 print(f"{'superpoints':>11} {'exact ms':>9} {'projected ms':>12} {'ratio':>6} {'max |error|':>11} {'relative':>9}")
-for pair in pair_set.pairs[: (num_clouds + 1) // 2]:
-    src, tgt, _ = runtime.encode_pair(merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025),
-                                      merged_fragment(pair_set.root, pair.target, pair.source, fragments, 0.025),
-                                      RegistrationOptions())
+for _, src_points, tgt_points in merged_pairs(Path("data/benchmarks/synth-match/val"), (num_clouds + 1) // 2):
+    src, tgt, _ = runtime.encode_pair(src_points, tgt_points, RegistrationOptions())
     for cloud in (src, tgt):
         times = {"exact": [], "projected": []}
         for _ in range(3):

@@ -6,7 +6,6 @@ backbones do not share one pool): medians in ms.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/two_threads.py [BUNDLE]
 """
-import json
 import sys
 import time
 from pathlib import Path
@@ -14,18 +13,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, "bench")
-from latency import merged_fragment  # noqa: E402
+from latency import merged_pairs  # noqa: E402
 
-from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.options import RegistrationOptions  # noqa: E402
 from amr.runtime.onnx_networks import make_session  # noqa: E402
 from amr.runtime.runtime import Runtime  # noqa: E402
 
 bundle = Path(sys.argv[1] if len(sys.argv) > 1 else "models/indoor")
-pair_set = load_pair_set(Path("data/benchmarks/synth-match/test"))
-fragments = json.loads((pair_set.root / "fragments.json").read_text())["fragments"]
-clouds = [(merged_fragment(pair_set.root, p.source, p.target, fragments, 0.025),
-           merged_fragment(pair_set.root, p.target, p.source, fragments, 0.025)) for p in pair_set.pairs[:6]]
+clouds = [(src, tgt) for _, src, tgt in merged_pairs(Path("data/benchmarks/synth-match/test"), 6)]
 runtimes = {"1 thread": Runtime.load(bundle, threads=1), "2 threads": Runtime.load(bundle, threads=2),
             "2 threads, 1-thread backbone": Runtime.load(bundle, threads=2)}
 runtimes["2 threads, 1-thread backbone"].networks.backbone = make_session(bundle / "backbone.onnx", 1)
