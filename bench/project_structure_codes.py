@@ -125,20 +125,6 @@ def transform_differences(original, projected, pair_set_root: Path, num_pairs: i
     return differences
 
 
-def refresh_model_card(directory: Path) -> None:
-    """MODEL_CARD.md rendered again for the new version and rewrite, its measured results kept."""
-    import tempfile
-
-    from amr.export.bundle import CARD_NAME, rewrite_model_card
-
-    card = (directory / CARD_NAME).read_text()
-    results = card.split("## Measured results", 1)[1].split("\n## Limits", 1)[0].strip()
-    with tempfile.TemporaryDirectory() as scratch:
-        path = Path(scratch) / "results.md"
-        path.write_text(results + "\n")
-        rewrite_model_card(directory, path)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
@@ -153,6 +139,7 @@ def main() -> None:
                         help="also print each rank's residual variance and largest read error")
     args = parser.parse_args()
 
+    from amr.export.bundle import refresh_model_card
     from amr.geometry.structure import structure_codes
     from amr.runtime.bundle import load_manifest, sha256_of, write_manifest
     from amr.runtime.runtime import Runtime

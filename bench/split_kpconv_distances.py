@@ -143,12 +143,56 @@ def share_identical_initializers(model: onnx.ModelProto) -> int:
     return before - len(model.graph.initializer)
 
 
-def backbone_outputs(path: Path, clouds, manifest) -> list[np.ndarray]:
+def backbone_outputs(graph: Path | onnx.ModelProto, clouds, manifest) -> list[np.ndarray]:
+    """feats_c and feats_f of each prepared cloud, from a graph file or a model (saved to a scratch
+    file, so that both run through the runtime's own session settings)."""
+    import tempfile
+
     from amr.runtime.onnx_networks import backbone_feed, make_session
 
-    session = make_session(path, 1)
+    if isinstance(graph, onnx.ModelProto):
+        with tempfile.TemporaryDirectory() as scratch:
+            onnx.save(graph, f"{scratch}/backbone.onnx")
+            return backbone_outputs(Path(scratch) / "backbone.onnx", clouds, manifest)
+    session = make_session(graph, 1)
     return [array for prepared in clouds
             for array in session.run(["feats_c", "feats_f"], backbone_feed(prepared, manifest.backbone.inputs))]
+
+
+def check_clouds(manifest, pair_set_dir: Path, count: int) -> list:
+    """The first `count` fragments of a pair set, prepared as the runtime prepares them at 2.5 cm."""
+    from amr.geometry import prepare_cloud
+    from amr.geometry.frames import ScaledFrame
+    from amr.io.pairsets import load_cloud, load_pair_set
+
+    pair_set = load_pair_set(pair_set_dir)
+    paths = [path for pair in pair_set.pairs for path in (pair.source, pair.target)][:count]
+    clouds = []
+    for path in paths:
+        points = load_cloud(path)
+        frame = ScaledFrame(points.mean(axis=0), 0.025 / manifest.reference_voxel)
+        clouds.append(prepare_cloud(frame.to_model(points), manifest.preprocess))
+    return clouds
+
+
+def write_backbone_bundle(bundle: Path, out: Path, model: onnx.ModelProto, suffix: str, provenance: dict) -> None:
+    """Copies `bundle` to `out` with `model` as its backbone, the version suffixed, the provenance
+    entries added, the model card rendered again (its measured results kept) and the bundle sealed
+    again."""
+    import dataclasses
+
+    from amr.export.bundle import refresh_model_card
+    from amr.runtime.bundle import load_manifest, sha256_of, write_manifest
+
+    manifest = load_manifest(bundle)
+    shutil.copytree(bundle, out)
+    backbone_path = out / manifest.backbone.file
+    onnx.save(model, str(backbone_path))
+    files = {**manifest.files, manifest.backbone.file: sha256_of(backbone_path)}
+    write_manifest(out, dataclasses.replace(manifest, version=f"{manifest.version}{suffix}", files=files,
+                                            provenance={**manifest.provenance, **provenance}))
+    refresh_model_card(out)
+    load_manifest(out)  # sealed and verifiable
 
 
 def main() -> None:
@@ -159,12 +203,7 @@ def main() -> None:
     parser.add_argument("--check-clouds", type=int, default=6)
     args = parser.parse_args()
 
-    import dataclasses
-
-    from amr.geometry import prepare_cloud
-    from amr.geometry.frames import ScaledFrame
-    from amr.io.pairsets import load_cloud, load_pair_set
-    from amr.runtime.bundle import load_manifest, write_manifest
+    from amr.runtime.bundle import load_manifest
 
     manifest = load_manifest(args.bundle)
     model = onnx.load(str(args.bundle / manifest.backbone.file))
@@ -175,40 +214,23 @@ def main() -> None:
     onnx.checker.check_model(model)
     if args.out.exists():
         raise SystemExit(f"{args.out} exists; remove it first")
-    shutil.copytree(args.bundle, args.out)
-    backbone_path = args.out / manifest.backbone.file
-    onnx.save(model, str(backbone_path))
-
-    pair_set = load_pair_set(args.check_pairs)
-    paths = [path for pair in pair_set.pairs for path in (pair.source, pair.target)][: args.check_clouds]
-    clouds = []
-    for path in paths:
-        points = load_cloud(path)
-        frame = ScaledFrame(points.mean(axis=0), 0.025 / manifest.reference_voxel)
-        clouds.append(prepare_cloud(frame.to_model(points), manifest.preprocess))
+    clouds = check_clouds(manifest, args.check_pairs, args.check_clouds)
     original = backbone_outputs(args.bundle / manifest.backbone.file, clouds, manifest)
-    rewritten = backbone_outputs(backbone_path, clouds, manifest)
-    differences = [float(np.abs(a.astype(np.float64) - b).max()) for a, b in zip(original, rewritten, strict=True)]
+    rewritten = backbone_outputs(model, clouds, manifest)
     if not all(np.array_equal(a, b) for a, b in zip(original, rewritten, strict=True)):
-        shutil.rmtree(args.out)
-        raise SystemExit(f"the rewritten backbone differs (max |difference| {max(differences):.3g}); nothing written")
-
-    from amr.runtime.bundle import sha256_of
+        difference = max(float(np.abs(a.astype(np.float64) - b).max()) for a, b in zip(original, rewritten, strict=True))
+        raise SystemExit(f"the rewritten backbone differs (max |difference| {difference:.3g}); nothing written")
 
     record = {"from": str(args.bundle), "original_backbone_sha256": manifest.files[manifest.backbone.file],
               "check": f"backbone outputs equal bit for bit on {len(clouds)} clouds of {args.check_pairs}"}
-    provenance = dict(manifest.provenance)
-    suffix = ""
+    provenance, suffix = {}, ""
     if count:
         provenance["split_kpconv_distances"] = {**record, "rewritten": count}
         suffix += "+split"
     if shared:
         provenance["shared_initializers"] = {**record, "removed": shared}
         suffix += "+shared"
-    files = {**manifest.files, manifest.backbone.file: sha256_of(backbone_path)}
-    write_manifest(args.out, dataclasses.replace(manifest, version=f"{manifest.version}{suffix}", files=files,
-                                                 provenance=provenance))
-    load_manifest(args.out)  # sealed and verifiable
+    write_backbone_bundle(args.bundle, args.out, model, suffix, provenance)
     print(f"{count} KPConv distance blocks rewritten, {shared} duplicate initializers removed; backbone outputs "
           f"equal bit for bit on {len(clouds)} clouds; -> {args.out}")
 

@@ -224,6 +224,19 @@ def rewrite_model_card(directory: Path, results: Path) -> int:
     return 0
 
 
+def refresh_model_card(directory: Path) -> None:
+    """MODEL_CARD.md of a rewritten bundle rendered again from its manifest (new version, new
+    rewrite sections), the measured results it had kept as they are."""
+    import tempfile
+
+    card = (Path(directory) / CARD_NAME).read_text()
+    results = card.split("## Measured results", 1)[1].split("\n## Limits", 1)[0].strip()
+    with tempfile.TemporaryDirectory() as scratch:
+        path = Path(scratch) / "results.md"
+        path.write_text(results + "\n")
+        rewrite_model_card(directory, path)
+
+
 def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
     """The card's section on the bundle's calibration (see amr.runtime.verification)."""
     lines = ["", "## Verification, `registered` and scale", ""]
@@ -348,7 +361,13 @@ def render_model_card(manifest: Manifest, results: Path | None, directory: Path 
         rewrites.append(f"- Equal constants made one ({r['removed']} removed), so that each stage's kernel distances are"
                         f" computed once, not once per KPConv block: {r['check']}.")
     if rewrites:
-        lines += ["", "## Backbone rewrites (bench/split_kpconv_distances.py; faster, the same numbers)", "", *rewrites]
+        rewrites = ["- bench/split_kpconv_distances.py, the same numbers bit for bit:", *("  " + line for line in rewrites)]
+    if "gram_kpconv_distances" in p:
+        r = p["gram_kpconv_distances"]
+        rewrites.append(f"- bench/gram_kpconv_distances.py, not bit for bit: KPConv's kernel influences from one matrix"
+                        f" product a stage, |o - k|^2 = |o|^2 - 2 o.k + |k|^2 ({r['rewritten']} blocks): {r['check']}.")
+    if rewrites:
+        lines += ["", "## Backbone rewrites (faster)", "", *rewrites]
     if "projected_structure_codes" in p:
         r = p["projected_structure_codes"]
         fit = r["fit"]
@@ -374,4 +393,4 @@ def render_model_card(manifest: Manifest, results: Path | None, directory: Path 
     return "\n".join(lines)
 
 
-__all__ = ["export_bundle", "render_model_card", "rewrite_model_card", "MANIFEST_NAME"]
+__all__ = ["export_bundle", "refresh_model_card", "render_model_card", "rewrite_model_card", "MANIFEST_NAME"]

@@ -350,6 +350,45 @@ def test_kpconv_distances_split_by_coordinate_and_shared_per_stage_give_the_same
             assert np.array_equal(a, b)
 
 
+def test_kpconv_influences_as_one_product_a_stage_match_the_split_backbone_to_rounding(tiny_bundle, tmp_path):
+    import importlib.util
+
+    import onnx
+
+    from amr.geometry import prepare_cloud
+    from amr.runtime.onnx_networks import backbone_feed, make_session
+
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location("gram_kpconv_distances", bench / "gram_kpconv_distances.py")
+        gram = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(gram)
+        import split_kpconv_distances as split
+    finally:
+        sys.path.remove(str(bench))
+    manifest = load_manifest(tiny_bundle.dir)
+    model = onnx.load(str(tiny_bundle.dir / manifest.backbone.file))
+    assert gram.gram_kernel_distances(model) == 0  # it reads the split form only
+    blocks = split.split_kernel_distances(model)
+    split.share_identical_initializers(model)
+    onnx.save(model, str(tmp_path / "split.onnx"))
+    divisions = [node.op_type for node in model.graph.node].count("Div")
+    assert gram.gram_kernel_distances(model) == blocks > 0
+    ops = [node.op_type for node in model.graph.node]
+    # no coordinate left alone, and the division by the kernel extent went into the product
+    assert "Split" not in ops and ops.count("Sqrt") == blocks and ops.count("Div") == divisions - blocks
+    onnx.checker.check_model(model)
+    onnx.save(model, str(tmp_path / "gram.onnx"))
+    before, after = (make_session(tmp_path / name, 1) for name in ("split.onnx", "gram.onnx"))
+    for pair in tiny_bundle.pair_set.pairs[:3]:
+        points = pair.load_source()
+        feed = backbone_feed(prepare_cloud(points - points.mean(axis=0), manifest.preprocess), manifest.backbone.inputs)
+        for a, b in zip(before.run(None, feed), after.run(None, feed), strict=True):
+            assert not np.isnan(b).any()
+            assert np.abs(a - b).max() <= 1e-5 * np.abs(a).max()
+
+
 def test_heads_projected_onto_a_code_basis_register_as_the_full_codes_do(tiny_bundle, tmp_path):
     import onnx
 

@@ -94,6 +94,9 @@ def test_the_checks_tell_the_truth_from_a_flip(runtime, tiny):
     good, bad = geometric_checks(src, tgt, right, 0.0375), geometric_checks(src, tgt, flipped, 0.0375)
     assert good["overlap_src"] > 2 * bad["overlap_src"]
     assert good["residual"] < bad["residual"] or bad["overlap_src"] == 0.0
+    # both directions at once give the same figures as one after the other
+    assert geometric_checks(src, tgt, right, 0.0375, workers=2) == good
+    assert geometric_checks(src, tgt, flipped, 0.0375, workers=2) == bad
 
 
 def test_free_space_tells_a_symmetric_flip_that_fits_the_surfaces_from_the_truth(runtime):

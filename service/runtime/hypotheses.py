@@ -131,13 +131,14 @@ class HypothesisSearch:
 
 
 def _verify(src: EncodedCloud, tgt: EncodedCloud, chain: ChainResult, config: ChainConfig,
-            calibration: Calibration | None, unturned_src: EncodedCloud | None = None
+            calibration: Calibration | None, unturned_src: EncodedCloud | None = None, workers: int = 1
             ) -> tuple[dict[str, float], float | None]:
     """A candidate's features and score. src is the encoding the chain ran on (perhaps turned);
     with unturned_src (the caller's encoding) and a calibration that reads them, the free-space
     checks are added, computed in the unturned frames where each cloud's sensor is known."""
     transform_model = transform_to_model_units(chain.transform, src.frame, tgt.frame)
-    features = verification_features(src, tgt, transform_model, last_network_step(chain), config.anchor_radius)
+    features = verification_features(src, tgt, transform_model, last_network_step(chain), config.anchor_radius,
+                                     workers)
     if calibration is not None and unturned_src is not None and calibration.uses_free_space:
         features.update(encoded_free_space(unturned_src, tgt, transform_to_model_units(
             chain.transform, unturned_src.frame, tgt.frame)) or {})
@@ -179,9 +180,10 @@ def search_hypotheses(
     distinct base-LGR runners-up screened beside each frame's winner (0: the winners alone)."""
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    workers = int(getattr(networks, "threads", 1))  # the networks' threads also run the verification
     alternatives = alternatives if hypotheses > 1 else 0
     first_chain = run_chain(networks, config, src, tgt, schedule, prior, alternatives=alternatives)
-    features, score = _verify(src, tgt, first_chain, config, calibration, src)
+    features, score = _verify(src, tgt, first_chain, config, calibration, src, workers)
     candidates = [Candidate(0, None, None, first_chain, features, score)]
     timings["first_s"] = time.perf_counter() - start
 
@@ -193,7 +195,7 @@ def search_hypotheses(
     screened = []
 
     def screen(index: int, alternative: int, turned: EncodedCloud, base_chain: ChainResult) -> None:
-        screen_features, _ = _verify(turned, tgt, base_chain, config, calibration, src)
+        screen_features, _ = _verify(turned, tgt, base_chain, config, calibration, src, workers)
         inliers = int(base_chain.steps[0].num_inliers or 0)
         screen_score = None if calibration is None else calibration.screen_score(screen_features)
         screen_score = float(inliers) if screen_score is None else screen_score
@@ -219,7 +221,7 @@ def search_hypotheses(
                                         screen_features, screen_score, alternative))
             continue
         chain = run_chain(networks, config, turned, tgt, schedule, resume=base_chain)
-        features, score = _verify(turned, tgt, chain, config, calibration, src)
+        features, score = _verify(turned, tgt, chain, config, calibration, src, workers)
         candidates.append(Candidate(index, screen_inliers, base_chain.transform, chain, features, score,
                                     screen_features, screen_score, alternative))
         stopped = accept is not None and score >= accept

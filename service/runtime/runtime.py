@@ -32,7 +32,7 @@ from .chain import ChainResult, EncodedCloud, encode_cloud, transform_change
 from .hypotheses import HypothesisSearch, search_hypotheses
 from .onnx_networks import OnnxStepNetworks
 from .scale import ScaleChoice, choose_voxel
-from .verification import Calibration, CalibrationError, encoded_free_space
+from .verification import Calibration, CalibrationError, encoded_free_space, prepare_cloud_checks
 
 # A model that levels clouds (`Manifest.level_clouds`) turns a scan upright when its estimated up
 # direction is further than this from +z; the outdoor networks were trained with tilts up to 10.
@@ -174,6 +174,9 @@ class Runtime:
             )
         if len(cloud.points_c) < 2:
             raise InvalidPointCloudError(f"{name}: fewer than 2 superpoints at this scale; check voxel_size")
+        # every registration verifies its first chain: what that reads of this cloud alone is made
+        # here, in this cloud's thread when two clouds are encoded at once
+        prepare_cloud_checks(cloud, self.calibration is not None and self.calibration.uses_free_space)
         return cloud
 
     def register_encoded(self, src: EncodedCloud, tgt: EncodedCloud, options: RegistrationOptions,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,7 +69,8 @@ def cloud_normals(cloud: EncodedCloud) -> np.ndarray:
         count = min(NORMAL_NEIGHBOURS, len(points))
         _, neighbours = cloud.tree.query(points, k=count)
         neighbours = np.asarray(neighbours).reshape(len(points), count)
-        local = points[neighbours] - points[neighbours].mean(axis=1, keepdims=True)
+        gathered = points[neighbours]
+        local = gathered - gathered.mean(axis=1, keepdims=True)
         covariances = np.einsum("nki,nkj->nij", local, local)
         _, vectors = np.linalg.eigh(covariances)
         cloud.cache[key] = vectors[:, :, 0]
@@ -82,6 +84,16 @@ def unit_features(cloud: EncodedCloud) -> np.ndarray:
         feats = np.asarray(cloud.feats_f, dtype=np.float32)
         cloud.cache[key] = feats / np.maximum(np.linalg.norm(feats, axis=1, keepdims=True), 1e-9)
     return cloud.cache[key]
+
+
+def prepare_cloud_checks(cloud: EncodedCloud, free_space: bool) -> None:
+    """Computes into the cloud's cache what verifying any candidate reads of this cloud alone: its
+    normals, unit descriptors and (free_space) sensor view. The runtime calls it as the cloud is
+    encoded, so that with two threads it runs in that cloud's thread, beside the other's."""
+    cloud_normals(cloud)
+    unit_features(cloud)
+    if free_space:
+        _encoded_view(cloud)
 
 
 def _one_way(moved: np.ndarray, moved_normals: np.ndarray, cloud: EncodedCloud, other: EncodedCloud,
@@ -98,16 +110,31 @@ def _one_way(moved: np.ndarray, moved_normals: np.ndarray, cloud: EncodedCloud, 
 
 
 def geometric_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
-                     radius: float) -> dict[str, float]:
+                     radius: float, workers: int = 1) -> dict[str, float]:
     """Under transform_model (4, 4, model units): the overlap in both directions, the mean neighbour
     distance (in radii), the normal agreement (mean |cos| between neighbours' normals) and the
     feature agreement (mean cosine between neighbours' backbone descriptors: right alignments pair
-    points the network describes alike, a symmetric wrong one pairs look-alike surfaces less so)."""
+    points the network describes alike, a symmetric wrong one pairs look-alike surfaces less so).
+    workers > 1: the two directions at once (the searches and products release the GIL); the
+    figures do not depend on it."""
     rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
-    moved_src = src.points_f @ rotation.T + translation
-    forward = _one_way(moved_src, cloud_normals(src) @ rotation.T, src, tgt, radius)
-    moved_tgt = (tgt.points_f - translation) @ rotation
-    backward = _one_way(moved_tgt, cloud_normals(tgt) @ rotation, tgt, src, radius)
+    for cloud in (src, tgt):  # made before the directions share them
+        prepare_cloud_checks(cloud, free_space=False)
+
+    def forward_check():
+        moved_src = src.points_f @ rotation.T + translation
+        return _one_way(moved_src, cloud_normals(src) @ rotation.T, src, tgt, radius)
+
+    def backward_check():
+        moved_tgt = (tgt.points_f - translation) @ rotation
+        return _one_way(moved_tgt, cloud_normals(tgt) @ rotation, tgt, src, radius)
+
+    if workers > 1:
+        with ThreadPoolExecutor(2) as pool:
+            later = pool.submit(backward_check)
+            forward, backward = forward_check(), later.result()
+    else:
+        forward, backward = forward_check(), backward_check()
     return {"overlap_src": forward[0], "overlap_tgt": backward[0], "residual": 0.5 * (forward[1] + backward[1]),
             "normal_agreement": 0.5 * (forward[2] + backward[2]),
             "feature_agreement": 0.5 * (forward[3] + backward[3])}
@@ -211,11 +238,12 @@ def encoded_free_space(src: EncodedCloud, tgt: EncodedCloud, transform_model: np
 
 
 def verification_features(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
-                          step: StepResult, radius: float) -> dict[str, float]:
-    """CHECK_FEATURES of one candidate: its last network step's LGR figures and the geometric checks."""
+                          step: StepResult, radius: float, workers: int = 1) -> dict[str, float]:
+    """CHECK_FEATURES of one candidate: its last network step's LGR figures and the geometric checks
+    (`workers` threads)."""
     inliers = step.num_inliers or 0
     return {"log_inliers": math.log1p(inliers), "inlier_ratio": float(step.inlier_ratio or 0.0),
-            **geometric_checks(src, tgt, transform_model, radius)}
+            **geometric_checks(src, tgt, transform_model, radius, workers)}
 
 
 def last_network_step(chain: ChainResult) -> StepResult:
