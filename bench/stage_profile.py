@@ -38,6 +38,7 @@ WRAPPED_FUNCTIONS = (
     ("LGR", "amr.runtime.chain", "local_to_global_registration"),
     ("overlap estimate", "amr.runtime.chain", "matched_point_mask"),
     ("verification", "amr.runtime.hypotheses", "verification_features"),
+    ("verification", "amr.runtime.runtime", "prepare_cloud_checks"),  # made as each cloud is encoded
     ("refinement (ICP/VGICP)", "amr.runtime.runtime", "refine_transform"),
 )
 

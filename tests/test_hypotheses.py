@@ -26,6 +26,7 @@ from amr.runtime.verification import (
     CalibrationError,
     LogisticModel,
     ScaleRange,
+    cloud_normals,
     cloud_viewpoint,
     encoded_free_space,
     free_space_checks,
@@ -83,6 +84,19 @@ def test_a_chain_on_a_turned_encoding_reports_the_callers_frame(runtime, tiny):
                                                                            tgt.frame), 0.0375)
     assert turned_checks["overlap_src"] == pytest.approx(plain["overlap_src"], abs=1e-6)
     assert plain["overlap_src"] > 0.3 and plain["normal_agreement"] > 0.8
+
+
+def test_the_normals_read_the_pyramids_neighbours_as_a_fresh_search_would(runtime, tiny):
+    from amr.geometry.normals import pca_normals
+
+    pair = tiny.pair_set.pairs[0]
+    cloud = runtime.encode(pair.load_source(), 0.025)  # encoding makes the normals (its cache)
+    _, nearest = cloud.tree.query(cloud.points_f, k=10)
+    assert np.array_equal(cloud_normals(cloud), pca_normals(cloud.points_f, nearest))
+    turned = rotate_encoded_cloud(runtime.networks, cloud, Rotation.from_euler("z", 90, degrees=True).as_matrix(),
+                                  runtime.manifest.preprocess.fine_stage)
+    _, nearest = turned.tree.query(turned.points_f, k=10)
+    assert np.array_equal(cloud_normals(turned), pca_normals(turned.points_f, nearest))
 
 
 def test_the_checks_tell_the_truth_from_a_flip(runtime, tiny):

@@ -174,8 +174,10 @@ class Runtime:
             )
         if len(cloud.points_c) < 2:
             raise InvalidPointCloudError(f"{name}: fewer than 2 superpoints at this scale; check voxel_size")
-        # every registration verifies its first chain: what that reads of this cloud alone is made
-        # here, in this cloud's thread when two clouds are encoded at once
+        # what every registration reads of this cloud alone, the heads' structure codes and what
+        # verifying its first chain needs, is made here: in this cloud's thread when two clouds
+        # are encoded at once
+        self.networks.structure_codes(cloud)
         prepare_cloud_checks(cloud, self.calibration is not None and self.calibration.uses_free_space)
         return cloud
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from amr.errors import BundleError
+from amr.geometry.normals import pca_normals
 
 from .chain import ChainResult, EncodedCloud, StepResult
 
@@ -60,20 +61,34 @@ class CalibrationError(BundleError):
     """A calibration file that cannot be used."""
 
 
+def _nearest_neighbours(cloud: EncodedCloud, count: int) -> np.ndarray:
+    """(N, count) the `count` nearest fine points of each fine point (itself first), nearest first.
+    The pyramid's radius table of the fine stage already holds them, in the same order from the
+    same search, for every point with at least `count` points within the stage's radius (98-99%
+    of a scan's): only the others are searched again."""
+    points = cloud.points_f
+    table = None
+    if cloud.pyramid is not None:
+        table = next((t for p, t in zip(cloud.pyramid.points, cloud.pyramid.neighbors, strict=True)
+                      if p is points), None)
+    if table is None or table.shape[1] < count:
+        _, neighbours = cloud.tree.query(points, k=count)
+        return np.asarray(neighbours).reshape(len(points), count)
+    neighbours = np.array(table[:, :count])
+    short = np.flatnonzero(neighbours[:, -1] >= len(points))  # a shadow entry: fewer within the radius
+    if len(short):
+        _, searched = cloud.tree.query(points[short], k=count)
+        neighbours[short] = np.asarray(searched).reshape(len(short), count)
+    return neighbours
+
+
 def cloud_normals(cloud: EncodedCloud) -> np.ndarray:
     """(N, 3) unit normals of the fine points (smallest principal axis of each point's
     NORMAL_NEIGHBOURS nearest points), unoriented; kept in the cloud's cache."""
     key = ("normals",)
     if key not in cloud.cache:
         points = cloud.points_f
-        count = min(NORMAL_NEIGHBOURS, len(points))
-        _, neighbours = cloud.tree.query(points, k=count)
-        neighbours = np.asarray(neighbours).reshape(len(points), count)
-        gathered = points[neighbours]
-        local = gathered - gathered.mean(axis=1, keepdims=True)
-        covariances = np.einsum("nki,nkj->nij", local, local)
-        _, vectors = np.linalg.eigh(covariances)
-        cloud.cache[key] = vectors[:, :, 0]
+        cloud.cache[key] = pca_normals(points, _nearest_neighbours(cloud, min(NORMAL_NEIGHBOURS, len(points))))
     return cloud.cache[key]
 
 
