@@ -142,31 +142,43 @@ def _group_by_patch(correspondences: Correspondences, min_count: int):
     return src[valid], tgt[valid], weights[valid]
 
 
+class ResidualTest:
+    """Which correspondences (C, 3) -> (C, 3) rigid transforms map within a radius.
+
+    |R p + t - q|^2 = |p|^2 + |q|^2 + |t|^2 + 2 (R^T t) . p - 2 t . q - 2 vec(R) . vec(q p^T) for a
+    rotation R: one (H, 16) @ (16, C) product in float64 instead of moving every point under
+    every hypothesis ((H, C, 3) arrays: 6-8x the time). The correspondences' side, (16, C) and
+    |p|^2 + |q|^2, is made once and serves every hypothesis an LGR tests. The expansion is off by
+    about 1e-14 in squared model units (|p|^2 ~ 25 at most), far below radius^2."""
+
+    def __init__(self, src_points: np.ndarray, tgt_points: np.ndarray) -> None:
+        src, tgt = np.asarray(src_points, dtype=np.float64), np.asarray(tgt_points, dtype=np.float64)
+        self.right = np.empty((16, len(src)))
+        self.right[:9] = -2.0 * (tgt[:, :, None] * src[:, None, :]).reshape(-1, 9).T
+        self.right[9:12] = 2.0 * src.T
+        self.right[12:15] = -2.0 * tgt.T
+        self.right[15] = 1.0
+        self.norms = np.einsum("ci,ci->c", src, src) + np.einsum("ci,ci->c", tgt, tgt)
+
+    def masks(self, transforms: np.ndarray, radius: float) -> np.ndarray:
+        """(H, C) bool for transforms (H, 4, 4)."""
+        rotations, translations = transforms[:, :3, :3], transforms[:, :3, 3]
+        left = np.empty((len(transforms), 16))
+        left[:, :9] = rotations.reshape(-1, 9)
+        left[:, 9:12] = np.einsum("hji,hj->hi", rotations, translations)
+        left[:, 12:15] = translations
+        left[:, 15] = np.einsum("hi,hi->h", translations, translations)
+        squared = left @ self.right
+        squared += self.norms
+        return squared < radius * radius
+
+
 def inlier_masks(
     transforms: np.ndarray, src_points: np.ndarray, tgt_points: np.ndarray, radius: float
 ) -> np.ndarray:
     """(H, C) bool: which correspondences (C, 3) -> (C, 3) each of the rigid transforms (H, 4, 4)
-    maps within radius.
-
-    |R p + t - q|^2 = |p|^2 + |q|^2 + |t|^2 + 2 (R^T t) . p - 2 t . q - 2 vec(R) . vec(q p^T) for a
-    rotation R: one (H, 16) @ (16, C) product in float64 instead of moving every point under
-    every hypothesis ((H, C, 3) arrays: 6-8x the time). The expansion is off by about 1e-14 in
-    squared model units (|p|^2 ~ 25 at most), far below radius^2."""
-    rotations, translations = transforms[:, :3, :3], transforms[:, :3, 3]
-    src, tgt = np.asarray(src_points, dtype=np.float64), np.asarray(tgt_points, dtype=np.float64)
-    left = np.empty((len(transforms), 16))
-    left[:, :9] = rotations.reshape(-1, 9)
-    left[:, 9:12] = np.einsum("hji,hj->hi", rotations, translations)
-    left[:, 12:15] = translations
-    left[:, 15] = np.einsum("hi,hi->h", translations, translations)
-    right = np.empty((16, len(src)))
-    right[:9] = -2.0 * (tgt[:, :, None] * src[:, None, :]).reshape(-1, 9).T
-    right[9:12] = 2.0 * src.T
-    right[12:15] = -2.0 * tgt.T
-    right[15] = 1.0
-    squared = left @ right
-    squared += np.einsum("ci,ci->c", src, src) + np.einsum("ci,ci->c", tgt, tgt)
-    return squared < radius * radius
+    maps within radius (see ResidualTest)."""
+    return ResidualTest(src_points, tgt_points).masks(transforms, radius)
 
 
 def count_inliers(
@@ -202,15 +214,16 @@ def _distinct(transform: np.ndarray, kept: list[np.ndarray]) -> bool:
 
 
 def _alternatives(hypotheses: np.ndarray, inlier_counts: np.ndarray, best: np.ndarray, best_mask: np.ndarray,
-                  correspondences: Correspondences, config: LGRConfig, count: int) -> tuple[Alternative, ...]:
+                  correspondences: Correspondences, config: LGRConfig, count: int, test: ResidualTest
+                  ) -> tuple[Alternative, ...]:
     """Up to `count` runners-up: hypotheses in order of raw inliers, each refined, kept when
     distinct from the refined winner `best` (inliers `best_mask`) and from those kept before it.
     A hypothesis whose inliers are mostly a kept pose's is passed over unrefined: on a
     well-matched pair most hypotheses are the winner's, and refining each of them cost 3-7x the
     LGR itself."""
-    src, tgt, radius = correspondences.src_points, correspondences.tgt_points, config.acceptance_radius
+    radius = config.acceptance_radius
     order = np.argsort(-inlier_counts, kind="stable")[1:ALTERNATIVE_SEARCH_LIMIT]
-    masks = inlier_masks(hypotheses[order], src, tgt, radius)
+    masks = test.masks(hypotheses[order], radius)
     kept, kept_masks, out = [best], [best_mask], []
     for index, mask in zip(order, masks, strict=True):
         if len(out) == count:
@@ -220,7 +233,7 @@ def _alternatives(hypotheses: np.ndarray, inlier_counts: np.ndarray, best: np.nd
             continue
         refined = refine_transform(hypotheses[int(index)], correspondences, config)
         if _distinct(refined, kept):
-            refined_mask = inlier_masks(refined[None], src, tgt, radius)[0]
+            refined_mask = test.masks(refined[None], radius)[0]
             kept.append(refined)
             kept_masks.append(refined_mask)
             num_inliers = int(refined_mask.sum())
@@ -241,18 +254,18 @@ def local_to_global_registration(
     if grouped is None:
         return None
     hypotheses = weighted_kabsch_batch(*grouped)
-    src, tgt = correspondences.src_points, correspondences.tgt_points
+    test = ResidualTest(correspondences.src_points, correspondences.tgt_points)
     inlier_counts = np.concatenate(
         [
-            count_inliers(hypotheses[i : i + chunk_size], src, tgt, config.acceptance_radius)
+            test.masks(hypotheses[i : i + chunk_size], config.acceptance_radius).sum(axis=1)
             for i in range(0, len(hypotheses), chunk_size)
         ]
     )
     best = hypotheses[int(np.argmax(inlier_counts))]
     refined = refine_transform(best, correspondences, config)
-    refined_mask = inlier_masks(refined[None], src, tgt, config.acceptance_radius)[0]
+    refined_mask = test.masks(refined[None], config.acceptance_radius)[0]
     num_inliers = int(refined_mask.sum())
     runners_up = (_alternatives(hypotheses, inlier_counts, refined, refined_mask, correspondences, config,
-                                alternatives) if alternatives > 0 else ())
+                                alternatives, test) if alternatives > 0 else ())
     return LGRResult(refined, num_inliers, num_inliers / max(len(correspondences), 1), len(hypotheses),
                      runners_up)
