@@ -65,10 +65,15 @@ def _remove_dead_nodes(graph: onnx.GraphProto) -> None:
         graph.initializer.remove(init)
 
 
+def _is_scalar(value: np.ndarray | None, expected: float) -> bool:
+    return value is not None and value.size == 1 and float(value.reshape(())) == expected
+
+
 def gram_kernel_distances(model: onnx.ModelProto) -> int:
     """Rewrites in place every split distance block Sqrt(Add(Add(d0^2, d1^2), d2^2)) with
     d_c = Sub(Split(offsets)[c], kernel column c), together with the Div by sigma that reads it,
-    into Sqrt(Clip(MatMul([o, |o|^2, 1], W), 0)); returns how many blocks."""
+    into Sqrt(Clip(MatMul([o, |o|^2, 1], W), 0, 1)), the Clip after 1 - d / sigma folded into it;
+    returns how many blocks."""
     graph = model.graph
     original = list(graph.node)
     producers = {output: node for node in original for output in node.output}
@@ -98,7 +103,9 @@ def gram_kernel_distances(model: onnx.ModelProto) -> int:
 
     one = "gram/one"
     graph.initializer.extend([numpy_helper.from_array(np.ones((1, 1, 1), np.float32), one),
-                              numpy_helper.from_array(np.zeros((), np.float32), "gram/zero")])
+                              numpy_helper.from_array(np.zeros((), np.float32), "gram/zero"),
+                              numpy_helper.from_array(np.ones((), np.float32), "gram/one_scalar")])
+    renamed: dict[str, str] = {}  # outputs of removed Clips -> the tensor that now stands for them
     augmented: dict[str, str] = {}  # offsets (N, H, 3) -> [o, |o|^2, 1] (N, H, 5)
     new_nodes: dict[int, list[onnx.NodeProto]] = {}  # insert before the node at this index
     removed: set[int] = set()  # id() of the nodes of `original`
@@ -121,6 +128,16 @@ def gram_kernel_distances(model: onnx.ModelProto) -> int:
         if sigma is None or sigma.size != 1:
             continue
         div = users[0]
+        # influence = max(0, 1 - d / sigma): with the squared distance clipped to [0, 1] before the
+        # root, 1 - d / sigma is already >= 0 (and exactly 0 where it was clipped), so the Clip
+        # after it goes, one pass fewer, the same numbers
+        one_minus = next(iter(consumers.get(div.output[0], [])), None)
+        last_clip = next(iter(consumers.get(one_minus.output[0], [])), None) if one_minus is not None else None
+        fold_clip = (len(consumers.get(div.output[0], [])) == 1 and one_minus.op_type == "Sub"
+                     and one_minus.input[1] == div.output[0] and _is_scalar(constant_value(one_minus.input[0]), 1.0)
+                     and len(consumers.get(one_minus.output[0], [])) == 1 and last_clip.op_type == "Clip"
+                     and len(last_clip.input) >= 2 and _is_scalar(constant_value(last_clip.input[1]), 0.0)
+                     and (len(last_clip.input) < 3 or not last_clip.input[2]))
         kernel = np.stack([constant_value(term[1].input[1]).reshape(-1) for term in terms], axis=1)  # (P, 3)
         sigma2 = float(sigma.reshape(())) ** 2
         weights = np.concatenate([-2.0 * kernel.T, np.ones((1, len(kernel))), (kernel ** 2).sum(axis=1)[None]])
@@ -139,16 +156,25 @@ def gram_kernel_distances(model: onnx.ModelProto) -> int:
                                         name=augmented[offsets])]
         before += [helper.make_node("MatMul", [augmented[offsets], weights_name], [f"{prefix}/gram"],
                                     name=f"{prefix}/gram"),
-                   helper.make_node("Clip", [f"{prefix}/gram", "gram/zero"], [f"{prefix}/gram_clipped"],
-                                    name=f"{prefix}/gram_clipped"),
+                   helper.make_node("Clip", [f"{prefix}/gram", "gram/zero", *(["gram/one_scalar"] if fold_clip else [])],
+                                    [f"{prefix}/gram_clipped"], name=f"{prefix}/gram_clipped"),
                    helper.make_node("Sqrt", [f"{prefix}/gram_clipped"], [div.output[0]], name=f"{prefix}/scaled")]
         removed.update(id(node) for node in (sqrt, div, xy, xyz, *(n for term in terms for n in term)))
+        if fold_clip:
+            renamed[last_clip.output[0]] = one_minus.output[0]
+            removed.add(id(last_clip))
         count += 1
     nodes = []
     for i, node in enumerate(original):
         nodes += new_nodes.get(i, [])
         if id(node) not in removed:
             nodes.append(node)
+    for node in nodes:
+        for slot, name in enumerate(node.input):
+            if name in renamed:
+                node.input[slot] = renamed[name]
+    if any(output.name in renamed for output in graph.output):
+        raise ValueError("a removed Clip's output is a graph output")
     del graph.node[:]
     graph.node.extend(nodes)
     _remove_dead_nodes(graph)

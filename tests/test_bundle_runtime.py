@@ -373,11 +373,13 @@ def test_kpconv_influences_as_one_product_a_stage_match_the_split_backbone_to_ro
     blocks = split.split_kernel_distances(model)
     split.share_identical_initializers(model)
     onnx.save(model, str(tmp_path / "split.onnx"))
-    divisions = [node.op_type for node in model.graph.node].count("Div")
+    before = [node.op_type for node in model.graph.node]
     assert gram.gram_kernel_distances(model) == blocks > 0
     ops = [node.op_type for node in model.graph.node]
-    # no coordinate left alone, and the division by the kernel extent went into the product
-    assert "Split" not in ops and ops.count("Sqrt") == blocks and ops.count("Div") == divisions - blocks
+    # no coordinate left alone, the division by the kernel extent went into the product, and the
+    # clip of 1 - d / sigma into the clip of the squared distance
+    assert "Split" not in ops and ops.count("Sqrt") == blocks and ops.count("Div") == before.count("Div") - blocks
+    assert ops.count("Clip") == before.count("Clip")
     onnx.checker.check_model(model)
     onnx.save(model, str(tmp_path / "gram.onnx"))
     before, after = (make_session(tmp_path / name, 1) for name in ("split.onnx", "gram.onnx"))
