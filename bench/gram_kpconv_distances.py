@@ -32,7 +32,6 @@ provenance note, and the bundle is sealed again. Needs the `onnx` and `onnxoptim
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -42,8 +41,8 @@ from onnx import helper, numpy_helper
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from split_kpconv_distances import (  # noqa: E402
-    backbone_outputs,
-    check_clouds,
+    outputs_before_and_after,
+    rewrite_arguments,
     share_identical_initializers,
     write_backbone_bundle,
 )
@@ -182,11 +181,7 @@ def gram_kernel_distances(model: onnx.ModelProto) -> int:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--check-pairs", type=Path, default=Path("data/benchmarks/synth-match/test"))
-    parser.add_argument("--check-clouds", type=int, default=6)
+    parser = rewrite_arguments(__doc__)
     parser.add_argument("--tolerance", type=float, default=1e-5,
                         help="largest difference of each backbone output, relative to its largest value")
     args = parser.parse_args()
@@ -200,12 +195,7 @@ def main() -> None:
         raise SystemExit(f"{args.bundle}: no split kernel distances to rewrite (run bench/split_kpconv_distances.py"
                          " first)")
     shared = share_identical_initializers(model)
-    onnx.checker.check_model(model)
-    if args.out.exists():
-        raise SystemExit(f"{args.out} exists; remove it first")
-    clouds = check_clouds(manifest, args.check_pairs, args.check_clouds)
-    original = backbone_outputs(args.bundle / manifest.backbone.file, clouds, manifest)
-    rewritten = backbone_outputs(model, clouds, manifest)
+    clouds, original, rewritten = outputs_before_and_after(args, manifest, model)
     relative = max(float(np.abs(a.astype(np.float64) - b).max() / np.abs(a).max())
                    for a, b in zip(original, rewritten, strict=True))
     if not relative <= args.tolerance:

@@ -195,13 +195,29 @@ def write_backbone_bundle(bundle: Path, out: Path, model: onnx.ModelProto, suffi
     load_manifest(out)  # sealed and verifiable
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def rewrite_arguments(description: str) -> argparse.ArgumentParser:
+    """The options every backbone rewrite takes: the bundle, the output folder and the check clouds."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundle", type=Path, default=Path("models/indoor"))
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--check-pairs", type=Path, default=Path("data/benchmarks/synth-match/test"))
     parser.add_argument("--check-clouds", type=int, default=6)
-    args = parser.parse_args()
+    return parser
+
+
+def outputs_before_and_after(args: argparse.Namespace, manifest, model: onnx.ModelProto) -> tuple[list, list, list]:
+    """Checks the rewritten model, refuses an --out that exists, and runs the original backbone and
+    the rewritten one on the check clouds: (clouds, original outputs, rewritten outputs)."""
+    onnx.checker.check_model(model)
+    if args.out.exists():
+        raise SystemExit(f"{args.out} exists; remove it first")
+    clouds = check_clouds(manifest, args.check_pairs, args.check_clouds)
+    return (clouds, backbone_outputs(args.bundle / manifest.backbone.file, clouds, manifest),
+            backbone_outputs(model, clouds, manifest))
+
+
+def main() -> None:
+    args = rewrite_arguments(__doc__).parse_args()
 
     from amr.runtime.bundle import load_manifest
 
@@ -211,12 +227,7 @@ def main() -> None:
     shared = share_identical_initializers(model)
     if not count and not shared:
         raise SystemExit(f"{args.bundle}: nothing to rewrite (no broadcast kernel distances, no equal constants)")
-    onnx.checker.check_model(model)
-    if args.out.exists():
-        raise SystemExit(f"{args.out} exists; remove it first")
-    clouds = check_clouds(manifest, args.check_pairs, args.check_clouds)
-    original = backbone_outputs(args.bundle / manifest.backbone.file, clouds, manifest)
-    rewritten = backbone_outputs(model, clouds, manifest)
+    clouds, original, rewritten = outputs_before_and_after(args, manifest, model)
     if not all(np.array_equal(a, b) for a, b in zip(original, rewritten, strict=True)):
         difference = max(float(np.abs(a.astype(np.float64) - b).max()) for a, b in zip(original, rewritten, strict=True))
         raise SystemExit(f"the rewritten backbone differs (max |difference| {difference:.3g}); nothing written")

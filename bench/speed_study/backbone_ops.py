@@ -1,5 +1,5 @@
 """Session 17: onnxruntime's kernel time of a backbone graph by op type, and its heaviest nodes,
-over 3 merged 3DMatch-size clouds run twice (with the runtime's allocator settings).
+over the merged sources of 3 synth-match test pairs, run twice (with the runtime's allocator settings).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/backbone_ops.py models/indoor/backbone.onnx
 """
@@ -11,24 +11,19 @@ from pathlib import Path
 import onnxruntime as ort
 
 sys.path.insert(0, "bench")
-from latency import merged_fragment  # noqa: E402
+from latency import merged_pairs  # noqa: E402
 
 from amr.geometry import prepare_cloud  # noqa: E402
 from amr.geometry.frames import ScaledFrame  # noqa: E402
-from amr.io.pairsets import load_pair_set  # noqa: E402
 from amr.runtime import allocator  # noqa: E402
 from amr.runtime.bundle import load_manifest  # noqa: E402
 from amr.runtime.onnx_networks import backbone_feed  # noqa: E402
 
 allocator.keep_freed_memory()
 manifest = load_manifest(Path("models/indoor"))
-pair_set = load_pair_set(Path("data/benchmarks/synth-match/test"))
-fragments = json.loads((pair_set.root / "fragments.json").read_text())["fragments"]
-feeds = []
-for pair in pair_set.pairs[:3]:
-    points = merged_fragment(pair_set.root, pair.source, pair.target, fragments, 0.025)
-    frame = ScaledFrame(points.mean(axis=0), 1.0)
-    feeds.append(backbone_feed(prepare_cloud(frame.to_model(points), manifest.preprocess), manifest.backbone.inputs))
+feeds = [backbone_feed(prepare_cloud(ScaledFrame(src.mean(axis=0), 1.0).to_model(src), manifest.preprocess),
+                       manifest.backbone.inputs)
+         for _, src, _ in merged_pairs(Path("data/benchmarks/synth-match/test"), 3)]
 options = ort.SessionOptions()
 options.intra_op_num_threads = 1
 options.enable_profiling = True
