@@ -42,26 +42,11 @@ from onnx import helper, numpy_helper
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from split_kpconv_distances import (  # noqa: E402
     outputs_before_and_after,
+    rebuild_nodes,
     rewrite_arguments,
     share_identical_initializers,
     write_backbone_bundle,
 )
-
-
-def _remove_dead_nodes(graph: onnx.GraphProto) -> None:
-    """Drops nodes none of whose outputs is read, then initializers nobody reads (the graph is a
-    pure function of its inputs, so this changes no output)."""
-    nodes = list(graph.node)
-    while True:
-        used = {name for node in nodes for name in node.input} | {output.name for output in graph.output}
-        kept = [node for node in nodes if any(output in used for output in node.output)]
-        if len(kept) == len(nodes):
-            break
-        nodes = kept
-    del graph.node[:]
-    graph.node.extend(nodes)
-    for init in [init for init in graph.initializer if init.name not in used]:
-        graph.initializer.remove(init)
 
 
 def _is_scalar(value: np.ndarray | None, expected: float) -> bool:
@@ -75,6 +60,7 @@ def gram_kernel_distances(model: onnx.ModelProto) -> int:
     returns how many blocks."""
     graph = model.graph
     original = list(graph.node)
+    positions = {id(node): i for i, node in enumerate(original)}
     producers = {output: node for node in original for output in node.output}
     consumers: dict[str, list[onnx.NodeProto]] = {}
     for node in original:
@@ -107,7 +93,7 @@ def gram_kernel_distances(model: onnx.ModelProto) -> int:
     renamed: dict[str, str] = {}  # outputs of removed Clips -> the tensor that now stands for them
     augmented: dict[str, str] = {}  # offsets (N, H, 3) -> [o, |o|^2, 1] (N, H, 5)
     new_nodes: dict[int, list[onnx.NodeProto]] = {}  # insert before the node at this index
-    removed: set[int] = set()  # id() of the nodes of `original`
+    removed: set[int] = set()  # positions in `original`
     count = 0
     for position, sqrt in enumerate(original):
         if sqrt.op_type != "Sqrt":
@@ -158,25 +144,18 @@ def gram_kernel_distances(model: onnx.ModelProto) -> int:
                    helper.make_node("Clip", [f"{prefix}/gram", "gram/zero", *(["gram/one_scalar"] if fold_clip else [])],
                                     [f"{prefix}/gram_clipped"], name=f"{prefix}/gram_clipped"),
                    helper.make_node("Sqrt", [f"{prefix}/gram_clipped"], [div.output[0]], name=f"{prefix}/scaled")]
-        removed.update(id(node) for node in (sqrt, div, xy, xyz, *(n for term in terms for n in term)))
+        removed.update(positions[id(node)] for node in (sqrt, div, xy, xyz, *(n for term in terms for n in term)))
         if fold_clip:
             renamed[last_clip.output[0]] = one_minus.output[0]
-            removed.add(id(last_clip))
+            removed.add(positions[id(last_clip)])
         count += 1
-    nodes = []
-    for i, node in enumerate(original):
-        nodes += new_nodes.get(i, [])
-        if id(node) not in removed:
-            nodes.append(node)
-    for node in nodes:
+    if any(output.name in renamed for output in graph.output):
+        raise ValueError("a removed Clip's output is a graph output")
+    for node in original:
         for slot, name in enumerate(node.input):
             if name in renamed:
                 node.input[slot] = renamed[name]
-    if any(output.name in renamed for output in graph.output):
-        raise ValueError("a removed Clip's output is a graph output")
-    del graph.node[:]
-    graph.node.extend(nodes)
-    _remove_dead_nodes(graph)
+    rebuild_nodes(graph, original, new_nodes, removed)
     return count
 
 

@@ -40,6 +40,28 @@ import onnx
 from onnx import helper, numpy_helper
 
 
+def rebuild_nodes(graph: onnx.GraphProto, original: list[onnx.NodeProto], inserted: dict[int, list[onnx.NodeProto]],
+                  removed: set[int]) -> None:
+    """Sets the graph's nodes to `original` with inserted[i] placed before node i and the nodes at
+    the positions in `removed` left out, then drops every node and initializer nothing reads (what
+    fed the rewritten blocks alone; the graph is a pure function of its inputs, so no output changes)."""
+    nodes = []
+    for i, node in enumerate(original):
+        nodes += inserted.get(i, [])
+        if i not in removed:
+            nodes.append(node)
+    while True:
+        used = {name for node in nodes for name in node.input} | {output.name for output in graph.output}
+        kept = [node for node in nodes if any(output in used for output in node.output)]
+        if len(kept) == len(nodes):
+            break
+        nodes = kept
+    del graph.node[:]
+    graph.node.extend(nodes)
+    for init in [init for init in graph.initializer if init.name not in used]:
+        graph.initializer.remove(init)
+
+
 def split_kernel_distances(model: onnx.ModelProto) -> int:
     """Rewrites every Sub(offsets (N, H, 1, 3), kernel_points (P, 3)) -> ReduceL2(axes=[-1],
     keepdims=0) of the graph in place; returns how many. offsets must come from an Unsqueeze at
@@ -114,23 +136,7 @@ def split_kernel_distances(model: onnx.ModelProto) -> int:
                    helper.make_node("Sqrt", [f"{prefix}/xyz"], [reduce.output[0]], name=f"{prefix}/distance")]
         removed.update({position, reduce_position[reduce.name]})
         count += 1
-    nodes = []
-    for i, node in enumerate(original):
-        nodes += new_nodes.get(i, [])
-        if i not in removed:
-            nodes.append(node)
-    while True:  # drop what fed the old blocks alone: their Unsqueeze, kernel Constants and Identities
-        used = {name for node in nodes for name in node.input} | {output.name for output in graph.output}
-        kept = [node for node in nodes if node.op_type not in ("Unsqueeze", "Constant", "Identity")
-                or any(output in used for output in node.output)]
-        if len(kept) == len(nodes):
-            break
-        nodes = kept
-    del graph.node[:]
-    graph.node.extend(nodes)
-    unused = [init for init in graph.initializer if init.name not in used]  # the (P, 3) kernels
-    for init in unused:
-        graph.initializer.remove(init)
+    rebuild_nodes(graph, original, new_nodes, removed)
     return count
 
 

@@ -35,7 +35,8 @@ def weighted_kabsch_batch(
     tgt_centre = np.einsum("bn,bnc->bc", weights, tgt)
     src_centred = src - src_centre[:, None]
     tgt_centred = tgt - tgt_centre[:, None]
-    # a batched product, not einsum's three-operand loop (0.25x the time; float64 rounding apart)
+    # a batched product, not einsum's three-operand loop (0.23-0.25x the time, float64 rounding
+    # apart: bench/speed_study/normals_kabsch.py)
     covariance = np.matmul(np.swapaxes(weights[:, :, None] * src_centred, 1, 2), tgt_centred)
     u, _, vt = np.linalg.svd(covariance)
     v = np.swapaxes(vt, -1, -2)

@@ -1,7 +1,8 @@
 """Surface normals from the principal axes of each point's neighbourhood.
 
-numpy's `eigh` on a stack of 3x3 matrices calls LAPACK once per matrix: 7.4 ms for the 4k
-neighbourhoods of a 3DMatch-size cloud here, a third of what the normals cost. The smallest
+numpy's `eigh` on a stack of 3x3 matrices calls LAPACK once per matrix: 4.6-9.1 ms for the
+3.3-6.1k neighbourhoods of a 3DMatch-size cloud here, against 1.6-2.6 ms for the closed form
+(bench/speed_study/normals_kabsch.py). The smallest
 eigenvector of a symmetric 3x3 matrix has a closed form (the trigonometric eigenvalues, then the
 cross product of two rows of A - lambda I), which numpy evaluates for the whole stack in a few
 dozen passes. Where the two smallest eigenvalues nearly coincide (a neighbourhood along a line,

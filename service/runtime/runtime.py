@@ -260,8 +260,9 @@ class Runtime:
     def _encode_both(self, src_points: np.ndarray, tgt_points: np.ndarray, voxel_size: float
                      ) -> tuple[EncodedCloud, EncodedCloud]:
         """Both clouds encoded; with more than one thread, at once (the voxel grid, neighbour
-        searches and backbone release the GIL): 0.96x the mean time of a two-thread registration
-        on synth-match pairs, medians alike (docs/RESULTS.md, "Issue 22: speed, session 15")."""
+        searches, backbone, structure codes and verification inputs release the GIL; each stage
+        takes 0.7-0.9x of one after the other on this 2-core machine, docs/RESULTS.md, "Issue 22
+        ... session 17")."""
         if int(getattr(self.networks, "threads", 1)) < 2:
             return (self.encode(src_points, voxel_size, "source", validated=True),
                     self.encode(tgt_points, voxel_size, "target", validated=True))
