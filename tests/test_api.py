@@ -20,11 +20,11 @@ from contextlib import contextmanager
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from conftest import REPO_ROOT
+from live_server import serving
 from prometheus_client.parser import text_string_to_metric_families
 
-from amr.api import ApiSettings, create_app
+from amr.api import ApiSettings
 from amr.geometry import quaternion_to_matrix
 from amr.io import encode_npy, encode_pcd, encode_ply, encode_xyz
 from amr.runtime.bundle import load_manifest
@@ -122,29 +122,6 @@ def roomy_server(tiny, tmp_path_factory):
     with amr_serve(tiny.dir, tmp_path_factory.mktemp("roomy_server") / "server.log",
                    max_points=str(ROOMY_MAX_POINTS)) as running:
         yield running
-
-
-@contextmanager
-def serving(settings: ApiSettings, **app_options):
-    """The app under uvicorn in a thread of this process, on a free loopback port."""
-    app = create_app(settings, **app_options)
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    url = f"http://127.0.0.1:{sock.getsockname()[1]}"
-    uvicorn_server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
-    thread = threading.Thread(target=uvicorn_server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    try:
-        deadline = time.monotonic() + 30
-        while not uvicorn_server.started:
-            assert time.monotonic() < deadline, "uvicorn did not start"
-            time.sleep(0.02)
-        with httpx.Client(base_url=url, timeout=60) as client:
-            yield client
-    finally:
-        uvicorn_server.should_exit = True
-        thread.join(timeout=30)
-        sock.close()
 
 
 def b64(points: np.ndarray, dtype: str = "float32") -> dict:

@@ -5,7 +5,6 @@ import importlib
 import io
 import json
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -455,16 +454,14 @@ def test_tum_timestamps_from_numeric_names(tmp_path):
 
 @pytest.fixture(scope="module")
 def client(shared_tiny_bundle):
-    from fastapi.testclient import TestClient
+    """The app over real HTTP (uvicorn on a loopback port), once its model has loaded."""
+    from live_server import serving, wait_ready
 
-    from amr.api import ApiSettings, create_app
+    from amr.api import ApiSettings
 
-    with TestClient(create_app(ApiSettings(bundle=shared_tiny_bundle.dir, warmup=False))) as test_client:
-        deadline = time.monotonic() + 60  # the model loads in the background
-        while test_client.get("/v2/health/ready").status_code != 200:
-            assert time.monotonic() < deadline, "the model did not load"
-            time.sleep(0.05)
-        yield test_client
+    with serving(ApiSettings(bundle=shared_tiny_bundle.dir, warmup=False)) as http_client:
+        wait_ready(http_client)
+        yield http_client
 
 
 def test_http_upload_of_depth_images_with_intrinsics_fields(client, depth_image):
