@@ -10,6 +10,12 @@
         --returned runs/s8/eval_val_lo_extra.json --out models/indoor/calibration.json
     # 3. the bundle lists it (sha256 in the manifest)
     python bench/fit_verification.py install --bundle models/indoor
+    # later additions: fit-free-space (session 13), fit-screen (14), and fit-flag-boosted (18: the
+    # flag where both clouds have a viewpoint as boosted trees over all eleven features, fitted on
+    # `amr eval` runs of the shipped search over validation pairs; writes flag_free_space.onnx
+    # beside --out, which install then lists)
+    python bench/fit_verification.py fit-flag-boosted --calibration models/indoor/calibration.json \
+        --runs runs/s18/val_eval/*.json --out DIR/calibration.json
 
 A candidate's label is the benchmark's success criterion (RMSE < 0.2 m under the ground
 truth; `collect --criterion kitti` for LiDAR: RRE < 5 deg and RTE < 2 m). Pairs are registered
@@ -44,16 +50,22 @@ from amr.runtime.runtime import RegistrationOptions, Runtime  # noqa: E402
 from amr.runtime.scale import count_sample, superpoint_count  # noqa: E402
 from amr.runtime.verification import (  # noqa: E402
     CHECK_FEATURES,
+    FEATURE_NAMES,
     FREE_SPACE_FEATURES,
     Calibration,
     LogisticModel,
     ScaleRange,
+    TreeEnsembleModel,
     encoded_free_space,
 )
 
 SUCCESS_RMSE = 0.2
 VOXEL = 0.025
 TARGET_PRECISION = 0.98
+# The boosted free-space flag (session 18): shallow trees, few of them, a slow rate; set once
+# (session 16's depth-2 model over the seven plain features) and not tuned on the rows it is fitted on
+BOOSTED_FLAG = {"max_depth": 2, "max_iter": 150, "learning_rate": 0.05, "random_state": 0}
+BOOSTED_FLAG_FILE = "flag_free_space.onnx"
 
 
 LABELS = {"rmse": f"RMSE < {SUCCESS_RMSE} m under the ground truth (at the 2.5 cm reference voxel)",
@@ -555,6 +567,84 @@ def fit_free_space(args) -> None:
     print(f"wrote {args.out}")
 
 
+def eval_rows(paths: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What `registered` reads of each returned result of `amr eval --out` runs: (R, 11)
+    FEATURE_NAMES (NaN where a cloud had no viewpoint), (R,) right by the run's primary rule,
+    (R,) "set|scene" groups (pairs of one scene share its rooms)."""
+    features, right, groups = [], [], []
+    for path in paths:
+        run = json.loads(Path(path).read_text())
+        for row in run["rows"]:
+            info = row.get("info") or {}
+            if row.get("transform") is None or "log_inliers" not in info:
+                continue
+            features.append([np.nan if info.get(name) is None else float(info[name]) for name in FEATURE_NAMES])
+            right.append(bool(row["success"][run["summary"]["primary"]]))
+            groups.append(f"{run['pairs']}|{scene_of(row['id'])}")
+    return np.array(features, dtype=float).reshape(-1, len(FEATURE_NAMES)), np.array(right), np.array(groups)
+
+
+def boosted_flag(features: np.ndarray, right: np.ndarray):
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    return HistGradientBoostingClassifier(**BOOSTED_FLAG).fit(features, right)
+
+
+def boosted_out_of_fold(features: np.ndarray, right: np.ndarray, groups: np.ndarray, folds: int = 10) -> np.ndarray:
+    """(R,) each row's probability from the model fitted without its tenth of the scenes."""
+    from sklearn.model_selection import GroupKFold
+
+    held_out = np.zeros(len(right))
+    for train, test in GroupKFold(folds).split(features, right, groups):
+        held_out[test] = boosted_flag(features[train], right[train]).predict_proba(features[test])[:, 1]
+    return held_out
+
+
+def fit_flag_boosted(args) -> None:
+    """Replaces the calibration's free-space flag (what `registered` and `confidence` read where
+    both clouds have a viewpoint) by gradient-boosted trees over all eleven features, fitted on
+    the returned results of validation runs; its threshold from probabilities out of fold by
+    scene, as `fit` chooses the plain flag's. The trees are written as an ONNX graph
+    (skl2onnx; onnxruntime runs it) beside --out, and must give sklearn's probabilities."""
+    import dataclasses
+
+    from skl2onnx import to_onnx
+
+    calibration = Calibration.load(Path(args.calibration))
+    features, right, groups = eval_rows(args.runs)
+    viewed = np.all(np.isfinite(features), axis=1)
+    features, right, groups = features[viewed], right[viewed], groups[viewed]
+    held_out = boosted_out_of_fold(features, right, groups)
+    threshold = registered_threshold(held_out, right)
+    chosen = held_out >= threshold
+    precision = float(right[chosen].mean()) if chosen.any() else float("nan")
+    recall = float(chosen[right].mean())
+    print(f"{len(right)} returned results with both viewpoints ({(~viewed).sum()} without, left to the plain flag), "
+          f"{right.mean():.1%} right; threshold {threshold:.4f}: out of fold by scene precision {precision:.4f}, "
+          f"recall {recall:.4f}")
+    model = boosted_flag(features, right)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # float32 features: onnxruntime's TreeEnsembleClassifier has no float64 kernel (the check below
+    # catches a threshold that the cast would move past a validation row)
+    graph = to_onnx(model, features[:1].astype(np.float32), options={"zipmap": False},
+                    target_opset={"": 17, "ai.onnx.ml": 3})
+    write_atomically(out.parent / BOOSTED_FLAG_FILE, graph.SerializeToString())
+    trees = TreeEnsembleModel(FEATURE_NAMES, BOOSTED_FLAG_FILE, out.parent / BOOSTED_FLAG_FILE)
+    difference = float(np.abs(trees.probabilities(features) - model.predict_proba(features)[:, 1]).max())
+    if difference > 1e-6:
+        raise SystemExit(f"the ONNX trees differ from sklearn's by {difference:.2e}; nothing written")
+    provenance = {**calibration.provenance, "flag_free_space": {
+        "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}", "features": list(FEATURE_NAMES),
+        "fitted_on": sorted({g.split("|")[0] for g in groups}), "rows": int(len(right)), "date": time.strftime("%Y-%m-%d"),
+        "threshold_rule": "gap-middle, on probabilities out of fold by scene (10 folds)",
+        "registered_precision": precision, "registered_recall": recall, "onnx_max_difference": difference}}
+    result = dataclasses.replace(calibration, flag_free_space=trees, registered_threshold_free_space=threshold,
+                                 provenance=provenance)
+    write_atomically(out, (json.dumps(result.to_dict(), indent=1) + "\n").encode())
+    print(f"wrote {out} and {out.parent / BOOSTED_FLAG_FILE} (largest difference to sklearn {difference:.1e})")
+
+
 def fit_screen(args) -> None:
     """Refits the screening models (the plain one and the free-space one stacked on it) on every
     screened prior of the records, base-LGR runners-up included, and sets the search's
@@ -669,15 +759,17 @@ def report(args) -> None:
 
 
 def install(args) -> None:
-    """Lists calibration.json in the bundle's manifest with its sha256."""
+    """Lists calibration.json, and the files it reads, in the bundle's manifest with their sha256."""
     import dataclasses
 
     bundle = Path(args.bundle)
     manifest = load_manifest(bundle, verify=False)  # the calibration is the file being replaced
-    Calibration.load(bundle / "calibration.json")  # refuse to install a file the runtime cannot read
-    files = {**manifest.files, "calibration.json": sha256_of(bundle / "calibration.json")}
+    calibration = Calibration.load(bundle / "calibration.json")  # refuse to install a file the runtime cannot read
+    names = ("calibration.json", *calibration.files)
+    files = {**manifest.files, **{name: sha256_of(bundle / name) for name in names}}
     write_manifest(bundle, dataclasses.replace(manifest, files=files, calibration="calibration.json"))
-    print(f"{bundle}: calibration.json installed, sha256 {files['calibration.json'][:12]}...")
+    for name in names:
+        print(f"{bundle}: {name} installed, sha256 {files[name][:12]}...")
 
 
 def main() -> None:
@@ -717,6 +809,11 @@ def main() -> None:
     p.add_argument("--bundle", default="models/indoor")
     p.add_argument("--out", required=True)
     p.set_defaults(func=fit_free_space)
+    p = sub.add_parser("fit-flag-boosted", help="the free-space flag as boosted trees over eleven features (ONNX)")
+    p.add_argument("--calibration", required=True)
+    p.add_argument("--runs", nargs="+", required=True, help="amr eval --out runs of the shipped search on validation pairs")
+    p.add_argument("--out", required=True, help="the calibration written; flag_free_space.onnx goes beside it")
+    p.set_defaults(func=fit_flag_boosted)
     p = sub.add_parser("fit-screen", help="refit the screens on records with runners-up; set alternatives, refine_top")
     p.add_argument("--calibration", required=True)
     p.add_argument("--records", nargs="+", required=True, help="later files' pairs replace earlier files' records")

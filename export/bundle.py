@@ -245,7 +245,7 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
                         " and one chain runs per pair. Fit one on validation pairs with"
                         " `bench/fit_verification.py` (collect, fit, install); it must be refitted after every"
                         " re-export, since its features come from this model."]
-    from amr.runtime.verification import VIEWPOINT_MAX_RADII, Calibration
+    from amr.runtime.verification import VIEWPOINT_MAX_RADII, Calibration, TreeEnsembleModel
 
     c = Calibration.load(Path(directory) / manifest.calibration)
     p = c.provenance
@@ -288,12 +288,16 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
                      f" not fitted on, 10 folds: {fs.get('selected_rr_out_of_fold', float('nan')):.1%} selected against"
                      f" {fs.get('selected_rr_without', float('nan')):.1%} without them)")
         if c.flag_free_space is not None:
-            text += (f"; `confidence` comes from a flag over them, `registered` = confidence >="
-                     f" {c.registered_threshold_free_space:.3f}, fitted {fs.get('date', '?')} on"
-                     f" {fs.get('flag_rows', fs.get('rows', '?'))} returned validation results (out of fold: precision"
-                     f" {fs.get('registered_precision', float('nan')):.3f}, recall"
-                     f" {fs.get('registered_recall', float('nan')):.3f})")
-        if isinstance(fs.get("flag"), str):
+            flag = p.get("flag_free_space", fs)  # its own record since session 18's boosted flag
+            kind = (f"gradient-boosted trees over all {len(c.flag_free_space.features)} figures,"
+                    f" `{c.flag_free_space.file}` run by onnxruntime" if isinstance(c.flag_free_space, TreeEnsembleModel)
+                    else "a logistic model")
+            text += (f"; `confidence` comes from a flag over them ({kind}), `registered` = confidence >="
+                     f" {c.registered_threshold_free_space:.3f}, fitted {flag.get('date', '?')} on"
+                     f" {flag.get('rows', flag.get('flag_rows', '?'))} returned validation results (out of fold by scene:"
+                     f" precision {flag.get('registered_precision', float('nan')):.3f}, recall"
+                     f" {flag.get('registered_recall', float('nan')):.3f})")
+        elif isinstance(fs.get("flag"), str):
             text += f"; a free-space flag was measured and {fs['flag']}"
         lines.append(text + ". Other clouds keep the models without them.")
     if c.scale_range is not None:

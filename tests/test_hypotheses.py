@@ -438,3 +438,74 @@ def test_the_replay_makes_only_the_candidates_the_policy_would_make():
     assert wide["oracle_rr"] == 1.0 and wide["screens_per_pair"] == 2 and wide["chains_per_pair"] == 3
     assert chosen["alternative"] == 1 and chosen["label"]
     assert fv.search_policy(dataclasses.replace(calibration, search={"alternatives": 2}))[3] == 2
+
+
+def test_a_boosted_free_space_flag_is_fitted_exported_and_read_by_the_runtime(tiny, tmp_path, rng):
+    """bench/fit_verification.py `fit-flag-boosted` on `amr eval` runs whose label needs an
+    interaction (right when the inlier ratio is high AND the source violates little free space;
+    one label in 200 flipped):
+    its trees, run by onnxruntime from the bundle, give sklearn's probabilities and read the
+    interaction; `install` checksums the graph, the runtime's `confidence` is the trees' where
+    both clouds have a viewpoint, and an edited or unlisted graph is refused."""
+    import argparse
+    import sys
+
+    pytest.importorskip("sklearn")
+    pytest.importorskip("skl2onnx")
+    from conftest import REPO_ROOT
+
+    from amr.runtime.verification import FEATURE_NAMES, TreeEnsembleModel
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    runs = []
+    for part in range(2):
+        rows = []
+        for i in range(600):
+            features = {name: float(rng.uniform(0.0, 1.0)) for name in FEATURE_NAMES}
+            right = features["inlier_ratio"] > 0.3 and features["free_space_src"] < 0.5
+            rows.append({"id": f"val-s9-{i % 40:04d}_00_{part:02d}", "transform": np.eye(4).tolist(), "rre_deg": 0.0,
+                         "info": features, "success": {"3dmatch_rmse": bool(right) ^ bool(rng.uniform() < 0.005)}})
+        path = tmp_path / f"run_{part}.json"
+        path.write_text(json.dumps({"pairs": f"set{part}", "summary": {"primary": "3dmatch_rmse"}, "rows": rows}))
+        runs.append(str(path))
+    bundle = _calibrated_bundle(tiny, tmp_path / "boosted", _calibration())
+    fv.fit_flag_boosted(argparse.Namespace(calibration=str(bundle / "calibration.json"), runs=runs,
+                                           out=str(bundle / "calibration.json")))
+    fv.install(argparse.Namespace(bundle=str(bundle)))
+    calibration = Calibration.load(bundle / "calibration.json")
+    trees = calibration.flag_free_space
+    assert isinstance(trees, TreeEnsembleModel) and calibration.files == (fv.BOOSTED_FLAG_FILE,)
+    assert 0.0 < calibration.registered_threshold_free_space < 1.0
+    x, y, _ = fv.eval_rows(runs)
+    assert np.abs(trees.probabilities(x) - fv.boosted_flag(x, y).predict_proba(x)[:, 1]).max() < 1e-6
+    good = {name: 0.5 for name in FEATURE_NAMES} | {"inlier_ratio": 0.9, "free_space_src": 0.05}
+    assert trees.probability(good) > 0.9
+    assert trees.probability(good | {"free_space_src": 0.8}) < 0.1  # the same ratio, violating: wrong
+    assert trees.probability(good | {"inlier_ratio": 0.1}) < 0.1
+    assert calibration.confidence(good) == trees.probability(good)
+    plain = {name: good[name] for name in CHECK_FEATURES}  # no viewpoint: the logistic flag answers
+    assert calibration.confidence(plain) == (calibration.flag or calibration.verdict).probability(plain)
+    with pytest.raises(CalibrationError, match="folder"):
+        Calibration.from_dict(calibration.to_dict())
+
+    runtime = Runtime.load(bundle)
+    room = REPO_ROOT / "examples" / "synth_room"
+    result = runtime.register(np.load(room / "source.npy"), np.load(room / "target.npy"),
+                              RegistrationOptions(voxel_size=0.025))
+    assert set(FREE_SPACE_FEATURES) <= set(result.quality)
+    assert result.confidence == pytest.approx(trees.probability(result.quality), abs=1e-12)
+    assert result.registered == (result.confidence >= calibration.registered_threshold_free_space)
+
+    graph = bundle / fv.BOOSTED_FLAG_FILE
+    intact = graph.read_bytes()
+    graph.write_bytes(intact[:-1] + bytes([intact[-1] ^ 1]))
+    with pytest.raises(BundleError, match=f"{fv.BOOSTED_FLAG_FILE} is corrupt"):
+        Runtime.load(bundle)
+    graph.write_bytes(intact)
+    manifest = load_manifest(bundle)
+    files = {k: v for k, v in manifest.files.items() if k != fv.BOOSTED_FLAG_FILE}
+    write_manifest(bundle, dataclasses.replace(manifest, files=files))
+    with pytest.raises(BundleError, match="lists no sha256"):
+        Runtime.load(bundle)

@@ -294,9 +294,13 @@ def load_calibration(directory: Path, manifest: Manifest) -> Calibration | None:
     if manifest.calibration is None:
         return None
     try:
-        return Calibration.load(Path(directory) / manifest.calibration)
+        calibration = Calibration.load(Path(directory) / manifest.calibration)
     except (OSError, CalibrationError) as exc:
         raise BundleError(f"the bundle's calibration cannot be used: {exc}") from exc
+    unlisted = sorted(set(calibration.files) - set(manifest.files))
+    if unlisted:  # what load_manifest did not checksum must not be read
+        raise BundleError(f"the calibration reads {unlisted}, for which the manifest lists no sha256")
+    return calibration
 
 
 def refine_transform(src_points: np.ndarray, tgt_points: np.ndarray, init: np.ndarray, method: str,

@@ -315,6 +315,67 @@ class LogisticModel:
                    tuple(map(float, data["weights"])), float(data["bias"]))
 
 
+class TreeEnsembleModel:
+    """P = a tree ensemble over named features (gradient-boosted trees, fitted by
+    bench/fit_verification.py `fit-flag-boosted`), stored as an ONNX graph of the ai.onnx.ml
+    TreeEnsembleClassifier beside the calibration and run by onnxruntime, one thread.
+
+    Trees read interactions a logistic model cannot (a high inlier ratio with a large free-space
+    violation): on validation they lifted `registered`'s recall at 98% precision (docs/RESULTS.md,
+    "Issue 16: a boosted free-space flag"). The graph takes (R, F) float32 or float64 features in
+    `features` order and returns the class probabilities (R, 2) last.
+    """
+
+    def __init__(self, features: tuple[str, ...], file: str, path: Path) -> None:
+        unknown = set(features) - set(FEATURE_NAMES)
+        if unknown:
+            raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {FEATURE_NAMES}")
+        from .onnx_networks import make_session
+
+        self.features, self.file = tuple(features), file
+        try:
+            self._session = make_session(Path(path), 1)
+        except BundleError as exc:
+            raise CalibrationError(f"the tree model {file}: {exc}") from exc
+        inputs = self._session.get_inputs()
+        if len(inputs) != 1 or inputs[0].shape[-1] not in (len(self.features), None, "None"):
+            raise CalibrationError(f"the tree model {file} must take one (1, {len(self.features)}) input")
+        self._input = inputs[0].name
+        self._dtype = np.float64 if inputs[0].type == "tensor(double)" else np.float32
+
+    def probabilities(self, rows: np.ndarray) -> np.ndarray:
+        """(R,) P(right) of (R, F) feature rows in `features` order."""
+        outputs = self._session.run(None, {self._input: np.asarray(rows, dtype=self._dtype).reshape(-1, len(self.features))})
+        return np.asarray(outputs[-1], dtype=np.float64)[:, 1]
+
+    def probability(self, features: dict[str, float]) -> float:
+        return float(self.probabilities(np.array([[features[name] for name in self.features]]))[0])
+
+    def to_dict(self) -> dict:
+        return {"kind": "onnx-trees", "file": self.file, "features": list(self.features)}
+
+
+FlagModel = LogisticModel | TreeEnsembleModel
+
+
+def _model_from_dict(data: dict, directory: Path | None) -> FlagModel:
+    """A LogisticModel, or ({"kind": "onnx-trees", "file", "features"}) a TreeEnsembleModel whose
+    graph lies in `directory`."""
+    if data.get("kind", "logistic") == "logistic":
+        return LogisticModel.from_dict(data)
+    if data["kind"] != "onnx-trees":
+        raise CalibrationError(f"unknown model kind {data['kind']!r}; known: logistic, onnx-trees")
+    if directory is None:
+        raise CalibrationError("a tree model needs the calibration's folder (Calibration.load)")
+    name = str(data["file"])
+    if Path(name).name != name:
+        raise CalibrationError(f"a tree model's file must lie beside the calibration, got {name!r}")
+    path = Path(directory) / name
+    if not path.is_file():
+        raise CalibrationError(f"the tree model {name} is missing from {directory}")
+    return TreeEnsembleModel(tuple(data["features"]), name, path)
+
+
 @dataclass(frozen=True)
 class Calibration:
     """verdict: P(right) of a refined candidate, which picks among candidates and ends the search;
@@ -339,12 +400,17 @@ class Calibration:
     verdict_free_space: LogisticModel | None = None
     screen_free_space: LogisticModel | None = None
     flag: LogisticModel | None = None
-    flag_free_space: LogisticModel | None = None
+    flag_free_space: FlagModel | None = None
     registered_threshold_free_space: float = 1.0
     scale_range: ScaleRange | None = None
     search: dict[str, int] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     format: int = CALIBRATION_FORMAT
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        """The files beside calibration.json that it reads (a bundle must checksum them too)."""
+        return tuple(m.file for m in (self.flag_free_space,) if isinstance(m, TreeEnsembleModel))
 
     @property
     def uses_free_space(self) -> bool:
@@ -393,7 +459,8 @@ class Calibration:
                 "search": dict(self.search), "provenance": self.provenance}
 
     @classmethod
-    def from_dict(cls, data: dict) -> Calibration:
+    def from_dict(cls, data: dict, directory: Path | None = None) -> Calibration:
+        """directory: where the files of tree models lie (None: a calibration of logistic models only)."""
         if data.get("format") != CALIBRATION_FORMAT:
             raise CalibrationError(f"calibration format {data.get('format')!r}; this runtime reads "
                                    f"{CALIBRATION_FORMAT}")
@@ -409,7 +476,7 @@ class Calibration:
                 screen_free_space=(LogisticModel.from_dict(data["screen_free_space"])
                                    if data.get("screen_free_space") else None),
                 flag=LogisticModel.from_dict(data["flag"]) if data.get("flag") else None,
-                flag_free_space=(LogisticModel.from_dict(data["flag_free_space"])
+                flag_free_space=(_model_from_dict(data["flag_free_space"], directory)
                                  if data.get("flag_free_space") else None),
                 registered_threshold_free_space=float(data.get("registered_threshold_free_space", 1.0)),
                 scale_range=ScaleRange(**scale_range) if scale_range else None,
@@ -424,6 +491,6 @@ class Calibration:
     @classmethod
     def load(cls, path: Path) -> Calibration:
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
+            return cls.from_dict(json.loads(Path(path).read_text()), Path(path).parent)
         except json.JSONDecodeError as exc:
             raise CalibrationError(f"{path} is not valid JSON: {exc}") from exc
