@@ -339,7 +339,7 @@ class TreeEnsembleModel:
             raise CalibrationError(f"the tree model {file}: {exc}") from exc
         inputs = self._session.get_inputs()
         if len(inputs) != 1 or inputs[0].shape[-1] not in (len(self.features), None, "None"):
-            raise CalibrationError(f"the tree model {file} must take one (1, {len(self.features)}) input")
+            raise CalibrationError(f"the tree model {file} must take one (R, {len(self.features)}) input")
         self._input = inputs[0].name
         self._dtype = np.float64 if inputs[0].type == "tensor(double)" else np.float32
 
