@@ -509,3 +509,26 @@ def test_a_boosted_free_space_flag_is_fitted_exported_and_read_by_the_runtime(ti
     write_manifest(bundle, dataclasses.replace(manifest, files=files))
     with pytest.raises(BundleError, match="lists no sha256"):
         Runtime.load(bundle)
+
+
+def test_a_calibration_refuses_tree_models_it_cannot_read(tmp_path):
+    """A tree model must name a graph beside the calibration that exists and loads, of a known kind."""
+    from amr.runtime.verification import FEATURE_NAMES
+
+    def written(flag: dict):
+        data = {**_calibration().to_dict(), "flag_free_space": flag, "registered_threshold_free_space": 0.9}
+        (tmp_path / "calibration.json").write_text(json.dumps(data))
+        return tmp_path / "calibration.json"
+
+    trees = {"kind": "onnx-trees", "file": "flag.onnx", "features": list(FEATURE_NAMES)}
+    with pytest.raises(CalibrationError, match="missing"):
+        Calibration.load(written(trees))
+    with pytest.raises(CalibrationError, match="beside the calibration"):
+        Calibration.load(written({**trees, "file": "../flag.onnx"}))
+    with pytest.raises(CalibrationError, match="unknown model kind"):
+        Calibration.load(written({**trees, "kind": "forest"}))
+    (tmp_path / "flag.onnx").write_bytes(b"not a graph")
+    with pytest.raises(CalibrationError, match="onnxruntime cannot load flag.onnx"):
+        Calibration.load(written(trees))
+    with pytest.raises(CalibrationError, match="unknown verification features"):
+        Calibration.load(written({**trees, "features": ["magic"]}))
