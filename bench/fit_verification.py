@@ -567,20 +567,32 @@ def fit_free_space(args) -> None:
     print(f"wrote {args.out}")
 
 
-def eval_rows(paths: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """What `registered` reads of each returned result of `amr eval --out` runs: (R, 11)
-    FEATURE_NAMES (NaN where a cloud had no viewpoint), (R,) right by the run's primary rule,
-    (R,) "set|scene" groups (pairs of one scene share its rooms)."""
-    features, right, groups = [], [], []
+def returned_results(paths: list[str]) -> list[tuple[dict, dict]]:
+    """(run, row) of every returned result of `amr eval --out` runs that was verified (a
+    transform and its figures), in file order."""
+    results = []
     for path in paths:
         run = json.loads(Path(path).read_text())
-        for row in run["rows"]:
-            info = row.get("info") or {}
-            if row.get("transform") is None or "log_inliers" not in info:
-                continue
-            features.append([np.nan if info.get(name) is None else float(info[name]) for name in FEATURE_NAMES])
-            right.append(bool(row["success"][run["summary"]["primary"]]))
-            groups.append(f"{run['pairs']}|{scene_of(row['id'])}")
+        results += [(run, row) for row in run["rows"]
+                    if row.get("transform") is not None and "log_inliers" in (row.get("info") or {})]
+    return results
+
+
+def eval_rows(paths: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`flag_arrays` of the returned results of these runs."""
+    return flag_arrays(returned_results(paths))
+
+
+def flag_arrays(results: list[tuple[dict, dict]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What `registered` reads of each (run, row) of `returned_results`: (R, 11) FEATURE_NAMES
+    (NaN where a cloud had no viewpoint), (R,) right by the run's primary rule, (R,) "set|scene"
+    groups (pairs of one scene share its rooms)."""
+    features, right, groups = [], [], []
+    for run, row in results:
+        info = row["info"]
+        features.append([np.nan if info.get(name) is None else float(info[name]) for name in FEATURE_NAMES])
+        right.append(bool(row["success"][run["summary"]["primary"]]))
+        groups.append(f"{run['pairs']}|{scene_of(row['id'])}")
     return np.array(features, dtype=float).reshape(-1, len(FEATURE_NAMES)), np.array(right), np.array(groups)
 
 

@@ -3,6 +3,7 @@ the tests that need their own settings talk to it over real HTTP (`amr serve` in
 is test_api.py's `amr_serve`)."""
 
 import socket
+import subprocess
 import threading
 import time
 from contextlib import contextmanager
@@ -36,9 +37,18 @@ def serving(settings: ApiSettings, **app_options):
         sock.close()
 
 
-def wait_ready(client: httpx.Client, timeout_s: float = 60.0) -> None:
-    """Until /v2/health/ready answers 200 (the model loads in the background)."""
+def wait_ready(url: str, timeout_s: float = 60.0, process: subprocess.Popen | None = None) -> None:
+    """Until `url`/v2/health/ready answers 200 (the model loads in the background); fails at once
+    when the server's `process` has exited."""
+    url = url.rstrip("/")
     deadline = time.monotonic() + timeout_s
-    while client.get("/v2/health/ready").status_code != 200:
-        assert time.monotonic() < deadline, "the model did not load"
-        time.sleep(0.05)
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise RuntimeError(f"the server exited with {process.returncode}")
+        try:
+            if httpx.get(f"{url}/v2/health/ready", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise TimeoutError(f"{url} not ready within {timeout_s} s")

@@ -21,7 +21,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import REPO_ROOT
-from live_server import serving
+from live_server import serving, wait_ready
 from prometheus_client.parser import text_string_to_metric_families
 
 from amr.api import ApiSettings
@@ -73,20 +73,6 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def _wait_ready(url: str, timeout_s: float = 60.0, process: subprocess.Popen | None = None) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if process is not None and process.poll() is not None:
-            raise RuntimeError(f"the server exited with {process.returncode}")
-        try:
-            if httpx.get(f"{url}/v2/health/ready", timeout=2).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.1)
-    raise TimeoutError(f"{url} not ready within {timeout_s} s")
-
-
 @contextmanager
 def amr_serve(bundle, log_path, **settings: str):
     """`amr serve` on a free loopback port, in its own process, with these AMR_* settings."""
@@ -100,7 +86,7 @@ def amr_serve(bundle, log_path, **settings: str):
                                    stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        _wait_ready(url, process=process)
+        wait_ready(url, process=process)
         with httpx.Client(base_url=url, timeout=60) as client:
             yield types.SimpleNamespace(url=url, port=port, process=process, client=client, log=log_path)
     finally:
@@ -464,7 +450,7 @@ def test_readiness_before_and_after_the_bundle_loads(tiny, pair):
                      503, "model_not_ready")
         assert_error(client.get("/v2/models/tiny"), 503, "model_not_ready")
         gate.set()
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         assert client.get("/v2/health/ready").json() == {"ready": True}
         response = client.post("/v1/register", json={"source": b64(pair.source), "target": b64(pair.target)})
         assert response.status_code == 200, response.text
@@ -489,7 +475,7 @@ def test_a_missing_bundle_leaves_the_server_up_and_not_ready(tmp_path, pair, cap
 def test_api_key_guards_every_route_but_health(tiny, pair):
     body = {"source": b64(pair.source), "target": b64(pair.target)}
     with serving(ApiSettings(bundle=tiny.dir, api_key="s3cret")) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         assert client.get("/v2/health/live").status_code == 200
         assert client.get("/v2/health/ready").status_code == 200
         for method, path in (("POST", "/v1/register"), ("POST", "/v1/register/files"), ("GET", "/metrics"),
@@ -509,17 +495,17 @@ def test_api_key_guards_every_route_but_health(tiny, pair):
         assert "security" not in schema["paths"]["/v2/health/ready"]["get"]
     # AMR_MAX_POINTS above the bundle's own limit is capped at it, never raised past it
     with serving(ApiSettings(bundle=tiny.dir, max_points=10**9)) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         contract = client.get("/v2/models/tiny").json()["input_contract"]
         assert contract["max_points"] == load_manifest(tiny.dir).limits.max_points
     # an unverified bundle says so
     with serving(ApiSettings(bundle=tiny.dir, verify_bundle=False)) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         assert client.get("/v2/models/tiny").json()["verified"] is False
     # a key with non-ASCII characters matches when a client sends it as UTF-8 bytes
     key = "clé-ß-🔑"
     with serving(ApiSettings(bundle=tiny.dir, api_key=key)) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         assert client.get("/v2", headers={"X-API-Key": key.encode("utf-8")}).status_code == 200
         assert client.get("/v2", headers={"X-API-Key": "cle"}).status_code == 401
 
@@ -529,7 +515,7 @@ def test_past_the_queue_503_with_retry_after_and_past_the_timeout_504(tiny, pair
     settings = ApiSettings(bundle=tiny.dir, max_concurrency=1, max_queue=0, request_timeout_s=0.05,
                            retry_after_s=3)
     with serving(settings) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         with ThreadPoolExecutor(4) as pool:
             responses = list(pool.map(lambda _: client.post("/v1/register", json=body), range(4)))
         statuses = sorted(r.status_code for r in responses)
@@ -578,7 +564,7 @@ def test_the_shipped_bundle_over_http_says_registered_and_how(tmp_path):
 
 def test_a_body_that_stops_arriving_gets_408_and_the_connection_is_closed(tiny):
     with serving(ApiSettings(bundle=tiny.dir, body_timeout_s=1.0)) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         host, port = client.base_url.host, client.base_url.port
         with socket.create_connection((host, port), timeout=10) as raw:
             raw.sendall(b"POST /v1/register HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
@@ -599,7 +585,7 @@ def test_a_full_server_refuses_a_registration_before_reading_its_body(tiny, pair
     body = {"source": b64(pair.source), "target": b64(pair.target), "options": {"hypotheses": 24}}
     settings = ApiSettings(bundle=tiny.dir, max_concurrency=1, max_queue=0, retry_after_s=5, body_timeout_s=20)
     with serving(settings) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         with ThreadPoolExecutor(1) as pool:
             busy = pool.submit(client.post, "/v1/register", json=body)  # 24 hypotheses hold the one slot
             deadline = time.monotonic() + 30
@@ -635,7 +621,7 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(tiny):
     failures, calls = [], 0
     with serving(ApiSettings(bundle=tiny.dir)) as client:
         url = str(client.base_url).rstrip("/")
-        _wait_ready(url)
+        wait_ready(url)
         schema = schemathesis.openapi.from_url(f"{url}/openapi.json")
         def checked(operation, mode):
             @settings(max_examples=25, derandomize=True, deadline=None, database=None,
@@ -853,7 +839,7 @@ def test_an_internal_error_is_a_500_with_the_request_id_not_advice_about_units(t
     source = tiny.pair_set.pairs[0]
     body = {"source": b64(source.load_source()), "target": b64(source.load_target())}
     with serving(ApiSettings(bundle=tiny.dir)) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         monkeypatch.setattr(runtime_module, "search_hypotheses", broken)
         response = client.post("/v1/register", json=body, headers={"X-Request-ID": "bug-hunt-1"})
         error = assert_error(response, 500, "internal_error", "logged with its request id")

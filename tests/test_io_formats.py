@@ -460,7 +460,7 @@ def client(shared_tiny_bundle):
     from amr.api import ApiSettings
 
     with serving(ApiSettings(bundle=shared_tiny_bundle.dir, warmup=False)) as http_client:
-        wait_ready(http_client)
+        wait_ready(str(http_client.base_url))
         yield http_client
 
 

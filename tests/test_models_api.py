@@ -18,7 +18,8 @@ import httpx
 import numpy as np
 import pytest
 from conftest import REPO_ROOT
-from test_api import _free_port, _wait_ready, assert_error, b64, scrape, serving
+from live_server import serving, wait_ready
+from test_api import _free_port, assert_error, b64, scrape
 
 from amr.api import ApiSettings, create_app
 from amr.api.examples import INFER_EXAMPLES
@@ -67,7 +68,7 @@ def amr_serve_repository(repository, log_path, *flags: str):
                                    stdout=log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        _wait_ready(url, process=process)
+        wait_ready(url, process=process)
         with httpx.Client(base_url=url, timeout=60) as client:
             yield client
     finally:
@@ -194,9 +195,9 @@ def test_a_chosen_model_alone_is_the_default_and_each_model_is_ready_on_its_own(
         assert_error(client.post("/v1/register", json={**clouds, "model": "twin"}), 503, "model_not_ready")
         assert client.post("/v1/register", json=clouds).json()["model"]["name"] == "indoor"  # served meanwhile
         gate.set()
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
     with serving(ApiSettings(model_repository=repository, models="twin")) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         listing = client.get("/v2/models").json()
         assert listing["default_model"] == "twin" and [m["name"] for m in listing["models"]] == ["twin"]
         assert client.post("/v1/register", json=clouds).json()["model"]["name"] == "twin"
@@ -320,13 +321,13 @@ def test_bad_infer_requests_get_the_documented_4xx(server, pair):
 def test_infer_past_the_point_limit_is_refused_while_it_is_read(repository, pair):
     body = {"inputs": [tensor("SOURCE", pair.source), tensor("TARGET", pair.target)]}
     with serving(ApiSettings(model_repository=repository, models="twin", max_points=500)) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         assert len(pair.source) > 500
         assert_error(client.post("/v2/models/twin/infer", json=body), 422, "invalid_point_cloud",
                      "exceed the limit of 500 points")
         # the infer route is a registration: the API key guards it
     with serving(ApiSettings(model_repository=repository, models="twin", api_key="k")) as client:
-        _wait_ready(str(client.base_url).rstrip("/"))
+        wait_ready(str(client.base_url))
         assert_error(client.post("/v2/models/twin/infer", json=body), 401, "unauthorized")
         assert client.post("/v2/models/twin/infer", json=body, headers={"X-API-Key": "k"}).status_code == 200
 
@@ -356,7 +357,7 @@ def test_the_stock_tritonclient_registers_the_bunny_through_infer(tmp_path):
     server = subprocess.Popen([sys.executable, "-m", "amr.cli", "serve", "--port", str(port)], stdout=log,
                               stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     try:
-        _wait_ready(f"http://127.0.0.1:{port}")
+        wait_ready(f"http://127.0.0.1:{port}")
         bunny = REPO_ROOT / "examples" / "bunny"
         answer = register(f"127.0.0.1:{port}", "indoor", np.load(bunny / "source.npy"), np.load(bunny / "target.npy"),
                           voxel_size=0.002)

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 from browser import distinct_colours, element_pixels, headless_chromium, severe_console_errors
 from conftest import REPO_ROOT
-from test_api import _free_port, _wait_ready
+from live_server import wait_ready
+from test_api import _free_port
 
 from amr.runtime.bundle import DEFAULT_BUNDLE
 
@@ -47,7 +48,7 @@ def server(tmp_path_factory):
                                     str(DEFAULT_BUNDLE)], cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        _wait_ready(url, timeout_s=120, process=process)
+        wait_ready(url, timeout_s=120, process=process)
         yield url
     finally:
         process.terminate()

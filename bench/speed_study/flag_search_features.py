@@ -8,9 +8,7 @@ threshold rule of fit_verification. Validation only.
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/flag_search_features.py [VAL_RUNS_DIR]
 """
 import glob
-import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -38,9 +36,9 @@ def search_features(row) -> list[float]:
 
 
 paths = sorted(glob.glob(f"{sys.argv[1] if len(sys.argv) > 1 else 'runs/s18/val_eval'}/*.json"))
-x, y, groups = fv.eval_rows(paths)
-extra = np.array([search_features(row) for path in paths for row in json.loads(Path(path).read_text())["rows"]
-                  if row.get("transform") is not None and "log_inliers" in (row.get("info") or {})])
+results = fv.returned_results(paths)
+x, y, groups = fv.flag_arrays(results)
+extra = np.array([search_features(row) for _, row in results])
 viewed = np.all(np.isfinite(x), axis=1)
 for name, features in (("eleven figures (shipped)", x), ("with the search's evidence", np.c_[x, extra])):
     f, labels, g = features[viewed], y[viewed], groups[viewed]

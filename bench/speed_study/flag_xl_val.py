@@ -7,8 +7,8 @@ the 500 validation pairs of earlier sessions plus 800 fresh ones (data/synth/val
 scene seed 1103, 10-30% overlap: synth-lomatch-xl's recipe on validation scenes). The models, each
 with its probabilities out of fold by scene (10 folds) and the threshold rule of
 bench/fit_verification.py (`registered_threshold`) on them:
-- shipped: the bundle's flag as it is (fitted in session 8 on 500 of these rows; on val_lo_xl it
-  has never seen them);
+- shipped: session 17's flag, the calibration's logistic `flag` (fitted in session 8 on 500 of
+  these rows; on val_lo_xl it has never seen them), against its `registered_threshold`;
 - logistic: the same seven features, refitted;
 - stacked: the logistic stacked with the free-space checks (fit_verification's `_stacked`) where
   both clouds have a viewpoint, the logistic elsewhere;
@@ -40,9 +40,9 @@ calibration = Calibration.load(Path("models/indoor/calibration.json"))
 
 def load(paths):
     """fit_verification.eval_rows, plus each row's set and RRE (deg), in the same order."""
-    x, y, groups = fv.eval_rows(paths)
-    rre = [row["rre_deg"] for path in paths for row in json.loads(Path(path).read_text())["rows"]
-           if row.get("transform") is not None and "log_inliers" in (row.get("info") or {})]
+    results = fv.returned_results(paths)
+    x, y, groups = fv.flag_arrays(results)
+    rre = [row["rre_deg"] for _, row in results]
     return x, y, groups, np.array([g.split("|")[0] for g in groups]), np.array(rre)
 
 
@@ -54,8 +54,8 @@ class Shipped:
     def fit(self, x, y):
         return self
 
-    def predict(self, x):  # the shipped calibration has no free-space flag: one threshold
-        return np.array([calibration.confidence(as_dict(v)) for v in x])
+    def predict(self, x):  # session 17's flag: the calibration's logistic flag (it had no free-space one)
+        return np.array([calibration.flag.probability(as_dict(v)) for v in x])
 
 
 class Logistic:

@@ -279,6 +279,12 @@ class ScaleRange:
     high: float
 
 
+def _check_known(features: tuple[str, ...]) -> None:
+    unknown = set(features) - set(FEATURE_NAMES)
+    if unknown:
+        raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {FEATURE_NAMES}")
+
+
 @dataclass(frozen=True)
 class LogisticModel:
     """P = sigmoid(bias + weights . (features - mean) / scale), over named features."""
@@ -290,9 +296,7 @@ class LogisticModel:
     bias: float
 
     def __post_init__(self) -> None:
-        unknown = set(self.features) - set(FEATURE_NAMES)
-        if unknown:
-            raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {FEATURE_NAMES}")
+        _check_known(self.features)
         if len({len(self.features), len(self.mean), len(self.scale), len(self.weights)}) != 1:
             raise CalibrationError("features, mean, scale and weights must have one length")
         if not all(math.isfinite(v) for v in (*self.mean, *self.scale, *self.weights, self.bias)):
@@ -327,9 +331,7 @@ class TreeEnsembleModel:
     """
 
     def __init__(self, features: tuple[str, ...], file: str, path: Path) -> None:
-        unknown = set(features) - set(FEATURE_NAMES)
-        if unknown:
-            raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {FEATURE_NAMES}")
+        _check_known(features)
         from .onnx_networks import make_session
 
         self.features, self.file = tuple(features), file
