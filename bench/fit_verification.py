@@ -52,11 +52,14 @@ from amr.runtime.verification import (  # noqa: E402
     CHECK_FEATURES,
     FEATURE_NAMES,
     FREE_SPACE_FEATURES,
+    SEARCH_FEATURES,
     Calibration,
+    Flag,
     LogisticModel,
     ScaleRange,
     TreeEnsembleModel,
     encoded_free_space,
+    search_evidence,
 )
 
 SUCCESS_RMSE = 0.2
@@ -66,6 +69,12 @@ TARGET_PRECISION = 0.98
 # (session 16's depth-2 model over the seven plain features) and not tuned on the rows it is fitted on
 BOOSTED_FLAG = {"max_depth": 2, "max_iter": 150, "learning_rate": 0.05, "random_state": 0}
 BOOSTED_FLAG_FILE = "flag_free_space.onnx"
+# The flags over the search's evidence too (session 19), the same trees: where both clouds have a
+# viewpoint, and where they do not (free-space checks left out)
+SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES, True),
+                ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES, False))
+# `amr eval --option` names that make a search other than the calibrated one
+SEARCH_OPTIONS = ("hypotheses", "alternatives", "exhaustive", "init")
 
 
 LABELS = {"rmse": f"RMSE < {SUCCESS_RMSE} m under the ground truth (at the 2.5 cm reference voxel)",
@@ -242,15 +251,20 @@ class FreeSpace:
     """The free-space checks of returned results, computed as the runtime computes them: the pair
     encoded at the scale the runtime chooses, the result's transform in its model frames."""
 
-    def __init__(self, runtime: Runtime) -> None:
+    def __init__(self, runtime: Runtime | None) -> None:
         self.runtime = runtime
         self.pair_sets: dict[str, dict] = {}
         self._encoded: tuple | None = None  # the last pair encoded: (key, src, tgt)
+        self._loaded: tuple | None = None  # the last pair loaded: (key, src, tgt)
 
     def clouds(self, set_path: str, pair_id: str, rotation_deg: float | None, seed: int):
+        """The pair's clouds (data units) as `amr eval` registered them; the last pair is kept."""
         from amr.evaluation.runner import rotate_source
         from amr.geometry import random_rotation
 
+        key = (set_path, pair_id, rotation_deg, seed)
+        if self._loaded is not None and self._loaded[0] == key:
+            return self._loaded[1:]
         if set_path not in self.pair_sets:
             pairs = load_pair_set(set_path).pairs
             self.pair_sets[set_path] = {p.id: (i, p) for i, p in enumerate(pairs)}
@@ -259,7 +273,25 @@ class FreeSpace:
         if rotation_deg:  # as `amr eval --random-rotation` turned the source (seeded by the pair's position)
             src, _ = rotate_source(src, pair.T_target_source,
                                    random_rotation(np.random.default_rng([seed, index]), rotation_deg))
+        self._loaded = (key, src, tgt)
         return src, tgt
+
+    def search_evidence(self, run: dict, row: dict) -> dict[str, float] | None:
+        """SEARCH_FEATURES of a returned result as the runtime computes them (the row's own, where
+        the runtime recorded them; else from its search summary and the source's centroid, which
+        is the runtime's model-frame centre); None for a run of another search than the
+        calibrated one."""
+        info = row["info"]
+        if any(name in run.get("options", {}).get("extra", {}) for name in SEARCH_OPTIONS):
+            return None
+        if all(name in info for name in SEARCH_FEATURES):
+            return {name: float(info[name]) for name in SEARCH_FEATURES}
+        if not info.get("hypotheses"):
+            return None
+        src, _ = self.clouds(run["pairs"], row["id"], run["options"].get("random_rotation_deg"),
+                             run["options"].get("seed", 0))
+        centre = np.asarray(src, dtype=np.float64).mean(axis=0)
+        return search_evidence(info["hypotheses"], centre, float(info["scale"]["voxel_size"]))
 
     def features(self, set_path: str, pair_id: str, transform, rotation_deg: float | None = None,
                  seed: int = 0, voxel_size: float | None = None) -> dict[str, float] | None:
@@ -612,6 +644,78 @@ def boosted_out_of_fold(features: np.ndarray, right: np.ndarray, groups: np.ndar
     return held_out
 
 
+def write_trees(model, features: np.ndarray, names: tuple[str, ...], path: Path) -> tuple[TreeEnsembleModel, float]:
+    """Writes a fitted HistGradientBoostingClassifier over (R, F) features in `names` order as an
+    ONNX graph at `path` (skl2onnx) and returns it as the runtime reads it, with the largest
+    difference of its probabilities to sklearn's on `features` (over 1e-6: refused, the file removed)."""
+    from skl2onnx import to_onnx
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # float32 features: onnxruntime's TreeEnsembleClassifier has no float64 kernel (the check below
+    # catches a threshold that the cast would move past a validation row)
+    graph = to_onnx(model, features[:1].astype(np.float32), options={"zipmap": False},
+                    target_opset={"": 17, "ai.onnx.ml": 3})
+    write_atomically(path, graph.SerializeToString())
+    trees = TreeEnsembleModel(names, path.name, path)
+    difference = float(np.abs(trees.probabilities(features) - model.predict_proba(features)[:, 1]).max())
+    if difference > 1e-6:
+        path.unlink()
+        raise SystemExit(f"the ONNX trees differ from sklearn's by {difference:.2e}; nothing written")
+    return trees, difference
+
+
+def search_arrays(results: list[tuple[dict, dict]], free_space: FreeSpace) -> np.ndarray:
+    """(R, 5) SEARCH_FEATURES of each (run, row) of `returned_results` (NaN for a run of
+    another search than the calibrated one)."""
+    rows = []
+    for run, row in results:
+        evidence = free_space.search_evidence(run, row)
+        rows.append([np.nan] * len(SEARCH_FEATURES) if evidence is None else [evidence[n] for n in SEARCH_FEATURES])
+    return np.array(rows, dtype=float).reshape(-1, len(SEARCH_FEATURES))
+
+
+def fit_flag_search(args) -> None:
+    """Adds the flags over the search's evidence (SEARCH_FEATURES) to a calibration, tried
+    before its other flags: gradient-boosted trees (BOOSTED_FLAG) over the eleven figures and the
+    evidence where both clouds have a viewpoint, and over the seven checks and the evidence where
+    they do not (fitted on every result, the free-space checks left out); each one's threshold
+    from probabilities out of fold by scene. The runs must be of the calibrated search."""
+    import dataclasses
+
+    calibration = Calibration.load(Path(args.calibration))
+    results = returned_results(args.runs)
+    figures, right, groups = flag_arrays(results)
+    evidence = search_arrays(results, FreeSpace(None))
+    if not np.all(np.isfinite(evidence)):
+        raise SystemExit("these runs include searches other than the calibrated one "
+                         f"(an --option among {SEARCH_OPTIONS}); fit on runs of the default search")
+    out = Path(args.out)
+    flags, records = [], []
+    for file, names, needs_views in SEARCH_FLAGS:
+        columns = np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
+        rows = np.all(np.isfinite(columns), axis=1)
+        features, labels, scenes = columns[rows], right[rows], groups[rows]
+        held_out = boosted_out_of_fold(features, labels, scenes)
+        threshold = registered_threshold(held_out, labels)
+        chosen = held_out >= threshold
+        precision = float(labels[chosen].mean()) if chosen.any() else float("nan")
+        recall = float(chosen[labels].mean())
+        print(f"{file}: {len(labels)} results over {len(names)} features, {labels.mean():.1%} right; threshold "
+              f"{threshold:.4f}: out of fold by scene precision {precision:.4f}, recall {recall:.4f}", flush=True)
+        trees, difference = write_trees(boosted_flag(features, labels), features, names, out.parent / file)
+        flags.append(Flag(trees, threshold))
+        records.append({"file": file, "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}",
+                        "features": list(names), "fitted_on": sorted({g.split("|")[0] for g in scenes}),
+                        "rows": int(len(labels)), "date": time.strftime("%Y-%m-%d"),
+                        "threshold_rule": "gap-middle, on probabilities out of fold by scene (10 folds)",
+                        "registered_precision": precision, "registered_recall": recall,
+                        "onnx_max_difference": difference})
+    result = dataclasses.replace(calibration, flags=tuple(flags),
+                                 provenance={**calibration.provenance, "flags": records})
+    write_atomically(out, (json.dumps(result.to_dict(), indent=1) + "\n").encode())
+    print(f"wrote {out} and {', '.join(r['file'] for r in records)} beside it")
+
+
 def fit_flag_boosted(args) -> None:
     """Replaces the calibration's free-space flag (what `registered` and `confidence` read where
     both clouds have a viewpoint) by gradient-boosted trees over all eleven features, fitted on
@@ -620,7 +724,6 @@ def fit_flag_boosted(args) -> None:
     (skl2onnx; onnxruntime runs it) beside --out, and must give sklearn's probabilities."""
     import dataclasses
 
-    from skl2onnx import to_onnx
 
     calibration = Calibration.load(Path(args.calibration))
     features, right, groups = eval_rows(args.runs)
@@ -634,18 +737,8 @@ def fit_flag_boosted(args) -> None:
     print(f"{len(right)} returned results with both viewpoints ({(~viewed).sum()} without, left to the plain flag), "
           f"{right.mean():.1%} right; threshold {threshold:.4f}: out of fold by scene precision {precision:.4f}, "
           f"recall {recall:.4f}")
-    model = boosted_flag(features, right)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # float32 features: onnxruntime's TreeEnsembleClassifier has no float64 kernel (the check below
-    # catches a threshold that the cast would move past a validation row)
-    graph = to_onnx(model, features[:1].astype(np.float32), options={"zipmap": False},
-                    target_opset={"": 17, "ai.onnx.ml": 3})
-    write_atomically(out.parent / BOOSTED_FLAG_FILE, graph.SerializeToString())
-    trees = TreeEnsembleModel(FEATURE_NAMES, BOOSTED_FLAG_FILE, out.parent / BOOSTED_FLAG_FILE)
-    difference = float(np.abs(trees.probabilities(features) - model.predict_proba(features)[:, 1]).max())
-    if difference > 1e-6:
-        raise SystemExit(f"the ONNX trees differ from sklearn's by {difference:.2e}; nothing written")
+    trees, difference = write_trees(boosted_flag(features, right), features, FEATURE_NAMES, out.parent / BOOSTED_FLAG_FILE)
     provenance = {**calibration.provenance, "flag_free_space": {
         "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}", "features": list(FEATURE_NAMES),
         "fitted_on": sorted({g.split("|")[0] for g in groups}), "rows": int(len(right)), "date": time.strftime("%Y-%m-%d"),
@@ -758,7 +851,8 @@ def report(args) -> None:
                 continue
             features = {name: info[name] for name in CHECK_FEATURES}
             checks = free_space.features(run["pairs"], row["id"], row["transform"], rotation, seed)
-            confidence, registered = calibration.registered({**features, **(checks or {})})
+            evidence = free_space.search_evidence(run, row) if calibration.uses_search_evidence else None
+            confidence, registered = calibration.registered({**features, **(checks or {}), **(evidence or {})})
             rows.append((bool(row["success"][primary]), registered, row["rre_deg"], checks is not None))
         right = np.array([r[0] for r in rows])
         flagged = np.array([r[1] for r in rows])
@@ -826,6 +920,11 @@ def main() -> None:
     p.add_argument("--runs", nargs="+", required=True, help="amr eval --out runs of the shipped search on validation pairs")
     p.add_argument("--out", required=True, help="the calibration written; flag_free_space.onnx goes beside it")
     p.set_defaults(func=fit_flag_boosted)
+    p = sub.add_parser("fit-flag-search", help="add the flags over the search's evidence too (boosted trees, ONNX)")
+    p.add_argument("--calibration", required=True)
+    p.add_argument("--runs", nargs="+", required=True, help="amr eval --out runs of the shipped search on validation pairs")
+    p.add_argument("--out", required=True, help="the calibration written; the flags' graphs go beside it")
+    p.set_defaults(func=fit_flag_search)
     p = sub.add_parser("fit-screen", help="refit the screens on records with runners-up; set alternatives, refine_top")
     p.add_argument("--calibration", required=True)
     p.add_argument("--records", nargs="+", required=True, help="later files' pairs replace earlier files' records")

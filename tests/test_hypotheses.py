@@ -440,6 +440,24 @@ def test_the_replay_makes_only_the_candidates_the_policy_would_make():
     assert fv.search_policy(dataclasses.replace(calibration, search={"alternatives": 2}))[3] == 2
 
 
+def _eval_runs(tmp_path, rng, names: tuple[str, ...], right, options: dict | None = None) -> list[str]:
+    """Two `amr eval --out` runs of 600 results each over uniform features `names`, 40 scenes,
+    labelled by right(features) with one label in 200 flipped."""
+    runs = []
+    for part in range(2):
+        rows = []
+        for i in range(600):
+            features = {name: float(rng.uniform(0.0, 1.0)) for name in names}
+            rows.append({"id": f"val-s9-{i % 40:04d}_00_{part:02d}", "transform": np.eye(4).tolist(), "rre_deg": 0.0,
+                         "info": features,
+                         "success": {"3dmatch_rmse": bool(right(features)) ^ bool(rng.uniform() < 0.005)}})
+        path = tmp_path / f"run_{part}.json"
+        path.write_text(json.dumps({"pairs": f"set{part}", "summary": {"primary": "3dmatch_rmse"},
+                                    "options": options or {"extra": {}}, "rows": rows}))
+        runs.append(str(path))
+    return runs
+
+
 def test_a_boosted_free_space_flag_is_fitted_exported_and_read_by_the_runtime(tiny, tmp_path, rng):
     """bench/fit_verification.py `fit-flag-boosted` on `amr eval` runs whose label needs an
     interaction (right when the inlier ratio is high AND the source violates little free space;
@@ -459,17 +477,8 @@ def test_a_boosted_free_space_flag_is_fitted_exported_and_read_by_the_runtime(ti
     sys.path.insert(0, str(REPO_ROOT / "bench"))
     import fit_verification as fv
 
-    runs = []
-    for part in range(2):
-        rows = []
-        for i in range(600):
-            features = {name: float(rng.uniform(0.0, 1.0)) for name in FEATURE_NAMES}
-            right = features["inlier_ratio"] > 0.3 and features["free_space_src"] < 0.5
-            rows.append({"id": f"val-s9-{i % 40:04d}_00_{part:02d}", "transform": np.eye(4).tolist(), "rre_deg": 0.0,
-                         "info": features, "success": {"3dmatch_rmse": bool(right) ^ bool(rng.uniform() < 0.005)}})
-        path = tmp_path / f"run_{part}.json"
-        path.write_text(json.dumps({"pairs": f"set{part}", "summary": {"primary": "3dmatch_rmse"}, "rows": rows}))
-        runs.append(str(path))
+    runs = _eval_runs(tmp_path, rng, FEATURE_NAMES,
+                      lambda features: features["inlier_ratio"] > 0.3 and features["free_space_src"] < 0.5)
     bundle = _calibrated_bundle(tiny, tmp_path / "boosted", _calibration())
     fv.fit_flag_boosted(argparse.Namespace(calibration=str(bundle / "calibration.json"), runs=runs,
                                            out=str(bundle / "calibration.json")))
@@ -532,3 +541,124 @@ def test_a_calibration_refuses_tree_models_it_cannot_read(tmp_path):
         Calibration.load(written(trees))
     with pytest.raises(CalibrationError, match="unknown verification features"):
         Calibration.load(written({**trees, "features": ["magic"]}))
+
+
+def test_search_evidence_counts_far_rivals_and_agreeing_priors_at_the_sources_centroid():
+    """A rival is turned more than 10 deg from the result or moves the source's centroid more
+    than 12 voxels away: measured at the centroid, not at the data frame's origin (a 5 deg turn
+    about a centroid 100 m out is still the same answer)."""
+    from amr.runtime.verification import SEARCH_FEATURES, search_evidence
+
+    centre, voxel = np.array([100.0, 0.0, 0.0]), 0.025
+    chosen = make_transform(np.eye(3), np.zeros(3))
+
+    def about_centre(degrees: float, shift: float = 0.0) -> list:
+        turn = Rotation.from_euler("z", degrees, degrees=True).as_matrix()
+        return make_transform(turn, centre - turn @ centre + [0.0, shift, 0.0]).tolist()
+
+    def candidate(transform, score, screen_transform=None, screen_score=None) -> dict:
+        return {"refined": transform is not None, "transform": transform, "score": score,
+                "screen_transform": screen_transform, "screen_score": screen_score}
+
+    summary = {"chosen": 0, "stopped_after_first": False, "refined": 3, "candidates": [
+        candidate(chosen.tolist(), 0.8),
+        candidate(about_centre(5.0), 0.7, about_centre(4.0), 0.9),            # the same answer
+        candidate(about_centre(0.0, 13 * voxel), 0.6, about_centre(0.0, 11 * voxel), 0.5),  # slid: a rival
+        candidate(None, None, about_centre(90.0), 0.4),                       # a screened turn
+        candidate(None, None, about_centre(170.0), None),                     # not scored: not counted
+    ]}
+    evidence = search_evidence(summary, centre, voxel)
+    assert tuple(evidence) == SEARCH_FEATURES
+    assert evidence == {"first_accepted": 0.0, "chains_refined": 3.0, "rival_score": 0.6,
+                        "rival_screen_score": 0.4, "agreeing_priors": 2.0}
+    alone = {"chosen": 0, "stopped_after_first": True, "refined": 1, "candidates": [candidate(chosen.tolist(), 0.95)]}
+    assert search_evidence(alone, centre, voxel) == {"first_accepted": 1.0, "chains_refined": 1.0, "rival_score": 0.0,
+                                                     "rival_screen_score": 0.0, "agreeing_priors": 0.0}
+
+
+def test_search_flags_judge_default_searches_first_and_the_fit_reads_what_the_runtime_computed(tiny, tmp_path):
+    """A flag over the search's evidence answers before the others for a search with the
+    calibration's defaults; a single chain or a caller's prior is judged by the flag without it.
+    The evidence the runtime computed is what the fitting tool recomputes from the result's
+    summary and the pair's source."""
+    import sys
+
+    from conftest import REPO_ROOT
+
+    from amr.runtime.verification import SEARCH_FEATURES, Flag
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    names = CHECK_FEATURES + SEARCH_FEATURES
+    on_rivals = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names),
+                              (0.0,) * len(CHECK_FEATURES) + (0.0, 0.0, -3.0, -2.0, 0.5), 1.0)
+    calibration = _calibration(accept_threshold=1.0, flags=(Flag(on_rivals, 0.7),))
+    assert calibration.uses_search_evidence and not calibration.uses_free_space
+    assert Calibration.from_dict(json.loads(json.dumps(calibration.to_dict()))) == calibration
+    runtime = Runtime.load(_calibrated_bundle(tiny, tmp_path / "flagged", calibration))
+    pair = tiny.pair_set.pairs[0]
+    src, tgt = pair.load_source(), pair.load_target()
+
+    result = runtime.register(src, tgt, RegistrationOptions(voxel_size=0.025))
+    assert set(SEARCH_FEATURES) <= set(result.quality)
+    assert result.quality["chains_refined"] == 2.0 and result.quality["first_accepted"] == 0.0  # refine_top 1
+    assert result.confidence == on_rivals.probability(result.quality)
+    assert result.registered == (result.confidence >= 0.7)
+    row = {"id": pair.id, "info": {"hypotheses": result.search.summary(), "scale": result.scale.to_dict()}}
+    recomputed = fv.FreeSpace(None).search_evidence({"pairs": str(tiny.pair_set.root), "options": {}}, row)
+    assert recomputed == pytest.approx({name: result.quality[name] for name in SEARCH_FEATURES}, abs=0)
+
+    for options in (RegistrationOptions(voxel_size=0.025, hypotheses=1),
+                    RegistrationOptions(voxel_size=0.025, init=result.transform.tolist())):
+        other = runtime.register(src, tgt, options)
+        assert not set(SEARCH_FEATURES) & set(other.quality)
+        assert other.confidence == calibration.verdict.probability(other.quality)
+    assert fv.FreeSpace(None).search_evidence({"pairs": "-", "options": {"extra": {"hypotheses": "1"}}}, row) is None
+
+
+def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(tiny, tmp_path, rng):
+    """`fit-flag-search` on runs whose label needs the search's evidence (right when the inlier
+    ratio is high AND no far rival scored well): two graphs, with and without the free-space
+    checks, each read by onnxruntime as sklearn fitted it and tried before the other flags; runs
+    of another search are refused."""
+    import argparse
+    import sys
+
+    pytest.importorskip("sklearn")
+    pytest.importorskip("skl2onnx")
+    from conftest import REPO_ROOT
+
+    from amr.runtime.verification import FEATURE_NAMES, SEARCH_FEATURES, TreeEnsembleModel
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    def right(features):
+        return features["inlier_ratio"] > 0.3 and features["rival_score"] < 0.5
+
+    runs = _eval_runs(tmp_path, rng, FEATURE_NAMES + SEARCH_FEATURES, right)
+    bundle = _calibrated_bundle(tiny, tmp_path / "searched", _calibration())
+    calibration_path = str(bundle / "calibration.json")
+    fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, out=calibration_path))
+    fv.install(argparse.Namespace(bundle=str(bundle)))
+    calibration = Runtime.load(bundle).calibration
+    assert calibration.files == tuple(file for file, _, _ in fv.SEARCH_FLAGS)
+    with_views, without = calibration.flags
+    assert isinstance(with_views.model, TreeEnsembleModel) and isinstance(without.model, TreeEnsembleModel)
+    assert with_views.model.features == FEATURE_NAMES + SEARCH_FEATURES
+    assert without.model.features == CHECK_FEATURES + SEARCH_FEATURES
+    good = {name: 0.5 for name in FEATURE_NAMES + SEARCH_FEATURES} | {"inlier_ratio": 0.9, "rival_score": 0.1}
+    for flag in calibration.flags:
+        assert 0.0 < flag.threshold < 1.0
+        assert flag.model.probability(good) > 0.9 > 0.1 > flag.model.probability(good | {"rival_score": 0.9})
+    assert calibration.flag_for(good) is with_views
+    unviewed = {name: good[name] for name in CHECK_FEATURES + SEARCH_FEATURES}
+    assert calibration.flag_for(unviewed) is without
+    plain = {name: good[name] for name in CHECK_FEATURES}
+    assert calibration.confidence(plain) == calibration.verdict.probability(plain)
+    assert calibration.provenance["flags"][0]["rows"] == 1200
+
+    other = _eval_runs(tmp_path, rng, FEATURE_NAMES, right=lambda f: True, options={"extra": {"hypotheses": "1"}})
+    with pytest.raises(SystemExit, match="other than the calibrated one"):
+        fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=other, out=str(tmp_path / "x.json")))

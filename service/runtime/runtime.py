@@ -32,7 +32,13 @@ from .chain import ChainResult, EncodedCloud, encode_cloud, transform_change
 from .hypotheses import HypothesisSearch, search_hypotheses
 from .onnx_networks import OnnxStepNetworks
 from .scale import ScaleChoice, choose_voxel
-from .verification import Calibration, CalibrationError, encoded_free_space, prepare_cloud_checks
+from .verification import (
+    Calibration,
+    CalibrationError,
+    encoded_free_space,
+    prepare_cloud_checks,
+    search_evidence,
+)
 
 # A model that levels clouds (`Manifest.level_clouds`) turns a scan upright when its estimated up
 # direction is further than this from +z; the outdoor networks were trained with tilts up to 10.
@@ -229,6 +235,10 @@ class Runtime:
                 # the search computes them when its verdict reads them; else the result alone is checked
                 features.update(encoded_free_space(src, tgt, transform_to_model_units(
                     chain.transform, src.frame, tgt.frame)) or {})
+            if self.calibration.uses_search_evidence and self._default_search(options, hypotheses, alternatives, exhaustive):
+                # the flags that read it were fitted on this search's results alone
+                features.update(search_evidence(search.summary(), src.frame.centre,
+                                                REFERENCE_VOXEL / src.frame.scale))
             confidence, registered = self.calibration.registered(features)
         quality = {"inlier_ratio": chain.inlier_ratio, "estimated_overlap": chain.estimated_overlap,
                    "num_inliers": chain.steps[-1].num_inliers, **features}
@@ -239,6 +249,14 @@ class Runtime:
                          "target_levelled": tgt.frame.rotation is not None}
         return RegistrationResult(transform, chain, quality, timings, self.model_info, refinement, registered,
                                   confidence, search, scale, levelling)
+
+    def _default_search(self, options: RegistrationOptions, hypotheses: int, alternatives: int,
+                        exhaustive: bool) -> bool:
+        """Whether a search ran as the calibration measured it, from the base's prior (what its
+        search-evidence flags were fitted on)."""
+        settings = self.calibration.search if self.calibration is not None else {}
+        return (not exhaustive and options.init is None and hypotheses == settings.get("hypotheses")
+                and alternatives == settings.get("alternatives", 0))
 
     def encode_pair(self, src_points: np.ndarray, tgt_points: np.ndarray, options: RegistrationOptions
                     ) -> tuple[EncodedCloud, EncodedCloud, ScaleChoice]:

@@ -40,6 +40,16 @@ CHECK_FEATURES = ("log_inliers", "inlier_ratio", "overlap_src", "overlap_tgt", "
 # violates nothing, so "no violation" means little without it)
 FREE_SPACE_FEATURES = ("free_space_src", "free_space_tgt", "seen_src", "seen_tgt")
 FEATURE_NAMES = CHECK_FEATURES + FREE_SPACE_FEATURES
+# What the hypothesis search itself says of the result it returns (search_evidence): whether the
+# first chain was accepted at once, how many chains were refined, the best verdict score of a
+# refined rival and the best screening score of a screened prior that lie far from the result,
+# and how many screened priors agree with it. A symmetric flip that passes every check of its
+# own geometry often has a strong rival or few agreeing priors.
+SEARCH_FEATURES = ("first_accepted", "chains_refined", "rival_score", "rival_screen_score", "agreeing_priors")
+# A candidate is a rival of the result when it is turned more than SEARCH_FAR_DEG from it or moves
+# the source's centroid more than SEARCH_FAR_VOXELS voxels (0.3 m at the reference 2.5 cm) away
+SEARCH_FAR_DEG = 10.0
+SEARCH_FAR_VOXELS = 12.0
 NORMAL_NEIGHBOURS = 10
 # Free space: each cloud's range image is taken from its data frame's origin, in bins of
 # FREE_SPACE_BIN_DEG of azimuth and elevation; a point of the other cloud, moved by the candidate,
@@ -279,10 +289,45 @@ class ScaleRange:
     high: float
 
 
+def _far_apart(a: np.ndarray, b: np.ndarray, centre: np.ndarray, far_distance: float) -> bool:
+    """Whether transforms a, b (4, 4, data units) differ by more than SEARCH_FAR_DEG of rotation
+    or move `centre` (3,) more than far_distance (data units) apart."""
+    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    if math.degrees(math.acos(min(1.0, max(-1.0, cosine)))) > SEARCH_FAR_DEG:
+        return True
+    return float(np.linalg.norm((a[:3, :3] - b[:3, :3]) @ centre + a[:3, 3] - b[:3, 3])) > far_distance
+
+
+def search_evidence(summary: dict, centre: np.ndarray, voxel_size: float) -> dict[str, float]:
+    """SEARCH_FEATURES of the result a hypothesis search returned, from its summary
+    (HypothesisSearch.summary(): the candidates' transforms in data units), the source's centroid
+    `centre` (3,) and the voxel it was registered at (data units). The runtime and the fitting
+    of the flag both compute them here, from the same summary."""
+    candidates = summary["candidates"]
+    chosen = np.asarray(candidates[summary["chosen"]]["transform"], dtype=np.float64)
+    centre = np.asarray(centre, dtype=np.float64)
+    far_distance = SEARCH_FAR_VOXELS * float(voxel_size)
+
+    def far(transform) -> bool:
+        return _far_apart(np.asarray(transform, dtype=np.float64), chosen, centre, far_distance)
+
+    rival_scores = [c["score"] for c in candidates
+                    if c["refined"] and c["score"] is not None and far(c["transform"])]
+    screened = [c for c in candidates if c.get("screen_transform") is not None]
+    rival_screens = [c["screen_score"] for c in screened if c["screen_score"] is not None and far(c["screen_transform"])]
+    return {"first_accepted": float(summary["stopped_after_first"]), "chains_refined": float(summary["refined"]),
+            "rival_score": float(max(rival_scores, default=0.0)),
+            "rival_screen_score": float(max(rival_screens, default=0.0)),
+            "agreeing_priors": float(sum(not far(c["screen_transform"]) for c in screened))}
+
+
+KNOWN_FEATURES = FEATURE_NAMES + SEARCH_FEATURES
+
+
 def _check_known(features: tuple[str, ...]) -> None:
-    unknown = set(features) - set(FEATURE_NAMES)
+    unknown = set(features) - set(KNOWN_FEATURES)
     if unknown:
-        raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {FEATURE_NAMES}")
+        raise CalibrationError(f"unknown verification features {sorted(unknown)}; known: {KNOWN_FEATURES}")
 
 
 @dataclass(frozen=True)
@@ -379,6 +424,25 @@ def _model_from_dict(data: dict, directory: Path | None) -> FlagModel:
 
 
 @dataclass(frozen=True)
+class Flag:
+    """One model behind `registered`: P(right) of a returned result over its features, called
+    registered at or above threshold (chosen on validation for the precision in provenance)."""
+
+    model: FlagModel
+    threshold: float
+
+    def applies(self, features: dict[str, float]) -> bool:
+        return all(name in features for name in self.model.features)
+
+    def to_dict(self) -> dict:
+        return {"model": self.model.to_dict(), "threshold": self.threshold}
+
+    @classmethod
+    def from_dict(cls, data: dict, directory: Path | None) -> Flag:
+        return cls(_model_from_dict(data["model"], directory), float(data["threshold"]))
+
+
+@dataclass(frozen=True)
 class Calibration:
     """verdict: P(right) of a refined candidate, which picks among candidates and ends the search;
     verdict_free_space: the same with the free-space checks among its features, used instead for
@@ -386,7 +450,9 @@ class Calibration:
     (None: by the base head's inliers); flag: P(right) of the result the search returns, the
     `confidence` callers see (fitted on returned results only, so it is calibrated for them; None:
     the verdict's); flag_free_space: the same with the free-space checks among its features, used
-    when both clouds have a viewpoint, against registered_threshold_free_space.
+    when both clouds have a viewpoint, against registered_threshold_free_space; flags: tried
+    before those two, in order, the first whose features a result has answers (the search's
+    evidence, SEARCH_FEATURES, is there only when the search ran with the calibrated defaults).
 
     registered_threshold: the confidence at or above which a result is called registered
     (chosen on validation pairs for the precision it states in provenance); accept_threshold:
@@ -406,18 +472,26 @@ class Calibration:
     registered_threshold_free_space: float = 1.0
     scale_range: ScaleRange | None = None
     search: dict[str, int] = field(default_factory=dict)
+    flags: tuple[Flag, ...] = ()
     provenance: dict[str, Any] = field(default_factory=dict)
     format: int = CALIBRATION_FORMAT
 
     @property
     def files(self) -> tuple[str, ...]:
         """The files beside calibration.json that it reads (a bundle must checksum them too)."""
-        return tuple(m.file for m in (self.flag_free_space,) if isinstance(m, TreeEnsembleModel))
+        models = (self.flag_free_space, *(f.model for f in self.flags))
+        return tuple(m.file for m in models if isinstance(m, TreeEnsembleModel))
 
     @property
     def uses_free_space(self) -> bool:
         """Whether a search should compute the free-space checks of its candidates."""
-        return any(m is not None for m in (self.verdict_free_space, self.screen_free_space, self.flag_free_space))
+        return (any(m is not None for m in (self.verdict_free_space, self.screen_free_space, self.flag_free_space))
+                or any(set(FREE_SPACE_FEATURES) <= set(f.model.features) for f in self.flags))
+
+    @property
+    def uses_search_evidence(self) -> bool:
+        """Whether a flag reads SEARCH_FEATURES (the runtime then computes them, for default searches)."""
+        return any(set(SEARCH_FEATURES) & set(f.model.features) for f in self.flags)
 
     def candidate_score(self, features: dict[str, float]) -> float:
         if self.verdict_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES):
@@ -431,22 +505,27 @@ class Calibration:
             return self.screen_free_space.probability(features)
         return None if self.screen is None else self.screen.probability(features)
 
-    def _uses_free_space(self, features: dict[str, float]) -> bool:
-        return self.flag_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES)
+    def flag_for(self, features: dict[str, float]) -> Flag:
+        """The flag that judges a returned result with these features: the first of `flags` whose
+        features it has, else the free-space flag where it has the free-space checks, else the
+        plain flag (or the verdict)."""
+        for flag in self.flags:
+            if flag.applies(features):
+                return flag
+        if self.flag_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES):
+            return Flag(self.flag_free_space, self.registered_threshold_free_space)
+        return Flag(self.flag or self.verdict, self.registered_threshold)
 
     def confidence(self, features: dict[str, float]) -> float:
-        """The calibrated probability that a returned result is right: by the free-space flag
-        when the features have the free-space checks and the calibration has that model."""
-        if self._uses_free_space(features):
-            return self.flag_free_space.probability(features)
-        return (self.flag or self.verdict).probability(features)
+        """The calibrated probability that a returned result is right (by `flag_for`)."""
+        return self.flag_for(features).model.probability(features)
 
     def registered(self, features: dict[str, float]) -> tuple[float, bool]:
-        """(confidence, registered) of a returned result, each flag against its own threshold."""
-        confidence = self.confidence(features)
-        threshold = (self.registered_threshold_free_space if self._uses_free_space(features)
-                     else self.registered_threshold)
-        return confidence, bool(confidence >= threshold)
+        """(confidence, registered) of a returned result, by the flag that judges it against its
+        own threshold."""
+        flag = self.flag_for(features)
+        confidence = flag.model.probability(features)
+        return confidence, bool(confidence >= flag.threshold)
 
     def to_dict(self) -> dict:
         return {"format": self.format, "verdict": self.verdict.to_dict(),
@@ -458,7 +537,8 @@ class Calibration:
                 "registered_threshold_free_space": self.registered_threshold_free_space,
                 "registered_threshold": self.registered_threshold, "accept_threshold": self.accept_threshold,
                 "scale_range": None if self.scale_range is None else asdict(self.scale_range),
-                "search": dict(self.search), "provenance": self.provenance}
+                "search": dict(self.search), "flags": [f.to_dict() for f in self.flags],
+                "provenance": self.provenance}
 
     @classmethod
     def from_dict(cls, data: dict, directory: Path | None = None) -> Calibration:
@@ -483,6 +563,7 @@ class Calibration:
                 registered_threshold_free_space=float(data.get("registered_threshold_free_space", 1.0)),
                 scale_range=ScaleRange(**scale_range) if scale_range else None,
                 search={k: int(v) for k, v in data.get("search", {}).items()},
+                flags=tuple(Flag.from_dict(f, directory) for f in data.get("flags", ())),
                 provenance=dict(data.get("provenance", {})),
             )
         except (KeyError, TypeError, ValueError) as exc:
