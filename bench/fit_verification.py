@@ -288,10 +288,16 @@ class FreeSpace:
             return {name: float(info[name]) for name in SEARCH_FEATURES}
         if not info.get("hypotheses"):
             return None
+        summary = info["hypotheses"]
+        chosen = summary["candidates"][summary["chosen"]]
+        if "prior_transform" not in chosen:  # runs before session 19: the returned chain's first step
+            chosen = {**chosen, "prior_transform": info["step_transforms"][0]}
+            summary = {**summary, "candidates": [chosen if i == summary["chosen"] else c
+                                                 for i, c in enumerate(summary["candidates"])]}
         src, _ = self.clouds(run["pairs"], row["id"], run["options"].get("random_rotation_deg"),
                              run["options"].get("seed", 0))
         centre = np.asarray(src, dtype=np.float64).mean(axis=0)
-        return search_evidence(info["hypotheses"], centre, float(info["scale"]["voxel_size"]))
+        return search_evidence(summary, centre, float(info["scale"]["voxel_size"]))
 
     def features(self, set_path: str, pair_id: str, transform, rotation_deg: float | None = None,
                  seed: int = 0, voxel_size: float | None = None) -> dict[str, float] | None:

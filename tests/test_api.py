@@ -545,10 +545,7 @@ def test_the_shipped_bundle_over_http_says_registered_and_how(tmp_path):
     files = {"source": ("top3.npy", (folder / "source.npy").read_bytes()),
              "target": ("bun090.npy", (folder / "target.npy").read_bytes())}
     with serving(ApiSettings(bundle=REPO_ROOT / "models" / "indoor")) as client:
-        deadline = time.monotonic() + 60
-        while client.get("/v2/health/ready").status_code != 200:
-            assert time.monotonic() < deadline, "the shipped bundle did not load"
-            time.sleep(0.2)
+        wait_ready(str(client.base_url), 60)
         body = client.post("/v1/register/files", files=files).json()
         single = client.post("/v1/register/files", files=files, data={"hypotheses": "1"}).json()
     # the verification that ranks the candidates reaches the client and prefers the right one (the
@@ -560,6 +557,11 @@ def test_the_shipped_bundle_over_http_says_registered_and_how(tmp_path):
     assert body["scale"]["strategy"].startswith("auto") and body["scale"]["voxel_size"] < 0.01
     assert relative_rotation_error(np.array(body["transform"]), truth) < 5.0
     assert single["registered"] is False and single["hypotheses"]["tried"] == 1
+    # every figure the flag read reaches the client: the search's evidence only for the default search
+    search_evidence = ("first_accepted", "chains_refined", "rival_score", "rival_screen_score", "agreeing_priors")
+    assert all(body["quality"][name] is not None for name in search_evidence)
+    assert body["quality"]["chains_refined"] >= 2 and body["quality"]["first_accepted"] == 0.0
+    assert all(single["quality"][name] is None for name in search_evidence)
 
 
 def test_a_body_that_stops_arriving_gets_408_and_the_connection_is_closed(tiny):

@@ -556,12 +556,13 @@ def test_search_evidence_counts_far_rivals_and_agreeing_priors_at_the_sources_ce
         turn = Rotation.from_euler("z", degrees, degrees=True).as_matrix()
         return make_transform(turn, centre - turn @ centre + [0.0, shift, 0.0]).tolist()
 
-    def candidate(transform, score, screen_transform=None, screen_score=None) -> dict:
+    def candidate(transform, score, screen_transform=None, screen_score=None, prior=None) -> dict:
         return {"refined": transform is not None, "transform": transform, "score": score,
-                "screen_transform": screen_transform, "screen_score": screen_score}
+                "screen_transform": screen_transform, "screen_score": screen_score,
+                "prior_transform": prior if prior is not None else screen_transform}
 
     summary = {"chosen": 0, "stopped_after_first": False, "refined": 3, "candidates": [
-        candidate(chosen.tolist(), 0.8),
+        candidate(chosen.tolist(), 0.8, prior=about_centre(7.0, 0.5)),  # the chain turned its prior 7 deg
         candidate(about_centre(5.0), 0.7, about_centre(4.0), 0.9),            # the same answer
         candidate(about_centre(0.0, 13 * voxel), 0.6, about_centre(0.0, 11 * voxel), 0.5),  # slid: a rival
         candidate(None, None, about_centre(90.0), 0.4),                       # a screened turn
@@ -570,10 +571,12 @@ def test_search_evidence_counts_far_rivals_and_agreeing_priors_at_the_sources_ce
     evidence = search_evidence(summary, centre, voxel)
     assert tuple(evidence) == SEARCH_FEATURES
     assert evidence == {"first_accepted": 0.0, "chains_refined": 3.0, "rival_score": 0.6,
-                        "rival_screen_score": 0.4, "agreeing_priors": 2.0}
-    alone = {"chosen": 0, "stopped_after_first": True, "refined": 1, "candidates": [candidate(chosen.tolist(), 0.95)]}
+                        "rival_screen_score": 0.4, "agreeing_priors": 2.0, "chain_turn_deg": pytest.approx(7.0)}
+    alone = {"chosen": 0, "stopped_after_first": True, "refined": 1,
+             "candidates": [candidate(chosen.tolist(), 0.95, prior=chosen.tolist())]}
     assert search_evidence(alone, centre, voxel) == {"first_accepted": 1.0, "chains_refined": 1.0, "rival_score": 0.0,
-                                                     "rival_screen_score": 0.0, "agreeing_priors": 0.0}
+                                                     "rival_screen_score": 0.0, "agreeing_priors": 0.0,
+                                                     "chain_turn_deg": 0.0}
 
 
 def test_search_flags_judge_default_searches_first_and_the_fit_reads_what_the_runtime_computed(tiny, tmp_path):
@@ -592,7 +595,7 @@ def test_search_flags_judge_default_searches_first_and_the_fit_reads_what_the_ru
 
     names = CHECK_FEATURES + SEARCH_FEATURES
     on_rivals = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names),
-                              (0.0,) * len(CHECK_FEATURES) + (0.0, 0.0, -3.0, -2.0, 0.5), 1.0)
+                              (0.0,) * len(CHECK_FEATURES) + (0.0, 0.0, -3.0, -2.0, 0.5, -0.1), 1.0)
     calibration = _calibration(accept_threshold=1.0, flags=(Flag(on_rivals, 0.7),))
     assert calibration.uses_search_evidence and not calibration.uses_free_space
     assert Calibration.from_dict(json.loads(json.dumps(calibration.to_dict()))) == calibration

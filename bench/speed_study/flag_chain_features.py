@@ -1,7 +1,7 @@
 """Session 19, issue 16: which evidence beside the eleven figures lifts the boosted flag, chosen on
 one validation set and confirmed on another. Variants: the eleven figures; with the search's
-evidence (SEARCH_FEATURES, as the runtime computes them); and with how far the returned chain's
-steps moved its prior too (the rotation between its first step's estimate and its result, and the
+evidence (SEARCH_FEATURES but the last, as the runtime computes them); and with how far the
+returned chain's steps moved its prior too (the rotation between its first step's estimate and its result, and the
 source centroid's shift in voxels). For each: out of fold by scene on set A (where the features were
 picked, session 18's 1300 results), fitted on A and scored on set B at A's threshold, and out of
 fold on A and B together. Validation only.
@@ -42,9 +42,10 @@ def variants(paths):
     evidence = fv.search_arrays(results, free_space)
     moves = chain_moves(results, free_space)
     viewed = np.all(np.isfinite(x), axis=1)
-    table = {"eleven figures": x, "+ search evidence": np.c_[x, evidence],
-             "+ search evidence + chain turn": np.c_[x, evidence, moves[:, :1]],
-             "+ search evidence + chain turn and shift": np.c_[x, evidence, moves]}
+    # SEARCH_FEATURES ends with the chain's turn (chain_turn_deg, the first column of moves)
+    table = {"eleven figures": x, "+ search evidence": np.c_[x, evidence[:, :-1]],
+             "+ search evidence + chain turn": np.c_[x, evidence],
+             "+ search evidence + chain turn and shift": np.c_[x, evidence, moves[:, 1:]]}
     return {k: (v[viewed], y[viewed], groups[viewed]) for k, v in table.items()}
 
 

@@ -162,6 +162,22 @@ class Quality(BaseModel):
                                                            "of source points that land where the target's sensor "
                                                            "saw empty space (null: a cloud has no viewpoint)")
     free_space_tgt: float | None = Field(None, description="the same, target points in the source's free space")
+    seen_src: float | None = Field(None, description="verification feature of the returned result: share of source "
+                                                     "points that fall where the target's sensor saw a surface at "
+                                                     "all (null: a cloud has no viewpoint)")
+    seen_tgt: float | None = Field(None, description="the same, target points in the source's view")
+    first_accepted: float | None = Field(None, description="search evidence (default searches of a calibrated "
+                                                           "bundle; else null): 1 when the first chain was "
+                                                           "accepted at once")
+    chains_refined: float | None = Field(None, description="search evidence: chains the search refined")
+    rival_score: float | None = Field(None, description="search evidence: best verdict score of a refined "
+                                                        "candidate more than 10 degrees or 12 voxels from the result")
+    rival_screen_score: float | None = Field(None, description="search evidence: best screening score of such "
+                                                               "a screened prior")
+    agreeing_priors: float | None = Field(None, description="search evidence: screened priors that agree with "
+                                                            "the result")
+    chain_turn_deg: float | None = Field(None, description="search evidence: how far the returned chain's steps "
+                                                           "turned its prior, degrees")
 
 
 class ScaleReport(BaseModel):
@@ -194,6 +210,10 @@ class CandidateReport(BaseModel):
     features: dict[str, float] | None
     transform: Matrix4 | None = Field(description="the refined estimate, when refined")
     screen_transform: Matrix4 | None = Field(description="the base head's estimate in that frame")
+    screen_score: float | None = Field(None, description="the screening model's score of that estimate (the "
+                                                         "base head's inliers without one)")
+    prior_transform: Matrix4 | None = Field(None, description="what the refined chain started from: its base "
+                                                              "step's estimate")
 
 
 class HypothesesReport(BaseModel):

@@ -104,6 +104,8 @@ class Candidate:
             "refined": self.chain is not None, "num_inliers": self.num_inliers,
             "score": self.score, "features": self.features,
             "transform": None if self.chain is None else self.chain.transform.tolist(),
+            # what the refined chain started from: its base step's estimate
+            "prior_transform": None if self.chain is None else self.chain.steps[0].transform.tolist(),
             "screen_transform": None if self.screen_transform is None else self.screen_transform.tolist(),
             "screen_features": self.screen_features, "screen_score": self.screen_score,
         }

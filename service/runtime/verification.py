@@ -43,9 +43,11 @@ FEATURE_NAMES = CHECK_FEATURES + FREE_SPACE_FEATURES
 # What the hypothesis search itself says of the result it returns (search_evidence): whether the
 # first chain was accepted at once, how many chains were refined, the best verdict score of a
 # refined rival and the best screening score of a screened prior that lie far from the result,
-# and how many screened priors agree with it. A symmetric flip that passes every check of its
-# own geometry often has a strong rival or few agreeing priors.
-SEARCH_FEATURES = ("first_accepted", "chains_refined", "rival_score", "rival_screen_score", "agreeing_priors")
+# how many screened priors agree with it, and how far the returned chain's steps turned its
+# prior. A symmetric flip that passes every check of its own geometry often has a strong rival
+# or few agreeing priors (docs/RESULTS.md, "Issue 16: the search's own evidence").
+SEARCH_FEATURES = ("first_accepted", "chains_refined", "rival_score", "rival_screen_score", "agreeing_priors",
+                   "chain_turn_deg")
 # A candidate is a rival of the result when it is turned more than SEARCH_FAR_DEG from it or moves
 # the source's centroid more than SEARCH_FAR_VOXELS voxels (0.3 m at the reference 2.5 cm) away
 SEARCH_FAR_DEG = 10.0
@@ -289,22 +291,29 @@ class ScaleRange:
     high: float
 
 
+def _turn_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The rotation between transforms a, b (4, 4), degrees."""
+    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, cosine))))
+
+
 def _far_apart(a: np.ndarray, b: np.ndarray, centre: np.ndarray, far_distance: float) -> bool:
     """Whether transforms a, b (4, 4, data units) differ by more than SEARCH_FAR_DEG of rotation
     or move `centre` (3,) more than far_distance (data units) apart."""
-    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    if math.degrees(math.acos(min(1.0, max(-1.0, cosine)))) > SEARCH_FAR_DEG:
+    if _turn_deg(a, b) > SEARCH_FAR_DEG:
         return True
     return float(np.linalg.norm((a[:3, :3] - b[:3, :3]) @ centre + a[:3, 3] - b[:3, 3])) > far_distance
 
 
 def search_evidence(summary: dict, centre: np.ndarray, voxel_size: float) -> dict[str, float]:
     """SEARCH_FEATURES of the result a hypothesis search returned, from its summary
-    (HypothesisSearch.summary(): the candidates' transforms in data units), the source's centroid
+    (HypothesisSearch.summary(): the candidates' transforms in data units, the returned one's
+    `prior_transform` among them), the source's centroid
     `centre` (3,) and the voxel it was registered at (data units). The runtime and the fitting
     of the flag both compute them here, from the same summary."""
     candidates = summary["candidates"]
     chosen = np.asarray(candidates[summary["chosen"]]["transform"], dtype=np.float64)
+    prior = np.asarray(candidates[summary["chosen"]]["prior_transform"], dtype=np.float64)
     centre = np.asarray(centre, dtype=np.float64)
     far_distance = SEARCH_FAR_VOXELS * float(voxel_size)
 
@@ -318,7 +327,8 @@ def search_evidence(summary: dict, centre: np.ndarray, voxel_size: float) -> dic
     return {"first_accepted": float(summary["stopped_after_first"]), "chains_refined": float(summary["refined"]),
             "rival_score": float(max(rival_scores, default=0.0)),
             "rival_screen_score": float(max(rival_screens, default=0.0)),
-            "agreeing_priors": float(sum(not far(c["screen_transform"]) for c in screened))}
+            "agreeing_priors": float(sum(not far(c["screen_transform"]) for c in screened)),
+            "chain_turn_deg": _turn_deg(prior, chosen)}
 
 
 KNOWN_FEATURES = FEATURE_NAMES + SEARCH_FEATURES
