@@ -680,42 +680,78 @@ def search_arrays(results: list[tuple[dict, dict]], free_space: FreeSpace) -> np
     return np.array(rows, dtype=float).reshape(-1, len(SEARCH_FEATURES))
 
 
-def fit_flag_search(args) -> None:
-    """Adds the flags over the search's evidence (SEARCH_FEATURES) to a calibration, tried
-    before its other flags: gradient-boosted trees (BOOSTED_FLAG) over the eleven figures and the
-    evidence where both clouds have a viewpoint, and over the seven checks and the evidence where
-    they do not (fitted on every result, the free-space checks left out); each one's threshold
-    from probabilities out of fold by scene. The runs must be of the calibrated search."""
-    import dataclasses
-
-    calibration = Calibration.load(Path(args.calibration))
-    results = returned_results(args.runs)
+def _search_rows(paths: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """flag_arrays of these runs' returned results, and their (R, 6) search evidence; refuses runs
+    of another search than the calibrated one."""
+    results = returned_results(paths)
     figures, right, groups = flag_arrays(results)
     evidence = search_arrays(results, FreeSpace(None))
     if not np.all(np.isfinite(evidence)):
         raise SystemExit("these runs include searches other than the calibrated one "
                          f"(an --option among {SEARCH_OPTIONS}); fit on runs of the default search")
+    return figures, evidence, right, groups
+
+
+def _precision_recall(confidences: np.ndarray, right: np.ndarray, threshold: float) -> tuple[float, float]:
+    chosen = confidences >= threshold
+    return (float(right[chosen].mean()) if chosen.any() else float("nan"),
+            float(chosen[right].mean()) if right.any() else float("nan"))
+
+
+def fit_flag_search(args) -> None:
+    """Adds the flags over the search's evidence (SEARCH_FEATURES) to a calibration, tried
+    before its other flags: gradient-boosted trees (BOOSTED_FLAG) over the eleven figures and the
+    evidence, which judge results where both clouds have a viewpoint, and over the seven checks
+    and the evidence, which judge the others (fitted on every result, the free-space checks left
+    out). Each one's threshold from probabilities out of fold by scene; with --check-runs
+    (validation runs not fitted on, e.g. with turned sources), the higher of that and the
+    threshold that the results each flag would judge there need, so that both reach the target
+    precision. The runs must be of the calibrated search."""
+    import dataclasses
+
+    calibration = Calibration.load(Path(args.calibration))
+    figures, evidence, right, groups = _search_rows(args.runs)
+    check = _search_rows(args.check_runs) if args.check_runs else None
     out = Path(args.out)
     flags, records = [], []
+    def columns(figures: np.ndarray, evidence: np.ndarray, needs_views: bool) -> np.ndarray:
+        return np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
+
     for file, names, needs_views in SEARCH_FLAGS:
-        columns = np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
-        rows = np.all(np.isfinite(columns), axis=1)
-        features, labels, scenes = columns[rows], right[rows], groups[rows]
+        fitted = columns(figures, evidence, needs_views)
+        rows = np.all(np.isfinite(fitted), axis=1)
+        features, labels, scenes = fitted[rows], right[rows], groups[rows]
         held_out = boosted_out_of_fold(features, labels, scenes)
         threshold = registered_threshold(held_out, labels)
-        chosen = held_out >= threshold
-        precision = float(labels[chosen].mean()) if chosen.any() else float("nan")
-        recall = float(chosen[labels].mean())
+        model = boosted_flag(features, labels)
+        record = {"file": file, "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}", "features": list(names),
+                  "fitted_on": sorted({g.split("|")[0] for g in scenes}), "rows": int(len(labels)),
+                  "date": time.strftime("%Y-%m-%d"),
+                  "threshold_rule": "gap-middle, on probabilities out of fold by scene (10 folds)",
+                  "threshold_out_of_fold": threshold}
+        judged = None
+        if check is not None:
+            check_figures, check_evidence, check_right, check_groups = check
+            judged = np.all(np.isfinite(check_figures), axis=1) == needs_views  # what this flag judges there
+        if judged is not None and judged.any():
+            check_confidences = model.predict_proba(columns(check_figures, check_evidence, needs_views)[judged])[:, 1]
+            check_threshold = registered_threshold(check_confidences, check_right[judged])
+            threshold = max(threshold, check_threshold)
+            check_precision, check_recall = _precision_recall(check_confidences, check_right[judged], threshold)
+            record.update({"threshold_rule": record["threshold_rule"] + "; raised to the checked runs' where higher",
+                           "checked_on": sorted({g.split("|")[0] for g in check_groups[judged]}),
+                           "check_rows": int(judged.sum()), "threshold_check": check_threshold,
+                           "check_precision": check_precision, "check_recall": check_recall})
+        precision, recall = _precision_recall(held_out, labels, threshold)
         print(f"{file}: {len(labels)} results over {len(names)} features, {labels.mean():.1%} right; threshold "
-              f"{threshold:.4f}: out of fold by scene precision {precision:.4f}, recall {recall:.4f}", flush=True)
-        trees, difference = write_trees(boosted_flag(features, labels), features, names, out.parent / file)
+              f"{threshold:.4f}: out of fold by scene precision {precision:.4f}, recall {recall:.4f}"
+              + (f"; checked on {record['check_rows']}: precision {record['check_precision']:.4f}, recall "
+                 f"{record['check_recall']:.4f} (its own threshold {record['threshold_check']:.4f})"
+                 if "check_rows" in record else ""), flush=True)
+        trees, difference = write_trees(model, features, names, out.parent / file)
         flags.append(Flag(trees, threshold))
-        records.append({"file": file, "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}",
-                        "features": list(names), "fitted_on": sorted({g.split("|")[0] for g in scenes}),
-                        "rows": int(len(labels)), "date": time.strftime("%Y-%m-%d"),
-                        "threshold_rule": "gap-middle, on probabilities out of fold by scene (10 folds)",
-                        "registered_precision": precision, "registered_recall": recall,
-                        "onnx_max_difference": difference})
+        records.append({**record, "threshold": threshold, "registered_precision": precision,
+                        "registered_recall": recall, "onnx_max_difference": difference})
     result = dataclasses.replace(calibration, flags=tuple(flags),
                                  provenance={**calibration.provenance, "flags": records})
     write_atomically(out, (json.dumps(result.to_dict(), indent=1) + "\n").encode())
@@ -929,6 +965,8 @@ def main() -> None:
     p = sub.add_parser("fit-flag-search", help="add the flags over the search's evidence too (boosted trees, ONNX)")
     p.add_argument("--calibration", required=True)
     p.add_argument("--runs", nargs="+", required=True, help="amr eval --out runs of the shipped search on validation pairs")
+    p.add_argument("--check-runs", nargs="*", default=[],
+                   help="validation runs not fitted on (e.g. turned sources) whose results must reach the precision too")
     p.add_argument("--out", required=True, help="the calibration written; the flags' graphs go beside it")
     p.set_defaults(func=fit_flag_search)
     p = sub.add_parser("fit-screen", help="refit the screens on records with runners-up; set alternatives, refine_top")

@@ -451,6 +451,7 @@ def _eval_runs(tmp_path, rng, names: tuple[str, ...], right, options: dict | Non
             rows.append({"id": f"val-s9-{i % 40:04d}_00_{part:02d}", "transform": np.eye(4).tolist(), "rre_deg": 0.0,
                          "info": features,
                          "success": {"3dmatch_rmse": bool(right(features)) ^ bool(rng.uniform() < 0.005)}})
+        tmp_path.mkdir(parents=True, exist_ok=True)
         path = tmp_path / f"run_{part}.json"
         path.write_text(json.dumps({"pairs": f"set{part}", "summary": {"primary": "3dmatch_rmse"},
                                     "options": options or {"extra": {}}, "rows": rows}))
@@ -640,10 +641,14 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     def right(features):
         return features["inlier_ratio"] > 0.3 and features["rival_score"] < 0.5
 
-    runs = _eval_runs(tmp_path, rng, FEATURE_NAMES + SEARCH_FEATURES, right)
+    runs = _eval_runs(tmp_path / "fit", rng, FEATURE_NAMES + SEARCH_FEATURES, right)
+    # checked on runs not fitted on whose results without a viewpoint are right less often
+    checked = _eval_runs(tmp_path / "check", rng, CHECK_FEATURES + SEARCH_FEATURES,
+                         lambda f: right(f) and f["residual"] < 0.7)
     bundle = _calibrated_bundle(tiny, tmp_path / "searched", _calibration())
     calibration_path = str(bundle / "calibration.json")
-    fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, out=calibration_path))
+    fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, check_runs=checked,
+                                          out=calibration_path))
     fv.install(argparse.Namespace(bundle=str(bundle)))
     calibration = Runtime.load(bundle).calibration
     assert calibration.files == tuple(file for file, _, _ in fv.SEARCH_FLAGS)
@@ -660,8 +665,15 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     assert calibration.flag_for(unviewed) is without
     plain = {name: good[name] for name in CHECK_FEATURES}
     assert calibration.confidence(plain) == calibration.verdict.probability(plain)
-    assert calibration.provenance["flags"][0]["rows"] == 1200
+    with_views_record, without_record = calibration.provenance["flags"]
+    assert with_views_record["rows"] == without_record["rows"] == 1200
+    assert "check_rows" not in with_views_record or with_views_record["check_rows"] == 0
+    # the flag without viewpoints judges the checked results: its threshold is raised to theirs
+    assert without_record["check_rows"] == 1200 and without_record["check_precision"] >= fv.TARGET_PRECISION
+    assert without.threshold == without_record["threshold_check"] > without_record["threshold_out_of_fold"]
 
-    other = _eval_runs(tmp_path, rng, FEATURE_NAMES, right=lambda f: True, options={"extra": {"hypotheses": "1"}})
+    other = _eval_runs(tmp_path / "other", rng, FEATURE_NAMES, right=lambda f: True,
+                       options={"extra": {"hypotheses": "1"}})
     with pytest.raises(SystemExit, match="other than the calibrated one"):
-        fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=other, out=str(tmp_path / "x.json")))
+        fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=other, check_runs=[],
+                                              out=str(tmp_path / "x.json")))
