@@ -73,6 +73,11 @@ BOOSTED_FLAG_FILE = "flag_free_space.onnx"
 # viewpoint, and where they do not (free-space checks left out)
 SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES, True),
                 ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES, False))
+# The flags over the search's evidence hold their precision with this confidence on validation
+# (registered_threshold's z: one-sided 95%), since a threshold that reaches 98% on the validation
+# rows alone comes in under it on new scenes about half the time (session 19: 98.0% out of fold,
+# 97.3% on the xl test pairs)
+SEARCH_FLAG_Z = 1.645
 # `amr eval --option` names that make a search other than the calibrated one
 SEARCH_OPTIONS = ("hypotheses", "alternatives", "exhaustive", "init")
 
@@ -315,18 +320,39 @@ class FreeSpace:
         return encoded_free_space(src, tgt, transform_to_model_units(np.asarray(transform), src.frame, tgt.frame))
 
 
-def registered_threshold(confidences: np.ndarray, right: np.ndarray) -> float:
+def precision_lower_bound(right: int, called: int, z: float) -> float:
+    """The Wilson score lower bound of a precision of right / called at z standard errors
+    (z = 0: the precision itself)."""
+    if called == 0:
+        return 0.0
+    p = right / called
+    if z == 0.0:
+        return p
+    centre = p + z * z / (2 * called)
+    spread = z * np.sqrt(p * (1 - p) / called + z * z / (4 * called * called))
+    return float((centre - spread) / (1 + z * z / called))
+
+
+def registered_threshold(confidences: np.ndarray, right: np.ndarray, z: float = 0.0) -> float:
     """The confidence threshold for `registered`: the lowest one at which the results called
     registered are right at least TARGET_PRECISION of the time, and stay so at every higher
-    threshold; then moved to the middle (in log-odds) of the gap below the lowest right result at
-    or above it, whose lower edge is the highest wrong result under that right one. No wrong row
-    lies inside the gap, so the move keeps the precision and the recall on these rows, and it
-    keeps a margin from the lower edge, where unseen wrong results start to pass: with
-    well-separated classes (outdoor sweeps) the lowest threshold sat just above the worst wrong
-    validation result."""
+    threshold (with z > 0: the lowest one at which the precision's Wilson lower bound at z
+    standard errors reaches TARGET_PRECISION, so that the precision holds with that confidence
+    and not only on these rows; the bound already discounts a wrong result among the first few,
+    which the rule at z = 0 stops at); then moved to the middle (in log-odds) of the gap below the
+    lowest right result at or above it, whose lower edge is the highest wrong result under that
+    right one. No wrong row lies inside the gap, so the move keeps the precision and the recall
+    on these rows, and it keeps a margin from the lower edge, where unseen wrong results start
+    to pass: with well-separated classes (outdoor sweeps) the lowest threshold sat just above the
+    worst wrong validation result."""
     threshold = 1.0
     for t in np.sort(np.unique(confidences))[::-1]:
-        if right[confidences >= t].mean() < TARGET_PRECISION:
+        called = confidences >= t
+        if z > 0.0:
+            if precision_lower_bound(int(right[called].sum()), int(called.sum()), z) >= TARGET_PRECISION:
+                threshold = float(t)
+            continue
+        if right[called].mean() < TARGET_PRECISION:
             break
         threshold = float(t)
     kept_right = confidences[right & (confidences >= threshold)]
@@ -703,10 +729,11 @@ def fit_flag_search(args) -> None:
     before its other flags: gradient-boosted trees (BOOSTED_FLAG) over the eleven figures and the
     evidence, which judge results where both clouds have a viewpoint, and over the seven checks
     and the evidence, which judge the others (fitted on every result, the free-space checks left
-    out). Each one's threshold from probabilities out of fold by scene; with --check-runs
-    (validation runs not fitted on, e.g. with turned sources), the higher of that and the
-    threshold that the results each flag would judge there need, so that both reach the target
-    precision. The runs must be of the calibrated search."""
+    out). Each one's threshold from probabilities out of fold by scene, where the precision's
+    lower bound (SEARCH_FLAG_Z) must reach the target; with --check-runs (validation runs not
+    fitted on, e.g. with turned sources), the higher of that and the threshold at which the
+    results each flag would judge there reach the target precision. The runs must be of the
+    calibrated search."""
     import dataclasses
 
     calibration = Calibration.load(Path(args.calibration))
@@ -722,12 +749,13 @@ def fit_flag_search(args) -> None:
         rows = np.all(np.isfinite(fitted), axis=1)
         features, labels, scenes = fitted[rows], right[rows], groups[rows]
         held_out = boosted_out_of_fold(features, labels, scenes)
-        threshold = registered_threshold(held_out, labels)
+        threshold = registered_threshold(held_out, labels, SEARCH_FLAG_Z)
         model = boosted_flag(features, labels)
         record = {"file": file, "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}", "features": list(names),
                   "fitted_on": sorted({g.split("|")[0] for g in scenes}), "rows": int(len(labels)),
                   "date": time.strftime("%Y-%m-%d"),
-                  "threshold_rule": "gap-middle, on probabilities out of fold by scene (10 folds)",
+                  "threshold_rule": f"gap-middle, precision's Wilson lower bound at z = {SEARCH_FLAG_Z} >= "
+                                    f"{TARGET_PRECISION}, on probabilities out of fold by scene (10 folds)",
                   "threshold_out_of_fold": threshold}
         judged = None
         if check is not None:
@@ -735,10 +763,12 @@ def fit_flag_search(args) -> None:
             judged = np.all(np.isfinite(check_figures), axis=1) == needs_views  # what this flag judges there
         if judged is not None and judged.any():
             check_confidences = model.predict_proba(columns(check_figures, check_evidence, needs_views)[judged])[:, 1]
+            # at the precision itself: a few hundred rows cannot show 98% at 95% confidence
             check_threshold = registered_threshold(check_confidences, check_right[judged])
             threshold = max(threshold, check_threshold)
             check_precision, check_recall = _precision_recall(check_confidences, check_right[judged], threshold)
-            record.update({"threshold_rule": record["threshold_rule"] + "; raised to the checked runs' where higher",
+            record.update({"threshold_rule": record["threshold_rule"] + "; raised to where the checked runs' "
+                                                                 "results reach the precision, where higher",
                            "checked_on": sorted({g.split("|")[0] for g in check_groups[judged]}),
                            "check_rows": int(judged.sum()), "threshold_check": check_threshold,
                            "check_precision": check_precision, "check_recall": check_recall})

@@ -440,9 +440,10 @@ def test_the_replay_makes_only_the_candidates_the_policy_would_make():
     assert fv.search_policy(dataclasses.replace(calibration, search={"alternatives": 2}))[3] == 2
 
 
-def _eval_runs(tmp_path, rng, names: tuple[str, ...], right, options: dict | None = None) -> list[str]:
+def _eval_runs(tmp_path, rng, names: tuple[str, ...], right, options: dict | None = None,
+               flipped: float = 0.005) -> list[str]:
     """Two `amr eval --out` runs of 600 results each over uniform features `names`, 40 scenes,
-    labelled by right(features) with one label in 200 flipped."""
+    labelled by right(features) with a share `flipped` of the labels flipped."""
     runs = []
     for part in range(2):
         rows = []
@@ -450,7 +451,7 @@ def _eval_runs(tmp_path, rng, names: tuple[str, ...], right, options: dict | Non
             features = {name: float(rng.uniform(0.0, 1.0)) for name in names}
             rows.append({"id": f"val-s9-{i % 40:04d}_00_{part:02d}", "transform": np.eye(4).tolist(), "rre_deg": 0.0,
                          "info": features,
-                         "success": {"3dmatch_rmse": bool(right(features)) ^ bool(rng.uniform() < 0.005)}})
+                         "success": {"3dmatch_rmse": bool(right(features)) ^ bool(rng.uniform() < flipped)}})
         tmp_path.mkdir(parents=True, exist_ok=True)
         path = tmp_path / f"run_{part}.json"
         path.write_text(json.dumps({"pairs": f"set{part}", "summary": {"primary": "3dmatch_rmse"},
@@ -641,10 +642,10 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     def right(features):
         return features["inlier_ratio"] > 0.3 and features["rival_score"] < 0.5
 
-    runs = _eval_runs(tmp_path / "fit", rng, FEATURE_NAMES + SEARCH_FEATURES, right)
-    # checked on runs not fitted on whose results without a viewpoint are right less often
-    checked = _eval_runs(tmp_path / "check", rng, CHECK_FEATURES + SEARCH_FEATURES,
-                         lambda f: right(f) and f["residual"] < 0.7)
+    # one label in 1000 flipped: 98% precision at 95% confidence is within the trees' reach
+    runs = _eval_runs(tmp_path / "fit", rng, FEATURE_NAMES + SEARCH_FEATURES, right, flipped=0.001)
+    # checked on runs not fitted on, of results without a viewpoint (the ones that flag judges)
+    checked = _eval_runs(tmp_path / "check", rng, CHECK_FEATURES + SEARCH_FEATURES, right, flipped=0.0)
     bundle = _calibrated_bundle(tiny, tmp_path / "searched", _calibration())
     calibration_path = str(bundle / "calibration.json")
     fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, check_runs=checked,
@@ -668,9 +669,16 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     with_views_record, without_record = calibration.provenance["flags"]
     assert with_views_record["rows"] == without_record["rows"] == 1200
     assert "check_rows" not in with_views_record or with_views_record["check_rows"] == 0
-    # the flag without viewpoints judges the checked results: its threshold is raised to theirs
+    # the flag without viewpoints judges the checked results: its threshold is raised to theirs where higher
     assert without_record["check_rows"] == 1200 and without_record["check_precision"] >= fv.TARGET_PRECISION
-    assert without.threshold == without_record["threshold_check"] > without_record["threshold_out_of_fold"]
+    assert without.threshold == max(without_record["threshold_check"], without_record["threshold_out_of_fold"])
+    # where no threshold reaches the precision on the checked results, that flag registers nothing
+    hopeless = _eval_runs(tmp_path / "hopeless", rng, CHECK_FEATURES + SEARCH_FEATURES, lambda f: False, flipped=0.0)
+    fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, check_runs=hopeless,
+                                          out=str(tmp_path / "hopeless" / "calibration.json")))
+    refused = Calibration.load(tmp_path / "hopeless" / "calibration.json")
+    assert refused.flags[1].threshold == 1.0 and refused.registered(unviewed)[1] is False
+    assert refused.flags[0].threshold == with_views.threshold  # the checked runs had nothing for it
 
     other = _eval_runs(tmp_path / "other", rng, FEATURE_NAMES, right=lambda f: True,
                        options={"extra": {"hypotheses": "1"}})
