@@ -45,8 +45,19 @@ def _merge(paths: list[Path]) -> dict[tuple, dict]:
     return groups
 
 
-def _reflag(rows: list[dict], calibration) -> None:
-    for row in rows:
+def _reflag(group: dict, calibration) -> None:
+    """Recomputes each row's confidence and registered with `calibration`, from its recorded
+    figures and, for the flags that read it, the search's evidence (fit_verification computes it
+    as the runtime does)."""
+    evidence = None
+    if calibration is not None and calibration.uses_search_evidence:
+        import sys
+
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from fit_verification import FreeSpace
+
+        evidence = FreeSpace(None)
+    for row in group["rows"]:
         info = row.get("info") or {}
         search = info.get("hypotheses")
         if calibration is None or not search:
@@ -54,6 +65,8 @@ def _reflag(rows: list[dict], calibration) -> None:
         features = dict(search["candidates"][search["chosen"]]["features"])
         # the free-space checks of the result, where the run's runtime computed them (its quality)
         features.update({k: info[k] for k in FREE_SPACE_FEATURES if info.get(k) is not None})
+        if evidence is not None:
+            features.update(evidence.search_evidence(group["run"], row) or {})
         info["confidence"], info["registered"] = calibration.registered(features)
 
 
@@ -144,7 +157,7 @@ def main() -> None:
     calibration = None if args.recorded else Calibration.load(args.calibration)
     groups = _merge(args.runs)
     for group in groups.values():
-        _reflag(group["rows"], calibration)
+        _reflag(group, calibration)
     confidences, outcomes = [], []
     for group in groups.values():
         run = group["run"]

@@ -308,13 +308,16 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
             views = "where both clouds have a viewpoint" if "free_space_src" in flag.model.features else "where they do not"
             parts.append(f"{views}, over {len(flag.model.features)} figures"
                          + (f" (`{flag.model.file}`)" if isinstance(flag.model, TreeEnsembleModel) else "")
-                         + f", `registered` = confidence >= {flag.threshold:.3f}, fitted {record.get('date', '?')} on"
+                         + f", `registered` = confidence >= {flag.threshold:.3f}"
+                         + (" (98% precision with 95% confidence)" if "Wilson" in record.get("threshold_rule", "") else "")
+                         + f", fitted {record.get('date', '?')} on"
                          f" {record.get('rows', '?')} returned validation results (out of fold by scene: precision"
                          f" {record.get('registered_precision', float('nan')):.3f}, recall"
                          f" {record.get('registered_recall', float('nan')):.3f})")
         lines.append("- The search's own evidence (whether the first chain was accepted, the chains refined, the best"
                      " verdict and screening scores of candidates more than 10 deg or 12 voxels from the result, the"
-                     " screened priors that agree with it) joins the figures above in the flags that judge a result"
+                     " screened priors that agree with it, how far the returned chain turned its prior) joins the"
+                     " figures above in the flags that judge a result"
                      " of the default search (its hypotheses and runners-up as above, from the base's prior): "
                      + "; ".join(parts) + ". A single chain (`hypotheses=1`), another search or a caller's `init`"
                      " keeps the flags above.")
