@@ -77,7 +77,11 @@ def test_metres_and_millimetres_give_the_same_transform_with_no_options(runtime)
     assert relative_rotation_error(metres.transform, millimetres.transform) < 1e-3
     assert np.allclose(metres.transform[:3, 3] * 1000.0, millimetres.transform[:3, 3], atol=1e-3)
     assert relative_rotation_error(metres.transform, truth) < 3.0
-    assert metres.registered and metres.confidence >= runtime.calibration.registered_threshold
+    # the default search's flags judge both, from evidence measured in voxels: the same verdict in either unit
+    flag = runtime.calibration.flag_for(metres.quality)
+    assert flag in runtime.calibration.flags and runtime.calibration.flag_for(millimetres.quality) == flag
+    assert metres.registered and metres.confidence >= flag.threshold
+    assert millimetres.registered and millimetres.confidence == pytest.approx(metres.confidence, abs=1e-3)
 
 
 def test_the_bunny_registers_without_any_option(runtime):
@@ -194,10 +198,19 @@ def test_the_verdict_reaches_the_cli_json_and_the_batch_summary(tmp_path):
     assert records["a_bun045.npy->b_bun000.npy"]["registered"] is True
     again = run_batch(scans, tmp_path / "batch2.jsonl", pairs=pairs)
     assert again.done == 2 and again.registered + again.not_registered == 2
-    record = [json.loads(line) for line in (tmp_path / "batch2.jsonl").read_text().splitlines()
-              if json.loads(line)["id"] == "c_top3.npy->d_bun090.npy"][0]
+    records = [json.loads(line) for line in (tmp_path / "batch2.jsonl").read_text().splitlines()]
+    record = [r for r in records if r["id"] == "c_top3.npy->d_bun090.npy"][0]
     assert record["hypotheses"]["chosen"] != 0
     assert relative_rotation_error(np.array(record["transform"]), truth) < 5.0
+    # the report's threshold line is that of the flag that judged the default searches' results
+    from amr.batch.report import registered_threshold
+    from amr.runtime.verification import Calibration
+
+    calibration = Calibration.load(DEFAULT_BUNDLE / "calibration.json")
+    judged = {calibration.flag_for({k: v for k, v in r["quality"].items() if v is not None}) for r in records}
+    assert judged <= set(calibration.flags)
+    line = registered_threshold(DEFAULT_BUNDLE, records)
+    assert line == (judged.pop().threshold if len(judged) == 1 else None)
 
 
 def test_the_shipped_pairs_overlap_and_early_stop_are_pinned(runtime):

@@ -109,8 +109,10 @@ def display_cloud(scans: Sequence[Path], poses: Sequence[np.ndarray | None], vox
 
 
 def registered_threshold(bundle: Path | str | None, records: Iterable[dict]) -> float | None:
-    """The bundle's registered threshold when the results are that bundle's (same model name and
-    version, every verdict on the right side of it); else None (no line is drawn)."""
+    """The registered threshold of the bundle's flag that judged the results, when they are that
+    bundle's (same model name and version), one flag judged them all (the calibration has one per
+    kind of result: with or without viewpoints, default search or not) and every verdict is on the
+    right side of it; else None (no line is drawn)."""
     from ..runtime.bundle import DEFAULT_BUNDLE, load_manifest
     from ..runtime.runtime import load_calibration
 
@@ -122,7 +124,7 @@ def registered_threshold(bundle: Path | str | None, records: Iterable[dict]) -> 
         return None
     if calibration is None:
         return None
-    threshold = float(calibration.registered_threshold)
+    thresholds = set()
     for record in records:
         if "error" in record:
             continue
@@ -130,9 +132,16 @@ def registered_threshold(bundle: Path | str | None, records: Iterable[dict]) -> 
         if model and (model.get("name"), model.get("version")) != (manifest.name, manifest.version):
             return None
         confidence, registered = record.get("confidence"), record.get("registered")
-        if confidence is not None and registered is not None and (confidence >= threshold) != registered:
+        if confidence is None or registered is None:
+            continue
+        features = {name: value for name, value in (record.get("quality") or {}).items() if value is not None}
+        threshold = float(calibration.flag_for(features).threshold)
+        if (confidence >= threshold) != registered:
             return None
-    return threshold
+        thresholds.add(threshold)
+    if not thresholds:
+        return float(calibration.registered_threshold)
+    return thresholds.pop() if len(thresholds) == 1 else None
 
 
 def _scan_order(names: Sequence[str]):
