@@ -796,16 +796,13 @@ def fit_flag_boosted(args) -> None:
     (skl2onnx; onnxruntime runs it) beside --out, and must give sklearn's probabilities."""
     import dataclasses
 
-
     calibration = Calibration.load(Path(args.calibration))
     features, right, groups = eval_rows(args.runs)
     viewed = np.all(np.isfinite(features), axis=1)
     features, right, groups = features[viewed], right[viewed], groups[viewed]
     held_out = boosted_out_of_fold(features, right, groups)
     threshold = registered_threshold(held_out, right)
-    chosen = held_out >= threshold
-    precision = float(right[chosen].mean()) if chosen.any() else float("nan")
-    recall = float(chosen[right].mean())
+    precision, recall = _precision_recall(held_out, right, threshold)
     print(f"{len(right)} returned results with both viewpoints ({(~viewed).sum()} without, left to the plain flag), "
           f"{right.mean():.1%} right; threshold {threshold:.4f}: out of fold by scene precision {precision:.4f}, "
           f"recall {recall:.4f}")

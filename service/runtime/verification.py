@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from amr.errors import BundleError
+from amr.geometry.metrics import relative_rotation_error
 from amr.geometry.normals import pca_normals
 
 from .chain import ChainResult, EncodedCloud, StepResult
@@ -291,16 +292,10 @@ class ScaleRange:
     high: float
 
 
-def _turn_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """The rotation between transforms a, b (4, 4), degrees."""
-    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return math.degrees(math.acos(min(1.0, max(-1.0, cosine))))
-
-
 def _far_apart(a: np.ndarray, b: np.ndarray, centre: np.ndarray, far_distance: float) -> bool:
     """Whether transforms a, b (4, 4, data units) differ by more than SEARCH_FAR_DEG of rotation
     or move `centre` (3,) more than far_distance (data units) apart."""
-    if _turn_deg(a, b) > SEARCH_FAR_DEG:
+    if relative_rotation_error(a, b) > SEARCH_FAR_DEG:
         return True
     return float(np.linalg.norm((a[:3, :3] - b[:3, :3]) @ centre + a[:3, 3] - b[:3, 3])) > far_distance
 
@@ -328,7 +323,7 @@ def search_evidence(summary: dict, centre: np.ndarray, voxel_size: float) -> dic
             "rival_score": float(max(rival_scores, default=0.0)),
             "rival_screen_score": float(max(rival_screens, default=0.0)),
             "agreeing_priors": float(sum(not far(c["screen_transform"]) for c in screened)),
-            "chain_turn_deg": _turn_deg(prior, chosen)}
+            "chain_turn_deg": relative_rotation_error(chosen, prior)}
 
 
 KNOWN_FEATURES = FEATURE_NAMES + SEARCH_FEATURES
