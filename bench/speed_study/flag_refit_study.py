@@ -1,0 +1,66 @@
+"""Session 20, issue 16: the search flags refitted on 4500 validation results, and whether trees
+larger than session 18's settings (BOOSTED_FLAG) pay once there are three times the rows. For
+each setting and each of the two search flags (with viewpoints: the eleven figures + the
+evidence; without: the seven checks + the evidence, on every result): out of fold by scene on
+all the runs, at the shipped threshold rule (Wilson lower bound at SEARCH_FLAG_Z >= 98%); and
+fitted on --a, scored on --b at --a's out-of-fold threshold (how a threshold carries to scenes
+drawn later). Validation only.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/flag_refit_study.py \
+        --a runs/s18/val_eval/*.json runs/s19/val_eval/data_synth_val_lo_xl2_*.json \
+        --b runs/s19/next/data_synth_val_lo_xl3_*.json
+"""
+import argparse
+import sys
+
+import numpy as np
+from sklearn.ensemble import HistGradientBoostingClassifier
+from sklearn.model_selection import GroupKFold
+
+sys.path.insert(0, "bench")
+import fit_verification as fv  # noqa: E402
+
+SETTINGS = {
+    "shipped (depth 2, 150)": fv.BOOSTED_FLAG,
+    "depth 2, 300": {**fv.BOOSTED_FLAG, "max_iter": 300},
+    "depth 3, 150": {**fv.BOOSTED_FLAG, "max_depth": 3},
+    "depth 3, 300": {**fv.BOOSTED_FLAG, "max_depth": 3, "max_iter": 300},
+    "depth 4, 300, leaf 40": {**fv.BOOSTED_FLAG, "max_depth": 4, "max_iter": 300, "min_samples_leaf": 40},
+}
+
+
+def flag_sets(paths):
+    figures, evidence, right, groups = fv._search_rows(paths)
+    viewed = np.all(np.isfinite(figures), axis=1)
+    with_views = (np.c_[figures, evidence][viewed], right[viewed], groups[viewed])
+    without = (np.c_[figures[:, :len(fv.CHECK_FEATURES)], evidence], right, groups)
+    return {"with viewpoints": with_views, "without": without}
+
+
+def out_of_fold(setting, x, y, g, folds=10):
+    held = np.zeros(len(y))
+    for train, test in GroupKFold(folds).split(x, y, g):
+        held[test] = HistGradientBoostingClassifier(**setting).fit(x[train], y[train]).predict_proba(x[test])[:, 1]
+    return held
+
+
+parser = argparse.ArgumentParser()
+parser.add_argument("--a", nargs="+", required=True)
+parser.add_argument("--b", nargs="+", required=True)
+args = parser.parse_args()
+set_a, set_b = flag_sets(args.a), flag_sets(args.b)
+for flag in set_a:
+    (xa, ya, ga), (xb, yb, gb) = set_a[flag], set_b[flag]
+    x, y, g = np.r_[xa, xb], np.r_[ya, yb], np.r_[ga, gb]
+    print(f"{flag}: A {len(ya)} results, B {len(yb)}, {y.mean():.1%} right", flush=True)
+    for name, setting in SETTINGS.items():
+        held = out_of_fold(setting, x, y, g)
+        threshold = fv.registered_threshold(held, y, fv.SEARCH_FLAG_Z)
+        precision, recall = fv._precision_recall(held, y, threshold)
+        held_a = out_of_fold(setting, xa, ya, ga)
+        threshold_a = fv.registered_threshold(held_a, ya, fv.SEARCH_FLAG_Z)
+        on_b = HistGradientBoostingClassifier(**setting).fit(xa, ya).predict_proba(xb)[:, 1]
+        precision_b, recall_b = fv._precision_recall(on_b, yb, threshold_a)
+        wrong_b = int(((on_b >= threshold_a) & ~yb).sum())
+        print(f"  {name}: all out of fold {precision:.4f} / {recall:.4f} (threshold {threshold:.3f}); "
+              f"fitted on A, on B {precision_b:.4f} / {recall_b:.4f} ({wrong_b} wrong registered)", flush=True)
