@@ -69,10 +69,10 @@ TARGET_PRECISION = 0.98
 # (session 16's depth-2 model over the seven plain features) and not tuned on the rows it is fitted on
 BOOSTED_FLAG = {"max_depth": 2, "max_iter": 150, "learning_rate": 0.05, "random_state": 0}
 BOOSTED_FLAG_FILE = "flag_free_space.onnx"
-# The flags over the search's evidence too (session 19), the same trees: where both clouds have a
-# viewpoint, and where they do not (free-space checks left out)
-SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES, True),
-                ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES, False))
+# The flags over the search's evidence too (session 19): where both clouds have a viewpoint, and
+# where they do not (free-space checks left out); (file, features, needs viewpoints, trees)
+SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES, True, BOOSTED_FLAG),
+                ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES, False, BOOSTED_FLAG))
 # The flags over the search's evidence hold their precision with this confidence on validation
 # (registered_threshold's z: one-sided 95%), since a threshold that reaches 98% on the validation
 # rows alone comes in under it on new scenes about half the time (session 19: 98.0% out of fold,
@@ -660,19 +660,20 @@ def flag_arrays(results: list[tuple[dict, dict]]) -> tuple[np.ndarray, np.ndarra
     return np.array(features, dtype=float).reshape(-1, len(FEATURE_NAMES)), np.array(right), np.array(groups)
 
 
-def boosted_flag(features: np.ndarray, right: np.ndarray):
+def boosted_flag(features: np.ndarray, right: np.ndarray, setting: dict = BOOSTED_FLAG):
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    return HistGradientBoostingClassifier(**BOOSTED_FLAG).fit(features, right)
+    return HistGradientBoostingClassifier(**setting).fit(features, right)
 
 
-def boosted_out_of_fold(features: np.ndarray, right: np.ndarray, groups: np.ndarray, folds: int = 10) -> np.ndarray:
+def boosted_out_of_fold(features: np.ndarray, right: np.ndarray, groups: np.ndarray, folds: int = 10,
+                        setting: dict = BOOSTED_FLAG) -> np.ndarray:
     """(R,) each row's probability from the model fitted without its tenth of the scenes."""
     from sklearn.model_selection import GroupKFold
 
     held_out = np.zeros(len(right))
     for train, test in GroupKFold(folds).split(features, right, groups):
-        held_out[test] = boosted_flag(features[train], right[train]).predict_proba(features[test])[:, 1]
+        held_out[test] = boosted_flag(features[train], right[train], setting).predict_proba(features[test])[:, 1]
     return held_out
 
 
@@ -726,7 +727,7 @@ def _precision_recall(confidences: np.ndarray, right: np.ndarray, threshold: flo
 
 def fit_flag_search(args) -> None:
     """Adds the flags over the search's evidence (SEARCH_FEATURES) to a calibration, tried
-    before its other flags: gradient-boosted trees (BOOSTED_FLAG) over the eleven figures and the
+    before its other flags: gradient-boosted trees (SEARCH_FLAGS' settings) over the eleven figures and the
     evidence, which judge results where both clouds have a viewpoint, and over the seven checks
     and the evidence, which judge the others (fitted on every result, the free-space checks left
     out). Each one's threshold from probabilities out of fold by scene, where the precision's
@@ -744,14 +745,14 @@ def fit_flag_search(args) -> None:
     def columns(figures: np.ndarray, evidence: np.ndarray, needs_views: bool) -> np.ndarray:
         return np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
 
-    for file, names, needs_views in SEARCH_FLAGS:
+    for file, names, needs_views, setting in SEARCH_FLAGS:
         fitted = columns(figures, evidence, needs_views)
         rows = np.all(np.isfinite(fitted), axis=1)
         features, labels, scenes = fitted[rows], right[rows], groups[rows]
-        held_out = boosted_out_of_fold(features, labels, scenes)
+        held_out = boosted_out_of_fold(features, labels, scenes, setting=setting)
         threshold = registered_threshold(held_out, labels, SEARCH_FLAG_Z)
-        model = boosted_flag(features, labels)
-        record = {"file": file, "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}", "features": list(names),
+        model = boosted_flag(features, labels, setting)
+        record = {"file": file, "model": f"HistGradientBoostingClassifier {setting}", "features": list(names),
                   "fitted_on": sorted({g.split("|")[0] for g in scenes}), "rows": int(len(labels)),
                   "date": time.strftime("%Y-%m-%d"),
                   "threshold_rule": f"gap-middle, precision's Wilson lower bound at z = {SEARCH_FLAG_Z} >= "

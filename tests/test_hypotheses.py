@@ -652,7 +652,7 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
                                           out=calibration_path))
     fv.install(argparse.Namespace(bundle=str(bundle)))
     calibration = Runtime.load(bundle).calibration
-    assert calibration.files == tuple(file for file, _, _ in fv.SEARCH_FLAGS)
+    assert calibration.files == tuple(flag[0] for flag in fv.SEARCH_FLAGS)
     with_views, without = calibration.flags
     assert isinstance(with_views.model, TreeEnsembleModel) and isinstance(without.model, TreeEnsembleModel)
     assert with_views.model.features == FEATURE_NAMES + SEARCH_FEATURES

@@ -4,11 +4,16 @@ each setting and each of the two search flags (with viewpoints: the eleven figur
 evidence; without: the seven checks + the evidence, on every result): out of fold by scene on
 all the runs, at the shipped threshold rule (Wilson lower bound at SEARCH_FLAG_Z >= 98%); and
 fitted on --a, scored on --b at --a's out-of-fold threshold (how a threshold carries to scenes
-drawn later). Validation only.
+drawn later). Validation only. Session 20 ran it twice: A = session 18's and 19's first 2900
+results, B = the 1600 of val_lo_xl3 (the first five settings); then A = those 4500, B = the
+2400 of val_lo_xl4 (all of them).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/flag_refit_study.py \
         --a runs/s18/val_eval/*.json runs/s19/val_eval/data_synth_val_lo_xl2_*.json \
         --b runs/s19/next/data_synth_val_lo_xl3_*.json
+    OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/flag_refit_study.py \
+        --a runs/s18/val_eval/*.json runs/s19/val_eval/data_synth_val_lo_xl2_*.json \
+            runs/s19/next/data_synth_val_lo_xl3_*.json --b runs/s20/val_eval/data_synth_val_lo_xl4_*.json
 """
 import argparse
 import sys
@@ -25,7 +30,10 @@ SETTINGS = {
     "depth 2, 300": {**fv.BOOSTED_FLAG, "max_iter": 300},
     "depth 3, 150": {**fv.BOOSTED_FLAG, "max_depth": 3},
     "depth 3, 300": {**fv.BOOSTED_FLAG, "max_depth": 3, "max_iter": 300},
+    "depth 3, 300, leaf 40": {**fv.BOOSTED_FLAG, "max_depth": 3, "max_iter": 300, "min_samples_leaf": 40},
     "depth 4, 300, leaf 40": {**fv.BOOSTED_FLAG, "max_depth": 4, "max_iter": 300, "min_samples_leaf": 40},
+    "depth 4, 500, leaf 40": {**fv.BOOSTED_FLAG, "max_depth": 4, "max_iter": 500, "min_samples_leaf": 40},
+    "depth 5, 300, leaf 80": {**fv.BOOSTED_FLAG, "max_depth": 5, "max_iter": 300, "min_samples_leaf": 80},
 }
 
 
