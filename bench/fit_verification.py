@@ -70,9 +70,13 @@ TARGET_PRECISION = 0.98
 BOOSTED_FLAG = {"max_depth": 2, "max_iter": 150, "learning_rate": 0.05, "random_state": 0}
 BOOSTED_FLAG_FILE = "flag_free_space.onnx"
 # The flags over the search's evidence too (session 19): where both clouds have a viewpoint, and
-# where they do not (free-space checks left out); (file, features, needs viewpoints, trees)
-SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES, True, BOOSTED_FLAG),
-                ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES, False, BOOSTED_FLAG))
+# where they do not (free-space checks left out); (file, features, needs viewpoints, trees). Larger
+# trees than BOOSTED_FLAG's since session 20, with 6900 validation results: chosen among eight
+# settings out of fold by scene, and on 2400 results drawn after the others
+# (bench/speed_study/flag_refit_study.py; docs/RESULTS.md, issue 16, session 20)
+SEARCH_TREES = {**BOOSTED_FLAG, "max_depth": 3, "max_iter": 300, "min_samples_leaf": 40}
+SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES, True, SEARCH_TREES),
+                ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES, False, SEARCH_TREES))
 # The flags over the search's evidence hold their precision with this confidence on validation
 # (registered_threshold's z: one-sided 95%), since a threshold that reaches 98% on the validation
 # rows alone comes in under it on new scenes about half the time (session 19: 98.0% out of fold,

@@ -4,7 +4,8 @@ each setting and each of the two search flags (with viewpoints: the eleven figur
 evidence; without: the seven checks + the evidence, on every result): out of fold by scene on
 all the runs, at the shipped threshold rule (Wilson lower bound at SEARCH_FLAG_Z >= 98%); and
 fitted on --a, scored on --b at --a's out-of-fold threshold (how a threshold carries to scenes
-drawn later). Validation only. Session 20 ran it twice: A = session 18's and 19's first 2900
+drawn later); with --check-runs, also at the threshold fit-flag-search raises to on those runs.
+Validation only. Session 20 ran it twice: A = session 18's and 19's first 2900
 results, B = the 1600 of val_lo_xl3 (the first five settings); then A = those 4500, B = the
 2400 of val_lo_xl4 (all of them).
 
@@ -13,7 +14,8 @@ results, B = the 1600 of val_lo_xl3 (the first five settings); then A = those 45
         --b runs/s19/next/data_synth_val_lo_xl3_*.json
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed_study/flag_refit_study.py \
         --a runs/s18/val_eval/*.json runs/s19/val_eval/data_synth_val_lo_xl2_*.json \
-            runs/s19/next/data_synth_val_lo_xl3_*.json --b runs/s20/val_eval/data_synth_val_lo_xl4_*.json
+            runs/s19/next/data_synth_val_lo_xl3_*.json --b runs/s20/val_eval/data_synth_val_lo_xl4_*.json \
+        --check-runs runs/s19/val_eval/turned_*.json
 """
 import argparse
 import sys
@@ -37,12 +39,15 @@ SETTINGS = {
 }
 
 
-def flag_sets(paths):
+def flag_sets(paths, judged=False):
+    """{flag: (features, right, groups)}: the rows each flag is fitted on, or (judged) the rows it
+    judges (those without a viewpoint for the one without)."""
     figures, evidence, right, groups = fv._search_rows(paths)
     viewed = np.all(np.isfinite(figures), axis=1)
-    with_views = (np.c_[figures, evidence][viewed], right[viewed], groups[viewed])
-    without = (np.c_[figures[:, :len(fv.CHECK_FEATURES)], evidence], right, groups)
-    return {"with viewpoints": with_views, "without": without}
+    without = ~viewed if judged else np.ones(len(right), dtype=bool)
+    return {"with viewpoints": (np.c_[figures, evidence][viewed], right[viewed], groups[viewed]),
+            "without": (np.c_[figures[:, :len(fv.CHECK_FEATURES)], evidence][without], right[without],
+                        groups[without])}
 
 
 def out_of_fold(setting, x, y, g, folds=10):
@@ -55,8 +60,11 @@ def out_of_fold(setting, x, y, g, folds=10):
 parser = argparse.ArgumentParser()
 parser.add_argument("--a", nargs="+", required=True)
 parser.add_argument("--b", nargs="+", required=True)
+parser.add_argument("--check-runs", nargs="+", default=None,
+                    help="as fit-flag-search's: the threshold raised to where each flag's results there reach 98%%")
 args = parser.parse_args()
 set_a, set_b = flag_sets(args.a), flag_sets(args.b)
+check = flag_sets(args.check_runs, judged=True) if args.check_runs else None
 for flag in set_a:
     (xa, ya, ga), (xb, yb, gb) = set_a[flag], set_b[flag]
     x, y, g = np.r_[xa, xb], np.r_[ya, yb], np.r_[ga, gb]
@@ -70,5 +78,14 @@ for flag in set_a:
         on_b = HistGradientBoostingClassifier(**setting).fit(xa, ya).predict_proba(xb)[:, 1]
         precision_b, recall_b = fv._precision_recall(on_b, yb, threshold_a)
         wrong_b = int(((on_b >= threshold_a) & ~yb).sum())
+        checked = ""
+        if check is not None:
+            # the check judges the rows this flag would judge there: with viewpoints, or without any
+            xc, yc, _ = check[flag]
+            confidences = HistGradientBoostingClassifier(**setting).fit(x, y).predict_proba(xc)[:, 1]
+            raised = max(threshold, fv.registered_threshold(confidences, yc))
+            checked = (f"; checked ({len(yc)}), threshold {raised:.3f}: out of fold "
+                       + "{:.4f} / {:.4f}".format(*fv._precision_recall(held, y, raised)))
         print(f"  {name}: all out of fold {precision:.4f} / {recall:.4f} (threshold {threshold:.3f}); "
-              f"fitted on A, on B {precision_b:.4f} / {recall_b:.4f} ({wrong_b} wrong registered)", flush=True)
+              f"fitted on A, on B {precision_b:.4f} / {recall_b:.4f} ({wrong_b} wrong registered){checked}",
+              flush=True)
