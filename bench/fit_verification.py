@@ -797,7 +797,8 @@ def fit_flag_boosted(args) -> None:
     """Replaces the calibration's free-space flag (what `registered` and `confidence` read where
     both clouds have a viewpoint) by gradient-boosted trees over all eleven features, fitted on
     the returned results of validation runs; its threshold from probabilities out of fold by
-    scene, as `fit` chooses the plain flag's. The trees are written as an ONNX graph
+    scene, where the precision's lower bound at --z reaches the target (0, the shipped flag's
+    rule: the precision itself). The trees are written as an ONNX graph
     (skl2onnx; onnxruntime runs it) beside --out, and must give sklearn's probabilities."""
     import dataclasses
 
@@ -806,7 +807,7 @@ def fit_flag_boosted(args) -> None:
     viewed = np.all(np.isfinite(features), axis=1)
     features, right, groups = features[viewed], right[viewed], groups[viewed]
     held_out = boosted_out_of_fold(features, right, groups)
-    threshold = registered_threshold(held_out, right)
+    threshold = registered_threshold(held_out, right, args.z)
     precision, recall = _precision_recall(held_out, right, threshold)
     print(f"{len(right)} returned results with both viewpoints ({(~viewed).sum()} without, left to the plain flag), "
           f"{right.mean():.1%} right; threshold {threshold:.4f}: out of fold by scene precision {precision:.4f}, "
@@ -816,7 +817,8 @@ def fit_flag_boosted(args) -> None:
     provenance = {**calibration.provenance, "flag_free_space": {
         "model": f"HistGradientBoostingClassifier {BOOSTED_FLAG}", "features": list(FEATURE_NAMES),
         "fitted_on": sorted({g.split("|")[0] for g in groups}), "rows": int(len(right)), "date": time.strftime("%Y-%m-%d"),
-        "threshold_rule": "gap-middle, on probabilities out of fold by scene (10 folds)",
+        "threshold_rule": f"gap-middle, precision's Wilson lower bound at z = {args.z} >= {TARGET_PRECISION}, "
+                          "on probabilities out of fold by scene (10 folds)",
         "registered_precision": precision, "registered_recall": recall, "onnx_max_difference": difference}}
     result = dataclasses.replace(calibration, flag_free_space=trees, registered_threshold_free_space=threshold,
                                  provenance=provenance)
@@ -993,6 +995,9 @@ def main() -> None:
     p.add_argument("--calibration", required=True)
     p.add_argument("--runs", nargs="+", required=True, help="amr eval --out runs of the shipped search on validation pairs")
     p.add_argument("--out", required=True, help="the calibration written; flag_free_space.onnx goes beside it")
+    p.add_argument("--z", type=float, default=0.0,
+                   help="the threshold's margin: the precision's Wilson lower bound at this z must reach 98%% "
+                        "(0: the precision itself, the shipped flag's rule)")
     p.set_defaults(func=fit_flag_boosted)
     p = sub.add_parser("fit-flag-search", help="add the flags over the search's evidence too (boosted trees, ONNX)")
     p.add_argument("--calibration", required=True)

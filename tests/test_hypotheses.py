@@ -482,7 +482,7 @@ def test_a_boosted_free_space_flag_is_fitted_exported_and_read_by_the_runtime(ti
     runs = _eval_runs(tmp_path, rng, FEATURE_NAMES,
                       lambda features: features["inlier_ratio"] > 0.3 and features["free_space_src"] < 0.5)
     bundle = _calibrated_bundle(tiny, tmp_path / "boosted", _calibration())
-    fv.fit_flag_boosted(argparse.Namespace(calibration=str(bundle / "calibration.json"), runs=runs,
+    fv.fit_flag_boosted(argparse.Namespace(calibration=str(bundle / "calibration.json"), runs=runs, z=0.0,
                                            out=str(bundle / "calibration.json")))
     fv.install(argparse.Namespace(bundle=str(bundle)))
     calibration = Calibration.load(bundle / "calibration.json")
