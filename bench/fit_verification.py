@@ -731,10 +731,10 @@ def _precision_recall(confidences: np.ndarray, right: np.ndarray, threshold: flo
 
 def fit_flag_search(args) -> None:
     """Adds the flags over the search's evidence (SEARCH_FEATURES) to a calibration, tried
-    before its other flags: gradient-boosted trees (SEARCH_FLAGS' settings) over the eleven figures and the
-    evidence, which judge results where both clouds have a viewpoint, and over the seven checks
-    and the evidence, which judge the others (fitted on every result, the free-space checks left
-    out). Each one's threshold from probabilities out of fold by scene, where the precision's
+    before its other flags: gradient-boosted trees (each SEARCH_FLAGS entry's settings) over the
+    eleven figures and the evidence, which judge results where both clouds have a viewpoint, and
+    over the seven checks and the evidence, which judge the others (fitted on every result, the
+    free-space checks left out). Each one's threshold from probabilities out of fold by scene, where the precision's
     lower bound (SEARCH_FLAG_Z) must reach the target; with --check-runs (validation runs not
     fitted on, e.g. with turned sources), the higher of that and the threshold at which the
     results each flag would judge there reach the target precision. The runs must be of the
@@ -911,33 +911,50 @@ def replay_report(args) -> None:
 
 def report(args) -> None:
     """Precision and recall of `registered` on finished `amr eval --out` runs of the default
-    search, recomputed with a calibration (its free-space flag where both clouds have a
-    viewpoint): the runs' transforms are what the runtime returns, as the search is unchanged."""
-    calibration = Calibration.load(Path(args.calibration))
+    search, recomputed with each calibration (its free-space flag where both clouds have a
+    viewpoint): the runs' transforms are what the runtime returns, as the search is unchanged.
+    One line a run and calibration; with several runs, one more for them together. The
+    free-space checks are computed once a result, whatever the number of calibrations."""
+    calibrations = {path: Calibration.load(Path(path)) for path in args.calibration}
+    needs_evidence = any(c.uses_search_evidence for c in calibrations.values())
     free_space = FreeSpace(Runtime.load(args.bundle))
-    for path in args.runs:
-        run = json.loads(Path(path).read_text())
-        primary = run["summary"]["primary"]
-        rotation, seed = run["options"].get("random_rotation_deg"), run["options"].get("seed", 0)
-        rows = []
-        for row in run["rows"]:
-            info = row.get("info") or {}
-            if row.get("transform") is None or "log_inliers" not in info:
-                rows.append((False, False, None, False))
-                continue
-            features = {name: info[name] for name in CHECK_FEATURES}
-            checks = free_space.features(run["pairs"], row["id"], row["transform"], rotation, seed)
-            evidence = free_space.search_evidence(run, row) if calibration.uses_search_evidence else None
-            confidence, registered = calibration.registered({**features, **(checks or {}), **(evidence or {})})
-            rows.append((bool(row["success"][primary]), registered, row["rre_deg"], checks is not None))
+    together = {path: [] for path in calibrations}
+
+    def line(run: str, calibration: str, rows: list[tuple]) -> str:
         right = np.array([r[0] for r in rows])
         flagged = np.array([r[1] for r in rows])
         wrong_far = sum(1 for r in rows if r[1] and r[2] is not None and r[2] > 15)
         precision = right[flagged].mean() if flagged.any() else float("nan")
-        print(json.dumps({"run": path, "pairs": len(rows), "right": int(right.sum()), "registered": int(flagged.sum()),
-                          "precision": round(float(precision), 4), "recall": round(float(flagged[right].mean()), 4)
-                          if right.any() else None, "registered_over_15deg": wrong_far,
-                          "with_viewpoints": int(sum(r[3] for r in rows))}), flush=True)
+        return json.dumps({"run": run, "calibration": calibration, "pairs": len(rows), "right": int(right.sum()),
+                           "registered": int(flagged.sum()), "precision": round(float(precision), 4),
+                           "recall": round(float(flagged[right].mean()), 4) if right.any() else None,
+                           "registered_over_15deg": wrong_far, "with_viewpoints": int(sum(r[3] for r in rows))})
+
+    for path in args.runs:
+        run = json.loads(Path(path).read_text())
+        primary = run["summary"]["primary"]
+        rotation, seed = run["options"].get("random_rotation_deg"), run["options"].get("seed", 0)
+        rows = {name: [] for name in calibrations}
+        for row in run["rows"]:
+            info = row.get("info") or {}
+            if row.get("transform") is None or "log_inliers" not in info:
+                for name in calibrations:
+                    rows[name].append((False, False, None, False))
+                continue
+            features = {name: info[name] for name in CHECK_FEATURES}
+            checks = free_space.features(run["pairs"], row["id"], row["transform"], rotation, seed)
+            evidence = free_space.search_evidence(run, row) if needs_evidence else None
+            for name, calibration in calibrations.items():
+                searched = (evidence or {}) if calibration.uses_search_evidence else {}
+                figures = {**features, **(checks or {}), **searched}
+                _, registered = calibration.registered(figures)
+                rows[name].append((bool(row["success"][primary]), registered, row["rre_deg"], checks is not None))
+        for name in calibrations:
+            print(line(path, name, rows[name]), flush=True)
+            together[name] += rows[name]
+    if len(args.runs) > 1:
+        for name in calibrations:
+            print(line("together", name, together[name]), flush=True)
 
 
 def install(args) -> None:
@@ -1024,7 +1041,7 @@ def main() -> None:
     p.add_argument("--bundle", default="models/indoor")
     p.set_defaults(func=replay_report)
     p = sub.add_parser("report", help="precision and recall of registered on finished eval runs")
-    p.add_argument("--calibration", required=True)
+    p.add_argument("--calibration", nargs="+", required=True, help="one or more calibration.json, compared")
     p.add_argument("--runs", nargs="+", required=True)
     p.add_argument("--bundle", default="models/indoor")
     p.set_defaults(func=report)

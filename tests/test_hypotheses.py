@@ -622,6 +622,47 @@ def test_search_flags_judge_default_searches_first_and_the_fit_reads_what_the_ru
     assert fv.FreeSpace(None).search_evidence({"pairs": "-", "options": {"extra": {"hypotheses": "1"}}}, row) is None
 
 
+def test_report_rescores_a_run_with_several_calibrations_in_one_pass(tiny, tmp_path, capsys):
+    """bench/fit_verification.py `report` on an `amr eval`-shaped run of a real registration, with
+    two calibrations: each line gives that calibration's verdict, the one the runtime returns
+    with it (a flag over the search's evidence that registers the result, and one whose threshold
+    nothing reaches), and two runs get a line for them together."""
+    import argparse
+    import sys
+
+    from conftest import REPO_ROOT
+
+    from amr.runtime.verification import SEARCH_FEATURES, Flag
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    names = CHECK_FEATURES + SEARCH_FEATURES
+    model = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names), (0.0,) * len(names), 1.0)
+    registers, refuses = (_calibration(accept_threshold=1.0, flags=(Flag(model, threshold),)) for threshold in (0.5, 1.1))
+    bundle = _calibrated_bundle(tiny, tmp_path / "registers", registers)
+    other = tmp_path / "refuses.json"
+    other.write_text(json.dumps(refuses.to_dict()))
+    pair = tiny.pair_set.pairs[0]
+    result = Runtime.load(bundle).register(pair.load_source(), pair.load_target(), RegistrationOptions(voxel_size=0.025))
+    assert result.registered and result.confidence == model.probability(result.quality)
+    row = {"id": pair.id, "transform": result.transform.tolist(), "rre_deg": 1.0, "success": {"3dmatch_rmse": True},
+           "info": {**{name: result.quality[name] for name in CHECK_FEATURES},
+                    "hypotheses": result.search.summary(), "scale": result.scale.to_dict()}}
+    runs = []
+    for part in range(2):
+        runs.append(tmp_path / f"run_{part}.json")
+        runs[-1].write_text(json.dumps({"pairs": str(tiny.pair_set.root), "summary": {"primary": "3dmatch_rmse"},
+                                        "options": {}, "rows": [row]}))
+
+    fv.report(argparse.Namespace(calibration=[str(bundle / "calibration.json"), str(other)],
+                                 runs=[str(r) for r in runs], bundle=str(bundle)))
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [(line["run"], line["registered"]) for line in lines] == [
+        (str(runs[0]), 1), (str(runs[0]), 0), (str(runs[1]), 1), (str(runs[1]), 0), ("together", 2), ("together", 0)]
+    assert lines[4]["precision"] == 1.0 and lines[4]["recall"] == 1.0 and lines[5]["recall"] == 0.0
+
+
 def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(tiny, tmp_path, rng):
     """`fit-flag-search` on runs whose label needs the search's evidence (right when the inlier
     ratio is high AND no far rival scored well): two graphs, with and without the free-space
