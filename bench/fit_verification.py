@@ -723,6 +723,12 @@ def _search_rows(paths: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return figures, evidence, right, groups
 
 
+def search_flag_columns(figures: np.ndarray, evidence: np.ndarray, needs_views: bool) -> np.ndarray:
+    """(R, F) what a search flag reads of (R, 11) figures and (R, 6) evidence: all eleven figures
+    and the evidence (needs_views), or the seven checks and the evidence."""
+    return np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
+
+
 def _precision_recall(confidences: np.ndarray, right: np.ndarray, threshold: float) -> tuple[float, float]:
     chosen = confidences >= threshold
     return (float(right[chosen].mean()) if chosen.any() else float("nan"),
@@ -746,11 +752,8 @@ def fit_flag_search(args) -> None:
     check = _search_rows(args.check_runs) if args.check_runs else None
     out = Path(args.out)
     flags, records = [], []
-    def columns(figures: np.ndarray, evidence: np.ndarray, needs_views: bool) -> np.ndarray:
-        return np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
-
     for file, names, needs_views, setting in SEARCH_FLAGS:
-        fitted = columns(figures, evidence, needs_views)
+        fitted = search_flag_columns(figures, evidence, needs_views)
         rows = np.all(np.isfinite(fitted), axis=1)
         features, labels, scenes = fitted[rows], right[rows], groups[rows]
         held_out = boosted_out_of_fold(features, labels, scenes, setting=setting)
@@ -767,7 +770,8 @@ def fit_flag_search(args) -> None:
             check_figures, check_evidence, check_right, check_groups = check
             judged = np.all(np.isfinite(check_figures), axis=1) == needs_views  # what this flag judges there
         if judged is not None and judged.any():
-            check_confidences = model.predict_proba(columns(check_figures, check_evidence, needs_views)[judged])[:, 1]
+            check_columns = search_flag_columns(check_figures, check_evidence, needs_views)[judged]
+            check_confidences = model.predict_proba(check_columns)[:, 1]
             # at the precision itself: a few hundred rows cannot show 98% at 95% confidence
             check_threshold = registered_threshold(check_confidences, check_right[judged])
             threshold = max(threshold, check_threshold)

@@ -12,7 +12,6 @@ import argparse
 import sys
 
 import numpy as np
-from sklearn.ensemble import HistGradientBoostingClassifier
 from sklearn.model_selection import GroupKFold
 
 sys.path.insert(0, "bench")
@@ -22,7 +21,7 @@ import fit_verification as fv  # noqa: E402
 def viewed_rows(paths):
     figures, evidence, right, groups = fv._search_rows(paths)
     viewed = np.all(np.isfinite(figures), axis=1)
-    return np.c_[figures, evidence][viewed], right[viewed], groups[viewed]
+    return fv.search_flag_columns(figures, evidence, True)[viewed], right[viewed], groups[viewed]
 
 
 parser = argparse.ArgumentParser()
@@ -32,12 +31,12 @@ args = parser.parse_args()
 (xa, ya, ga), (xb, yb, _) = viewed_rows(args.a), viewed_rows(args.b)
 held, logits_b = np.zeros(len(ya)), []
 for train, test in GroupKFold(10).split(xa, ya, ga):
-    model = HistGradientBoostingClassifier(**fv.SEARCH_TREES).fit(xa[train], ya[train])
+    model = fv.boosted_flag(xa[train], ya[train], fv.SEARCH_TREES)
     held[test] = model.predict_proba(xa[test])[:, 1]
     logits_b.append(model.decision_function(xb))
 threshold = fv.registered_threshold(held, ya, fv.SEARCH_FLAG_Z)
 print(f"A: {len(ya)} results, out of fold {fv._precision_recall(held, ya, threshold)} at {threshold:.4f}")
-full = HistGradientBoostingClassifier(**fv.SEARCH_TREES).fit(xa, ya).predict_proba(xb)[:, 1]
+full = fv.boosted_flag(xa, ya, fv.SEARCH_TREES).predict_proba(xb)[:, 1]
 averaged = 1 / (1 + np.exp(-np.mean(logits_b, axis=0)))
 for name, confidences in (("model fitted on all of A", full), ("mean of the fold models' logits", averaged)):
     precision, recall = fv._precision_recall(confidences, yb, threshold)

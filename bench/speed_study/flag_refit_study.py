@@ -21,8 +21,6 @@ import argparse
 import sys
 
 import numpy as np
-from sklearn.ensemble import HistGradientBoostingClassifier
-from sklearn.model_selection import GroupKFold
 
 sys.path.insert(0, "bench")
 import fit_verification as fv  # noqa: E402
@@ -40,21 +38,15 @@ SETTINGS = {
 
 
 def flag_sets(paths, judged=False):
-    """{flag: (features, right, groups)}: the rows each flag is fitted on, or (judged) the rows it
-    judges (those without a viewpoint for the one without)."""
+    """{flag: (features, right, groups)}: the rows each search flag is fitted on, or (judged) the
+    rows it judges (those without a viewpoint for the one without)."""
     figures, evidence, right, groups = fv._search_rows(paths)
     viewed = np.all(np.isfinite(figures), axis=1)
-    without = ~viewed if judged else np.ones(len(right), dtype=bool)
-    return {"with viewpoints": (np.c_[figures, evidence][viewed], right[viewed], groups[viewed]),
-            "without": (np.c_[figures[:, :len(fv.CHECK_FEATURES)], evidence][without], right[without],
-                        groups[without])}
-
-
-def out_of_fold(setting, x, y, g, folds=10):
-    held = np.zeros(len(y))
-    for train, test in GroupKFold(folds).split(x, y, g):
-        held[test] = HistGradientBoostingClassifier(**setting).fit(x[train], y[train]).predict_proba(x[test])[:, 1]
-    return held
+    sets = {}
+    for name, needs_views in (("with viewpoints", True), ("without", False)):
+        rows = viewed if needs_views else (~viewed if judged else np.ones(len(right), dtype=bool))
+        sets[name] = (fv.search_flag_columns(figures, evidence, needs_views)[rows], right[rows], groups[rows])
+    return sets
 
 
 parser = argparse.ArgumentParser()
@@ -70,19 +62,19 @@ for flag in set_a:
     x, y, g = np.r_[xa, xb], np.r_[ya, yb], np.r_[ga, gb]
     print(f"{flag}: A {len(ya)} results, B {len(yb)}, {y.mean():.1%} right", flush=True)
     for name, setting in SETTINGS.items():
-        held = out_of_fold(setting, x, y, g)
+        held = fv.boosted_out_of_fold(x, y, g, setting=setting)
         threshold = fv.registered_threshold(held, y, fv.SEARCH_FLAG_Z)
         precision, recall = fv._precision_recall(held, y, threshold)
-        held_a = out_of_fold(setting, xa, ya, ga)
+        held_a = fv.boosted_out_of_fold(xa, ya, ga, setting=setting)
         threshold_a = fv.registered_threshold(held_a, ya, fv.SEARCH_FLAG_Z)
-        on_b = HistGradientBoostingClassifier(**setting).fit(xa, ya).predict_proba(xb)[:, 1]
+        on_b = fv.boosted_flag(xa, ya, setting).predict_proba(xb)[:, 1]
         precision_b, recall_b = fv._precision_recall(on_b, yb, threshold_a)
         wrong_b = int(((on_b >= threshold_a) & ~yb).sum())
         checked = ""
         if check is not None:
             # the check judges the rows this flag would judge there: with viewpoints, or without any
             xc, yc, _ = check[flag]
-            confidences = HistGradientBoostingClassifier(**setting).fit(x, y).predict_proba(xc)[:, 1]
+            confidences = fv.boosted_flag(x, y, setting).predict_proba(xc)[:, 1]
             raised = max(threshold, fv.registered_threshold(confidences, yc))
             checked = (f"; checked ({len(yc)}), threshold {raised:.3f}: out of fold "
                        + "{:.4f} / {:.4f}".format(*fv._precision_recall(held, y, raised)))
