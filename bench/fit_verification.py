@@ -53,6 +53,7 @@ from amr.runtime.verification import (  # noqa: E402
     FEATURE_NAMES,
     FREE_SPACE_FEATURES,
     SEARCH_FEATURES,
+    STRUCTURE_FEATURES,
     Calibration,
     Flag,
     LogisticModel,
@@ -60,6 +61,7 @@ from amr.runtime.verification import (  # noqa: E402
     TreeEnsembleModel,
     encoded_free_space,
     search_evidence,
+    structure_checks,
 )
 
 SUCCESS_RMSE = 0.2
@@ -75,8 +77,11 @@ BOOSTED_FLAG_FILE = "flag_free_space.onnx"
 # settings out of fold by scene, and on 2400 results drawn after the others
 # (bench/speed_study/flag_refit_study.py; docs/RESULTS.md, issue 16, session 20)
 SEARCH_TREES = {**BOOSTED_FLAG, "max_depth": 3, "max_iter": 300, "min_samples_leaf": 40}
-SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES, True, SEARCH_TREES),
-                ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES, False, SEARCH_TREES))
+# With the common view's structure figures after the evidence since session 21
+# (bench/symmetry_study/; docs/RESULTS.md, "Issue 16: the common view's structure")
+SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES + STRUCTURE_FEATURES, True,
+                 SEARCH_TREES),
+                ("flag_search.onnx", CHECK_FEATURES + SEARCH_FEATURES + STRUCTURE_FEATURES, False, SEARCH_TREES))
 # The flags over the search's evidence hold their precision with this confidence on validation
 # (registered_threshold's z: one-sided 95%), since a threshold that reaches 98% on the validation
 # rows alone comes in under it on new scenes about half the time (session 19: 98.0% out of fold,
@@ -256,15 +261,29 @@ def returned_rows(paths: list[str]) -> list[dict]:
     return rows
 
 
-class FreeSpace:
-    """The free-space checks of returned results, computed as the runtime computes them: the pair
-    encoded at the scale the runtime chooses, the result's transform in its model frames."""
+# Where FreeSpace keeps the structure figures it computed (keyed by pair, turn, voxel and
+# transform, so a cache serves every run and never a result it was not computed for)
+STRUCTURE_CACHE = Path("runs/structure_figures.json")
 
-    def __init__(self, runtime: Runtime | None) -> None:
+
+class FreeSpace:
+    """The free-space checks and the structure figures of returned results, computed as the
+    runtime computes them: the pair encoded at the scale the runtime chooses (for the structure,
+    prepared at the voxel the run recorded, without the backbone, which they do not read), the
+    result's transform in its model frames."""
+
+    def __init__(self, runtime: Runtime | None, bundle: str | Path = "models/indoor",
+                 structure_cache: Path | None = STRUCTURE_CACHE) -> None:
         self.runtime = runtime
+        self.bundle = Path(bundle)
         self.pair_sets: dict[str, dict] = {}
         self._encoded: tuple | None = None  # the last pair encoded: (key, src, tgt)
         self._loaded: tuple | None = None  # the last pair loaded: (key, src, tgt)
+        self._prepared: tuple | None = None  # the last pair prepared: (key, src, tgt)
+        self._manifest = None
+        self.structure_cache = structure_cache
+        self._structures: dict[str, list[float]] | None = None
+        self._unsaved = 0
 
     def clouds(self, set_path: str, pair_id: str, rotation_deg: float | None, seed: int):
         """The pair's clouds (data units) as `amr eval` registered them; the last pair is kept."""
@@ -307,6 +326,53 @@ class FreeSpace:
                              run["options"].get("seed", 0))
         centre = np.asarray(src, dtype=np.float64).mean(axis=0)
         return search_evidence(summary, centre, float(info["scale"]["voxel_size"]))
+
+    def structure(self, run: dict, row: dict) -> dict[str, float]:
+        """STRUCTURE_FEATURES of a returned result as the runtime computes them: the row's own
+        where its runtime recorded them, else computed here (and cached)."""
+        import hashlib
+
+        from amr.runtime.chain import prepare_encoding
+
+        info = row["info"]
+        if all(name in info for name in STRUCTURE_FEATURES):
+            return {name: float(info[name]) for name in STRUCTURE_FEATURES}
+        rotation, seed = run["options"].get("random_rotation_deg"), run["options"].get("seed", 0)
+        voxel = float(info["scale"]["voxel_size"])
+        key = hashlib.sha256(json.dumps([run["pairs"], row["id"], rotation, seed, voxel, row["transform"]])
+                             .encode()).hexdigest()[:24]
+        if self._structures is None:
+            cache = self.structure_cache
+            self._structures = json.loads(cache.read_text()) if cache is not None and cache.exists() else {}
+        if key not in self._structures:
+            if self._manifest is None:
+                self._manifest = (self.runtime.manifest if self.runtime is not None
+                                  else load_manifest(self.bundle, verify=False))
+            pair_key = (run["pairs"], row["id"], rotation, seed, voxel)
+            if self._prepared is None or self._prepared[0] != pair_key:
+                src_points, tgt_points = self.clouds(run["pairs"], row["id"], rotation, seed)
+                self._prepared = (pair_key, *(prepare_encoding(points, self._manifest.preprocess, voxel)
+                                              for points in (src_points, tgt_points)))
+            _, src, tgt = self._prepared
+            transform = transform_to_model_units(np.asarray(row["transform"], dtype=np.float64), src.frame, tgt.frame)
+            figures = structure_checks(src, tgt, transform, self._manifest.chain.anchor_radius)
+            self._structures[key] = [figures[name] for name in STRUCTURE_FEATURES]
+            self._unsaved += 1
+            if self._unsaved >= 500:
+                self.save_structures()
+        return dict(zip(STRUCTURE_FEATURES, self._structures[key], strict=True))
+
+    def save_structures(self) -> None:
+        """Writes the structure figures computed so far into the cache (merged with what another
+        process wrote there meanwhile)."""
+        if self.structure_cache is None or not self._unsaved:
+            return
+        cache = self.structure_cache
+        stored = json.loads(cache.read_text()) if cache.exists() else {}
+        self._structures = {**stored, **self._structures}
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        write_atomically(cache, json.dumps(self._structures).encode())
+        self._unsaved = 0
 
     def features(self, set_path: str, pair_id: str, transform, rotation_deg: float | None = None,
                  seed: int = 0, voxel_size: float | None = None) -> dict[str, float] | None:
@@ -711,21 +777,28 @@ def search_arrays(results: list[tuple[dict, dict]], free_space: FreeSpace) -> np
     return np.array(rows, dtype=float).reshape(-1, len(SEARCH_FEATURES))
 
 
-def _search_rows(paths: list[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """flag_arrays of these runs' returned results, and their (R, 6) search evidence; refuses runs
-    of another search than the calibrated one."""
+def _search_rows(paths: list[str], structure: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """flag_arrays of these runs' returned results, and their (R, 6) search evidence, with
+    (structure) their (R, 4) STRUCTURE_FEATURES after it (R, 10); refuses runs of another search
+    than the calibrated one."""
     results = returned_results(paths)
     figures, right, groups = flag_arrays(results)
-    evidence = search_arrays(results, FreeSpace(None))
+    free_space = FreeSpace(None)
+    evidence = search_arrays(results, free_space)
     if not np.all(np.isfinite(evidence)):
         raise SystemExit("these runs include searches other than the calibrated one "
                          f"(an --option among {SEARCH_OPTIONS}); fit on runs of the default search")
+    if structure:
+        figured = [free_space.structure(run, row) for run, row in results]
+        free_space.save_structures()
+        evidence = np.c_[evidence, np.array([[f[n] for n in STRUCTURE_FEATURES] for f in figured],
+                                            dtype=float).reshape(-1, len(STRUCTURE_FEATURES))]
     return figures, evidence, right, groups
 
 
 def search_flag_columns(figures: np.ndarray, evidence: np.ndarray, needs_views: bool) -> np.ndarray:
-    """(R, F) what a search flag reads of (R, 11) figures and (R, 6) evidence: all eleven figures
-    and the evidence (needs_views), or the seven checks and the evidence."""
+    """(R, F) what a search flag reads of (R, 11) figures and (R, E) evidence (`_search_rows`'):
+    all eleven figures and the evidence (needs_views), or the seven checks and the evidence."""
     return np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
 
 
@@ -921,6 +994,7 @@ def report(args) -> None:
     free-space checks are computed once a result, whatever the number of calibrations."""
     calibrations = {path: Calibration.load(Path(path)) for path in args.calibration}
     needs_evidence = any(c.uses_search_evidence for c in calibrations.values())
+    needs_structure = any(c.uses_structure for c in calibrations.values())
     free_space = FreeSpace(Runtime.load(args.bundle))
     together = {path: [] for path in calibrations}
 
@@ -948,14 +1022,17 @@ def report(args) -> None:
             features = {name: info[name] for name in CHECK_FEATURES}
             checks = free_space.features(run["pairs"], row["id"], row["transform"], rotation, seed)
             evidence = free_space.search_evidence(run, row) if needs_evidence else None
+            structure = free_space.structure(run, row) if needs_structure else None
             for name, calibration in calibrations.items():
                 searched = (evidence or {}) if calibration.uses_search_evidence else {}
-                figures = {**features, **(checks or {}), **searched}
+                structured = structure if calibration.uses_structure else {}
+                figures = {**features, **(checks or {}), **searched, **structured}
                 _, registered = calibration.registered(figures)
                 rows[name].append((bool(row["success"][primary]), registered, row["rre_deg"], checks is not None))
         for name in calibrations:
             print(line(path, name, rows[name]), flush=True)
             together[name] += rows[name]
+        free_space.save_structures()
     if len(args.runs) > 1:
         for name in calibrations:
             print(line("together", name, together[name]), flush=True)

@@ -47,10 +47,10 @@ def _merge(paths: list[Path]) -> dict[tuple, dict]:
 
 def _reflag(group: dict, calibration) -> None:
     """Recomputes each row's confidence and registered with `calibration`, from its recorded
-    figures and, for the flags that read it, the search's evidence (fit_verification computes it
-    as the runtime does)."""
+    figures and, for the flags that read them, the search's evidence and the structure figures
+    (fit_verification computes them as the runtime does)."""
     evidence = None
-    if calibration is not None and calibration.uses_search_evidence:
+    if calibration is not None and (calibration.uses_search_evidence or calibration.uses_structure):
         import sys
 
         sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -65,9 +65,13 @@ def _reflag(group: dict, calibration) -> None:
         features = dict(search["candidates"][search["chosen"]]["features"])
         # the free-space checks of the result, where the run's runtime computed them (its quality)
         features.update({k: info[k] for k in FREE_SPACE_FEATURES if info.get(k) is not None})
-        if evidence is not None:
+        if evidence is not None and calibration.uses_search_evidence:
             features.update(evidence.search_evidence(group["run"], row) or {})
+        if evidence is not None and calibration.uses_structure:
+            features.update(evidence.structure(group["run"], row))
         info["confidence"], info["registered"] = calibration.registered(features)
+    if evidence is not None:
+        evidence.save_structures()
 
 
 def report(group: dict) -> dict:

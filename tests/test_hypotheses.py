@@ -15,7 +15,7 @@ from amr.geometry import apply
 from amr.geometry.frames import ScaledFrame, transform_to_data_units, transform_to_model_units
 from amr.geometry.transforms import make_transform
 from amr.runtime.bundle import BundleError, load_manifest, sha256_of, write_manifest
-from amr.runtime.chain import rotate_encoded_cloud, run_chain
+from amr.runtime.chain import prepare_encoding, rotate_encoded_cloud, run_chain
 from amr.runtime.hypotheses import rotation_hypotheses
 from amr.runtime.runtime import RegistrationOptions, Runtime
 from amr.runtime.scale import ScaleError, choose_voxel
@@ -31,6 +31,8 @@ from amr.runtime.verification import (
     encoded_free_space,
     free_space_checks,
     geometric_checks,
+    structure_checks,
+    surface_variation,
 )
 
 
@@ -134,6 +136,32 @@ def test_free_space_tells_a_symmetric_flip_that_fits_the_surfaces_from_the_truth
     assert min(bad[k] for k in violations) > 3 * max(good[k] for k in violations), (good, bad)
     # the overlapping part of each cloud falls where the other's camera saw a surface
     assert min(good["seen_src"], good["seen_tgt"]) > 0.2, good
+
+
+def test_the_common_views_structure_tells_a_symmetric_turn_from_the_truth(runtime):
+    """The synthetic room pair turned by 180 degrees about the vertical: walls and floor still meet
+    walls and floor, but the furniture of one cloud meets nothing off a plane in the other. The
+    figures need no backbone: the clouds prepared alone give the same ones."""
+    from conftest import REPO_ROOT
+
+    room = REPO_ROOT / "examples" / "synth_room"
+    points = np.load(room / "source.npy"), np.load(room / "target.npy")
+    src, tgt = (runtime.encode(p, 0.025) for p in points)
+    right = transform_to_model_units(np.loadtxt(room / "T_target_source.txt"), src.frame, tgt.frame)
+    centre = src.points_f.mean(axis=0)
+    turn = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    flipped = right @ make_transform(turn, centre - turn @ centre)
+    radius = runtime.manifest.chain.anchor_radius
+    good, bad = structure_checks(src, tgt, right, radius), structure_checks(src, tgt, flipped, radius)
+    # here 0.66 against 0.007, while a fifth to a quarter of either overlap lies off a plane
+    assert good["structure_overlap"] > 0.4 > 0.05 > bad["structure_overlap"], (good, bad)
+    assert 0.1 < good["structure_share"] < 0.5 and 0.0 < good["translation_constraint"] <= 1.0 / 3.0
+    variation = surface_variation(src)
+    assert variation.shape == (len(src.points_f),) and 0.0 <= variation.min() and variation.max() <= 1.0 / 3.0
+    prepared = [prepare_encoding(p, runtime.manifest.preprocess, 0.025) for p in points]
+    assert prepared[0].feats_f is None
+    assert structure_checks(*prepared, right, radius) == good
+    assert structure_checks(*prepared, flipped, radius) == bad
 
 
 def test_a_cloud_whose_origin_is_far_away_or_not_its_sensor_has_no_viewpoint(rng):
@@ -622,6 +650,50 @@ def test_search_flags_judge_default_searches_first_and_the_fit_reads_what_the_ru
     assert fv.FreeSpace(None).search_evidence({"pairs": "-", "options": {"extra": {"hypotheses": "1"}}}, row) is None
 
 
+def test_a_flag_over_the_structure_figures_gets_them_from_the_runtime_as_the_fit_recomputes_them(tiny, tmp_path):
+    """A calibration whose flag reads the structure figures: the runtime computes them for the
+    result it returns (they appear in its quality and decide its confidence), and the fitting
+    tool, from the recorded transform and voxel and the pair alone, gets the same numbers."""
+    import sys
+
+    from conftest import REPO_ROOT
+
+    from amr.runtime.verification import SEARCH_FEATURES, STRUCTURE_FEATURES, Flag
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    names = CHECK_FEATURES + SEARCH_FEATURES + STRUCTURE_FEATURES
+    on_structure = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names),
+                                 (0.0,) * (len(CHECK_FEATURES) + len(SEARCH_FEATURES)) + (4.0, 1.0, 2.0, 2.0), -1.0)
+    calibration = _calibration(accept_threshold=1.0, flags=(Flag(on_structure, 0.5),))
+    assert calibration.uses_structure and not _calibration().uses_structure
+    bundle = _calibrated_bundle(tiny, tmp_path / "structured", calibration)
+    runtime = Runtime.load(bundle)
+    pair = tiny.pair_set.pairs[0]
+    result = runtime.register(pair.load_source(), pair.load_target(), RegistrationOptions(voxel_size=0.025))
+    assert set(STRUCTURE_FEATURES) <= set(result.quality)
+    assert result.quality["structure_overlap"] > 0.0
+    assert result.confidence == on_structure.probability(result.quality)
+    run = {"pairs": str(tiny.pair_set.root), "options": {}}
+    row = {"id": pair.id, "transform": result.transform.tolist(), "info": {"scale": result.scale.to_dict()}}
+    cache = tmp_path / "structure.json"
+    fitting = fv.FreeSpace(None, bundle=bundle, structure_cache=cache)
+    recomputed = fitting.structure(run, row)
+    assert recomputed == {name: result.quality[name] for name in STRUCTURE_FEATURES}
+    fitting.save_structures()
+
+    class WithoutPairs(fv.FreeSpace):
+        def clouds(self, *args):
+            raise AssertionError("the pair was read again")
+
+    # kept in the cache file, which a later process reads instead of the pair
+    assert WithoutPairs(None, bundle=bundle, structure_cache=cache).structure(run, row) == recomputed
+    with pytest.raises(AssertionError, match="read again"):  # another transform is not in the cache
+        moved = np.array(row["transform"]) @ make_transform(np.eye(3), np.array([0.1, 0.0, 0.0]))
+        WithoutPairs(None, bundle=bundle, structure_cache=cache).structure(run, {**row, "transform": moved.tolist()})
+
+
 def test_report_rescores_a_run_with_several_calibrations_in_one_pass(tiny, tmp_path, capsys):
     """bench/fit_verification.py `report` on an `amr eval`-shaped run of a real registration, with
     two calibrations: each line gives that calibration's verdict, the one the runtime returns
@@ -675,7 +747,12 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     pytest.importorskip("skl2onnx")
     from conftest import REPO_ROOT
 
-    from amr.runtime.verification import FEATURE_NAMES, SEARCH_FEATURES, TreeEnsembleModel
+    from amr.runtime.verification import (
+        FEATURE_NAMES,
+        SEARCH_FEATURES,
+        STRUCTURE_FEATURES,
+        TreeEnsembleModel,
+    )
 
     sys.path.insert(0, str(REPO_ROOT / "bench"))
     import fit_verification as fv
@@ -683,10 +760,12 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     def right(features):
         return features["inlier_ratio"] > 0.3 and features["rival_score"] < 0.5
 
-    # one label in 1000 flipped: 98% precision at 95% confidence is within the trees' reach
-    runs = _eval_runs(tmp_path / "fit", rng, FEATURE_NAMES + SEARCH_FEATURES, right, flipped=0.001)
+    # one label in 1000 flipped: 98% precision at 95% confidence is within the trees' reach; the
+    # structure figures as a runtime records them (so the fit reads them, not the pairs)
+    further = SEARCH_FEATURES + STRUCTURE_FEATURES
+    runs = _eval_runs(tmp_path / "fit", rng, FEATURE_NAMES + further, right, flipped=0.001)
     # checked on runs not fitted on, of results without a viewpoint (the ones that flag judges)
-    checked = _eval_runs(tmp_path / "check", rng, CHECK_FEATURES + SEARCH_FEATURES, right, flipped=0.0)
+    checked = _eval_runs(tmp_path / "check", rng, CHECK_FEATURES + further, right, flipped=0.0)
     bundle = _calibrated_bundle(tiny, tmp_path / "searched", _calibration())
     calibration_path = str(bundle / "calibration.json")
     fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, check_runs=checked,
@@ -696,14 +775,15 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     assert calibration.files == tuple(flag[0] for flag in fv.SEARCH_FLAGS)
     with_views, without = calibration.flags
     assert isinstance(with_views.model, TreeEnsembleModel) and isinstance(without.model, TreeEnsembleModel)
-    assert with_views.model.features == FEATURE_NAMES + SEARCH_FEATURES
-    assert without.model.features == CHECK_FEATURES + SEARCH_FEATURES
-    good = {name: 0.5 for name in FEATURE_NAMES + SEARCH_FEATURES} | {"inlier_ratio": 0.9, "rival_score": 0.1}
+    assert with_views.model.features == FEATURE_NAMES + further
+    assert without.model.features == CHECK_FEATURES + further
+    assert calibration.uses_structure
+    good = {name: 0.5 for name in FEATURE_NAMES + further} | {"inlier_ratio": 0.9, "rival_score": 0.1}
     for flag in calibration.flags:
         assert 0.0 < flag.threshold < 1.0
         assert flag.model.probability(good) > 0.9 > 0.1 > flag.model.probability(good | {"rival_score": 0.9})
     assert calibration.flag_for(good) is with_views
-    unviewed = {name: good[name] for name in CHECK_FEATURES + SEARCH_FEATURES}
+    unviewed = {name: good[name] for name in CHECK_FEATURES + further}
     assert calibration.flag_for(unviewed) is without
     plain = {name: good[name] for name in CHECK_FEATURES}
     assert calibration.confidence(plain) == calibration.verdict.probability(plain)
@@ -714,7 +794,7 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     assert without_record["check_rows"] == 1200 and without_record["check_precision"] >= fv.TARGET_PRECISION
     assert without.threshold == max(without_record["threshold_check"], without_record["threshold_out_of_fold"])
     # where no threshold reaches the precision on the checked results, that flag registers nothing
-    hopeless = _eval_runs(tmp_path / "hopeless", rng, CHECK_FEATURES + SEARCH_FEATURES, lambda f: False, flipped=0.0)
+    hopeless = _eval_runs(tmp_path / "hopeless", rng, CHECK_FEATURES + further, lambda f: False, flipped=0.0)
     fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, check_runs=hopeless,
                                           out=str(tmp_path / "hopeless" / "calibration.json")))
     refused = Calibration.load(tmp_path / "hopeless" / "calibration.json")

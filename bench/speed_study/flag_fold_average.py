@@ -19,7 +19,7 @@ import fit_verification as fv  # noqa: E402
 
 
 def viewed_rows(paths):
-    figures, evidence, right, groups = fv._search_rows(paths)
+    figures, evidence, right, groups = fv._search_rows(paths, structure=False)
     viewed = np.all(np.isfinite(figures), axis=1)
     return fv.search_flag_columns(figures, evidence, True)[viewed], right[viewed], groups[viewed]
 

@@ -40,7 +40,7 @@ SETTINGS = {
 def flag_sets(paths, judged=False):
     """{flag: (features, right, groups)}: the rows each search flag is fitted on, or (judged) the
     rows it judges (those without a viewpoint for the one without)."""
-    figures, evidence, right, groups = fv._search_rows(paths)
+    figures, evidence, right, groups = fv._search_rows(paths, structure=False)
     viewed = np.all(np.isfinite(figures), axis=1)
     sets = {}
     for name, needs_views in (("with viewpoints", True), ("without", False)):

@@ -26,8 +26,8 @@ def precision_recall(chosen, right):
     return f"{right[chosen].mean():.4f} / {chosen[right].mean():.4f}"
 
 
-xu, eu, yu, gu = fv._search_rows(UNTURNED)
-xt, et, yt, gt = fv._search_rows(TURNED)
+xu, eu, yu, gu = fv._search_rows(UNTURNED, structure=False)
+xt, et, yt, gt = fv._search_rows(TURNED, structure=False)
 viewed_t = np.all(np.isfinite(xt), axis=1)
 shipped = Calibration.load("/tmp/evaltree/models/indoor/calibration.json")  # session 18's
 logistic = np.array([shipped.flag.probability(dict(zip(CHECK_FEATURES, row, strict=True))) for row in xt[:, :K]])

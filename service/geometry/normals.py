@@ -56,11 +56,29 @@ def smallest_eigenvectors(matrices: np.ndarray) -> np.ndarray:
     return vectors.astype(dtype)
 
 
+def local_scatter(points: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) scatter matrices (sums of outer products about their mean) of each point's
+    neighbours; points: (P, 3); neighbours: (N, k) int indices into points."""
+    gathered = points[neighbours]
+    local = gathered - gathered.mean(axis=1, keepdims=True)
+    return np.einsum("nki,nkj->nij", local, local)
+
+
 def pca_normals(points: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
     """(N, 3) unoriented unit normals: the smallest principal axis of each point's neighbours.
 
     points: (P, 3); neighbours: (N, k) int indices into points (k >= 3 for a defined normal).
     """
-    gathered = points[neighbours]
-    local = gathered - gathered.mean(axis=1, keepdims=True)
-    return smallest_eigenvectors(np.einsum("nki,nkj->nij", local, local))
+    return smallest_eigenvectors(local_scatter(points, neighbours))
+
+
+def pca_normals_and_variation(points: np.ndarray, neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """pca_normals, and (N,) each neighbourhood's surface variation: its smallest eigenvalue's
+    share of the trace, 0 on a plane, 1/3 for spread alike in every direction (edges and corners
+    lie between). The smallest eigenvalue is n^T S n of the normal, so no second decomposition."""
+    scatter = local_scatter(points, neighbours)
+    normals = smallest_eigenvectors(scatter)
+    smallest = np.einsum("ni,nij,nj->n", normals, scatter, normals)
+    trace = np.trace(scatter, axis1=1, axis2=2)
+    variation = np.where(trace > 0, smallest / np.where(trace > 0, trace, 1.0), 0.0)
+    return normals, np.clip(variation, 0.0, 1.0 / 3.0)

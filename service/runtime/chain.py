@@ -223,13 +223,28 @@ def encode_cloud(networks: StepNetworks, points: np.ndarray, preprocess: Preproc
     rotation: (3, 3) a turn of the model frame (levelling); estimates still come back in the
     caller's frame.
     """
-    points = np.asarray(points, dtype=np.float64)
-    frame = ScaledFrame(points.mean(axis=0), REFERENCE_VOXEL / voxel_size, rotation)
     # the networks' thread count (onnxruntime's intra-op threads) also runs the neighbour searches
-    prepared = prepare_cloud(frame.to_model(points), preprocess, workers=int(getattr(networks, "threads", 1)))
+    frame, prepared = _prepare(points, preprocess, voxel_size, rotation, int(getattr(networks, "threads", 1)))
     feats_c, feats_f = networks.encode(prepared)
     return EncodedCloud(frame, prepared.points_f, prepared.points_c, prepared.patches, feats_c, feats_f,
                         cKDTree(prepared.points_f), pyramid=prepared.pyramid)
+
+
+def prepare_encoding(points: np.ndarray, preprocess: PreprocessConfig, voxel_size: float = REFERENCE_VOXEL,
+                     rotation: np.ndarray | None = None, workers: int = 1) -> EncodedCloud:
+    """What encode_cloud makes of a cloud (N, 3, data units) without the backbone: its frame, fine
+    points, superpoints, patches, tree and pyramid, and no features (None). Verification figures
+    that read geometry alone are computed on it as the runtime computes them."""
+    frame, prepared = _prepare(points, preprocess, voxel_size, rotation, workers)
+    return EncodedCloud(frame, prepared.points_f, prepared.points_c, prepared.patches, None, None,
+                        cKDTree(prepared.points_f), pyramid=prepared.pyramid)
+
+
+def _prepare(points: np.ndarray, preprocess: PreprocessConfig, voxel_size: float, rotation: np.ndarray | None,
+             workers: int) -> tuple[ScaledFrame, PreparedCloud]:
+    points = np.asarray(points, dtype=np.float64)
+    frame = ScaledFrame(points.mean(axis=0), REFERENCE_VOXEL / voxel_size, rotation)
+    return frame, prepare_cloud(frame.to_model(points), preprocess, workers=workers)
 
 
 def rotate_encoded_cloud(networks: StepNetworks, cloud: EncodedCloud, rotation: np.ndarray,

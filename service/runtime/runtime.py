@@ -38,6 +38,7 @@ from .verification import (
     encoded_free_space,
     prepare_cloud_checks,
     search_evidence,
+    structure_checks,
 )
 
 # A model that levels clouds (`Manifest.level_clouds`) turns a scan upright when its estimated up
@@ -239,6 +240,9 @@ class Runtime:
                 # the flags that read it were fitted on this search's results alone
                 features.update(search_evidence(search.summary(), src.frame.centre,
                                                 REFERENCE_VOXEL / src.frame.scale))
+            if self.calibration.uses_structure:
+                features.update(structure_checks(src, tgt, transform_to_model_units(chain.transform, src.frame, tgt.frame),
+                                                 manifest.chain.anchor_radius))
             confidence, registered = self.calibration.registered(features)
         quality = {"inlier_ratio": chain.inlier_ratio, "estimated_overlap": chain.estimated_overlap,
                    "num_inliers": chain.steps[-1].num_inliers, **features}

@@ -27,7 +27,7 @@ import numpy as np
 
 from amr.errors import BundleError
 from amr.geometry.metrics import relative_rotation_error
-from amr.geometry.normals import pca_normals
+from amr.geometry.normals import pca_normals_and_variation
 
 from .chain import ChainResult, EncodedCloud, StepResult
 
@@ -49,6 +49,16 @@ FEATURE_NAMES = CHECK_FEATURES + FREE_SPACE_FEATURES
 # or few agreeing priors (docs/RESULTS.md, "Issue 16: the search's own evidence").
 SEARCH_FEATURES = ("first_accepted", "chains_refined", "rival_score", "rival_screen_score", "agreeing_priors",
                    "chain_turn_deg")
+# What the common view's structure says of the returned result (structure_checks): a symmetric
+# turn of a room lays wall on wall and floor on floor, but leaves furniture on nothing and the
+# alignment free to slide or turn, which figures of the whole overlap do not show. Of the points
+# off a plane (surface variation above STRUCTURE_VARIATION), the share that meet such a point of
+# the other cloud (structure_overlap), and their share of the overlap (structure_share); how
+# firmly the overlap's normals pin the translation and its lever arms the rotation (the smallest
+# eigenvalue of each point-to-plane information matrix: translation_constraint,
+# rotation_constraint). docs/RESULTS.md, "Issue 16: the common view's structure".
+STRUCTURE_FEATURES = ("structure_overlap", "structure_share", "translation_constraint", "rotation_constraint")
+STRUCTURE_VARIATION = 0.04
 # A candidate is a rival of the result when it is turned more than SEARCH_FAR_DEG from it or moves
 # the source's centroid more than SEARCH_FAR_VOXELS voxels (0.3 m at the reference 2.5 cm) away
 SEARCH_FAR_DEG = 10.0
@@ -95,14 +105,25 @@ def _nearest_neighbours(cloud: EncodedCloud, count: int) -> np.ndarray:
     return neighbours
 
 
-def cloud_normals(cloud: EncodedCloud) -> np.ndarray:
-    """(N, 3) unit normals of the fine points (smallest principal axis of each point's
-    NORMAL_NEIGHBOURS nearest points), unoriented; kept in the cloud's cache."""
+def _local_shape(cloud: EncodedCloud) -> tuple[np.ndarray, np.ndarray]:
     key = ("normals",)
     if key not in cloud.cache:
         points = cloud.points_f
-        cloud.cache[key] = pca_normals(points, _nearest_neighbours(cloud, min(NORMAL_NEIGHBOURS, len(points))))
+        cloud.cache[key] = pca_normals_and_variation(
+            points, _nearest_neighbours(cloud, min(NORMAL_NEIGHBOURS, len(points))))
     return cloud.cache[key]
+
+
+def cloud_normals(cloud: EncodedCloud) -> np.ndarray:
+    """(N, 3) unit normals of the fine points (smallest principal axis of each point's
+    NORMAL_NEIGHBOURS nearest points), unoriented; kept in the cloud's cache."""
+    return _local_shape(cloud)[0]
+
+
+def surface_variation(cloud: EncodedCloud) -> np.ndarray:
+    """(N,) surface variation of the fine points' neighbourhoods (those of cloud_normals): 0 on a
+    plane, up to 1/3; kept in the cloud's cache."""
+    return _local_shape(cloud)[1]
 
 
 def unit_features(cloud: EncodedCloud) -> np.ndarray:
@@ -166,6 +187,38 @@ def geometric_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.n
     return {"overlap_src": forward[0], "overlap_tgt": backward[0], "residual": 0.5 * (forward[1] + backward[1]),
             "normal_agreement": 0.5 * (forward[2] + backward[2]),
             "feature_agreement": 0.5 * (forward[3] + backward[3])}
+
+
+def _structure_one_way(moved: np.ndarray, moved_normals: np.ndarray, cloud: EncodedCloud, other: EncodedCloud,
+                       radius: float) -> tuple[float, float, float, float]:
+    distances, indices = other.tree.query(moved, distance_upper_bound=radius)
+    found = np.isfinite(distances)
+    structured = surface_variation(cloud) > STRUCTURE_VARIATION
+    meets = np.zeros(len(moved), dtype=bool)
+    meets[found] = surface_variation(other)[indices[found]] > STRUCTURE_VARIATION
+    structure_overlap = float((meets & structured).sum() / max(int(structured.sum()), 1))
+    if found.sum() < 3:
+        return structure_overlap, float(structured[found].mean()) if found.any() else 0.0, 0.0, 0.0
+    overlap_points, overlap_normals = moved[found].astype(np.float64), moved_normals[found].astype(np.float64)
+    translation = np.linalg.eigvalsh(overlap_normals.T @ overlap_normals / len(overlap_normals))[0]
+    # lever arms about the overlap's centroid in units of its RMS radius, so the figure has no unit
+    arms = overlap_points - overlap_points.mean(axis=0)
+    arms /= max(float(np.sqrt((arms ** 2).sum(axis=1).mean())), 1e-12)
+    levers = np.cross(arms, overlap_normals)
+    rotation = np.linalg.eigvalsh(levers.T @ levers / len(levers))[0]
+    return structure_overlap, float(structured[found].mean()), float(translation), float(rotation)
+
+
+def structure_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
+                     radius: float) -> dict[str, float]:
+    """STRUCTURE_FEATURES under transform_model (4, 4, model units), each the mean of both
+    directions; the overlap is what finds the other cloud within radius (model units)."""
+    rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
+    forward = _structure_one_way(src.points_f @ rotation.T + translation, cloud_normals(src) @ rotation.T,
+                                 src, tgt, radius)
+    backward = _structure_one_way((tgt.points_f - translation) @ rotation, cloud_normals(tgt) @ rotation,
+                                  tgt, src, radius)
+    return {name: 0.5 * (a + b) for name, a, b in zip(STRUCTURE_FEATURES, forward, backward, strict=True)}
 
 
 def _sensor_view(points_model: np.ndarray, origin_model: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -326,7 +379,7 @@ def search_evidence(summary: dict, centre: np.ndarray, voxel_size: float) -> dic
             "chain_turn_deg": relative_rotation_error(chosen, prior)}
 
 
-KNOWN_FEATURES = FEATURE_NAMES + SEARCH_FEATURES
+KNOWN_FEATURES = FEATURE_NAMES + SEARCH_FEATURES + STRUCTURE_FEATURES
 
 
 def _check_known(features: tuple[str, ...]) -> None:
@@ -497,6 +550,11 @@ class Calibration:
     def uses_search_evidence(self) -> bool:
         """Whether a flag reads SEARCH_FEATURES (the runtime then computes them, for default searches)."""
         return any(set(SEARCH_FEATURES) & set(f.model.features) for f in self.flags)
+
+    @property
+    def uses_structure(self) -> bool:
+        """Whether a flag reads STRUCTURE_FEATURES (the runtime then computes them for the result)."""
+        return any(set(STRUCTURE_FEATURES) & set(f.model.features) for f in self.flags)
 
     def candidate_score(self, features: dict[str, float]) -> float:
         if self.verdict_free_space is not None and all(name in features for name in FREE_SPACE_FEATURES):
