@@ -316,8 +316,11 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
                          f" {record.get('registered_recall', float('nan')):.3f})")
         lines.append("- The search's own evidence (whether the first chain was accepted, the chains refined, the best"
                      " verdict and screening scores of candidates more than 10 deg or 12 voxels from the result, the"
-                     " screened priors that agree with it, how far the returned chain turned its prior) joins the"
-                     " figures above in the flags that judge a result"
+                     " screened priors that agree with it, how far the returned chain turned its prior)"
+                     + (", with the common view's structure (of the points off a plane, the share that meets such a"
+                        " point of the other cloud and their share of the overlap; how firmly the overlap's normals pin"
+                        " the translation and its lever arms the rotation)," if c.uses_structure else "")
+                     + " joins the figures above in the flags that judge a result"
                      " of the default search (its hypotheses and runners-up as above, from the base's prior): "
                      + "; ".join(parts) + ". A single chain (`hypotheses=1`), another search or a caller's `init`"
                      " keeps the flags above.")
