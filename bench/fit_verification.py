@@ -261,9 +261,11 @@ def returned_rows(paths: list[str]) -> list[dict]:
     return rows
 
 
-# Where FreeSpace keeps the structure figures it computed (keyed by pair, turn, voxel and
-# transform, so a cache serves every run and never a result it was not computed for)
+# Where FreeSpace keeps the structure figures it computed (keyed by their names and
+# STRUCTURE_VERSION, the pair, its turn, voxel and transform, so a cache serves every run and never a
+# result it was not computed for); STRUCTURE_VERSION goes up whenever structure_checks changes
 STRUCTURE_CACHE = Path("runs/structure_figures.json")
+STRUCTURE_VERSION = 2
 
 
 class FreeSpace:
@@ -339,8 +341,8 @@ class FreeSpace:
             return {name: float(info[name]) for name in STRUCTURE_FEATURES}
         rotation, seed = run["options"].get("random_rotation_deg"), run["options"].get("seed", 0)
         voxel = float(info["scale"]["voxel_size"])
-        key = hashlib.sha256(json.dumps([run["pairs"], row["id"], rotation, seed, voxel, row["transform"]])
-                             .encode()).hexdigest()[:24]
+        key = hashlib.sha256(json.dumps([STRUCTURE_VERSION, STRUCTURE_FEATURES, run["pairs"], row["id"], rotation,
+                                         seed, voxel, row["transform"]]).encode()).hexdigest()[:24]
         if self._structures is None:
             cache = self.structure_cache
             self._structures = json.loads(cache.read_text()) if cache is not None and cache.exists() else {}

@@ -164,6 +164,42 @@ def test_the_common_views_structure_tells_a_symmetric_turn_from_the_truth(runtim
     assert structure_checks(*prepared, flipped, radius) == bad
 
 
+def _box_surface(low, high, step: float = 0.02) -> np.ndarray:
+    """(N, 3) points on the faces of an axis-aligned box standing on z = low[2] (no bottom face)."""
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    faces = []
+    for axis in range(3):
+        u, v = (a for a in range(3) if a != axis)
+        grid = np.stack(np.meshgrid(np.arange(low[u], high[u] + 1e-9, step), np.arange(low[v], high[v] + 1e-9, step)),
+                        axis=-1).reshape(-1, 2)
+        for side in (low[axis], high[axis]) if axis != 2 else (high[axis],):
+            face = np.empty((len(grid), 3))
+            face[:, [u, v]], face[:, axis] = grid, side
+            faces.append(face)
+    return np.concatenate(faces)
+
+
+def test_a_view_that_matches_itself_under_a_turn_is_told_from_one_that_does_not(runtime, rng):
+    """Two scans of a square table on a floor match themselves under a quarter turn about the
+    floor's normal, so nothing in them can tell that turn from the truth; an L of two boxes does
+    not. The turn's axis comes from the normals, which a cube's own spread would not give."""
+    xy = np.stack(np.meshgrid(np.arange(-1.5, 1.5, 0.02), np.arange(-1.5, 1.5, 0.02)), axis=-1).reshape(-1, 2)
+    floor = np.c_[xy, np.zeros(len(xy))]
+    square = np.concatenate([floor, _box_surface([-0.4, -0.4, 0.0], [0.4, 0.4, 0.7])])
+    ell = np.concatenate([floor, _box_surface([-0.6, -0.4, 0.0], [0.6, 0.0, 0.7]),
+                          _box_surface([0.2, 0.0, 0.0], [0.6, 0.8, 0.4])])
+    radius = runtime.manifest.chain.anchor_radius
+    figures = {}
+    for name, scene in (("square", square), ("ell", ell)):
+        src, tgt = (prepare_encoding(scene + rng.normal(scale=0.002, size=scene.shape), runtime.manifest.preprocess)
+                    for _ in range(2))
+        figures[name] = structure_checks(src, tgt, np.eye(4), radius)
+    # here 0.999 and 1.0 against 0.72 and 0.49: the floor still meets the floor under the turn
+    assert figures["square"]["symmetric_structure"] > 0.9 > 0.6 > figures["ell"]["symmetric_structure"], figures
+    assert figures["square"]["symmetric_overlap"] > 0.9 > figures["ell"]["symmetric_overlap"], figures
+    assert min(f["structure_overlap"] for f in figures.values()) > 0.9  # both aligned as they are
+
+
 def test_a_cloud_whose_origin_is_far_away_or_not_its_sensor_has_no_viewpoint(rng):
     directions = rng.normal(size=(40000, 3))
     points = 2.0 * directions / np.linalg.norm(directions, axis=1, keepdims=True)  # a room seen from its centre
@@ -665,7 +701,8 @@ def test_a_flag_over_the_structure_figures_gets_them_from_the_runtime_as_the_fit
 
     names = CHECK_FEATURES + SEARCH_FEATURES + STRUCTURE_FEATURES
     on_structure = LogisticModel(names, (0.0,) * len(names), (1.0,) * len(names),
-                                 (0.0,) * (len(CHECK_FEATURES) + len(SEARCH_FEATURES)) + (4.0, 1.0, 2.0, 2.0), -1.0)
+                                 (0.0,) * (len(CHECK_FEATURES) + len(SEARCH_FEATURES)) + (4.0, 1.0, 2.0, 2.0, -1.0, -1.0),
+                                 -1.0)
     calibration = _calibration(accept_threshold=1.0, flags=(Flag(on_structure, 0.5),))
     assert calibration.uses_structure and not _calibration().uses_structure
     bundle = _calibrated_bundle(tiny, tmp_path / "structured", calibration)

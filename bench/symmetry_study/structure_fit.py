@@ -5,7 +5,8 @@ computes them by fit_verification's FreeSpace and cached in runs/structure_figur
 Validation only: for each search flag (with viewpoints; without), out of fold by scene on A + B
 at the shipped threshold rule, and fitted on A, scored on B at A's out-of-fold threshold (how a
 threshold carries to scenes drawn later), as bench/speed_study/flag_refit_study.py measures the
-shipped columns; all four figures, and each alone. Also, for each flag, the figures' medians over
+shipped columns; the four figures of the common view's structure, those and its two of
+self-symmetry (all six, shipped), and each alone. Also, for each flag, the figures' medians over
 the right results, the wrong ones, and the wrong ones that the flag without them registers out of
 fold.
 
@@ -69,7 +70,8 @@ def main() -> None:
         (xa, sa, ya, ga), (xb, sb, yb, gb) = set_a[flag], set_b[flag]
         print(f"{flag}: A {len(ya)} results, B {len(yb)}", flush=True)
         shipped_held = None
-        variants = [("shipped columns", []), ("+ structure figures", list(range(len(names)))),
+        variants = [("session 20's columns", []), ("+ the first four", [0, 1, 2, 3]),
+                    ("+ all six (shipped)", list(range(len(names)))),
                     *((f"+ {n}", [i]) for i, n in enumerate(names))]
         for label, chosen in variants:
             check = None

@@ -56,9 +56,19 @@ SEARCH_FEATURES = ("first_accepted", "chains_refined", "rival_score", "rival_scr
 # the other cloud (structure_overlap), and their share of the overlap (structure_share); how
 # firmly the overlap's normals pin the translation and its lever arms the rotation (the smallest
 # eigenvalue of each point-to-plane information matrix: translation_constraint,
-# rotation_constraint). docs/RESULTS.md, "Issue 16: the common view's structure".
-STRUCTURE_FEATURES = ("structure_overlap", "structure_share", "translation_constraint", "rotation_constraint")
+# rotation_constraint); and whether the common view matches itself under a quarter, half or
+# three-quarter turn about one of the principal directions of its normals (the floor's, the
+# walls'), through its off-plane part's centroid (a square or round table on a floor does: such a
+# view cannot tell the turn from the truth): the
+# largest share of the overlap (symmetric_overlap) and of its off-plane points
+# (symmetric_structure) that still meet the other cloud under such a turn. docs/RESULTS.md,
+# "Issue 16: the common view's structure".
+STRUCTURE_FEATURES = ("structure_overlap", "structure_share", "translation_constraint", "rotation_constraint",
+                      "symmetric_overlap", "symmetric_structure")
 STRUCTURE_VARIATION = 0.04
+SYMMETRY_TURNS_DEG = (90.0, 180.0, 270.0)
+# the turns go through the centroid of the overlap's off-plane points when there are this many
+SYMMETRY_MIN_STRUCTURE = 20
 # A candidate is a rival of the result when it is turned more than SEARCH_FAR_DEG from it or moves
 # the source's centroid more than SEARCH_FAR_VOXELS voxels (0.3 m at the reference 2.5 cm) away
 SEARCH_FAR_DEG = 10.0
@@ -209,16 +219,46 @@ def _structure_one_way(moved: np.ndarray, moved_normals: np.ndarray, cloud: Enco
     return structure_overlap, float(structured[found].mean()), float(translation), float(rotation)
 
 
+def _self_symmetry(moved: np.ndarray, moved_normals: np.ndarray, cloud: EncodedCloud, other: EncodedCloud,
+                   radius: float) -> tuple[float, float]:
+    """(symmetric_overlap, symmetric_structure) of one cloud's points (N, 3) and normals moved into
+    the other's frame. The turns' axes are the eigenvectors of the overlap's normal scatter, which
+    man-made scenes align with their floor and walls (the points' own principal axes wander on
+    anything near isotropic, such as a cube)."""
+    from scipy.spatial.transform import Rotation
+
+    distances, _ = other.tree.query(moved, distance_upper_bound=radius)
+    found = np.isfinite(distances)
+    overlap, normals = moved[found].astype(np.float64), moved_normals[found].astype(np.float64)
+    structured = (surface_variation(cloud) > STRUCTURE_VARIATION)[found]
+    if len(overlap) < 10:
+        return 0.0, 0.0
+    centre = (overlap[structured] if structured.sum() >= SYMMETRY_MIN_STRUCTURE else overlap).mean(axis=0)
+    _, axes = np.linalg.eigh(normals.T @ normals)
+    best_all = best_structure = 0.0
+    for axis in axes.T:
+        for angle in SYMMETRY_TURNS_DEG:
+            turn = Rotation.from_rotvec(np.radians(angle) * axis).as_matrix()
+            met = np.isfinite(other.tree.query((overlap - centre) @ turn.T + centre, distance_upper_bound=radius)[0])
+            best_all = max(best_all, float(met.mean()))
+            if structured.any():
+                best_structure = max(best_structure, float(met[structured].mean()))
+    return best_all, best_structure
+
+
 def structure_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.ndarray,
                      radius: float) -> dict[str, float]:
-    """STRUCTURE_FEATURES under transform_model (4, 4, model units), each the mean of both
-    directions; the overlap is what finds the other cloud within radius (model units)."""
+    """STRUCTURE_FEATURES under transform_model (4, 4, model units): the first four the mean of
+    both directions, the symmetry of the source's overlap moved onto the target; the overlap is
+    what finds the other cloud within radius (model units)."""
     rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
-    forward = _structure_one_way(src.points_f @ rotation.T + translation, cloud_normals(src) @ rotation.T,
-                                 src, tgt, radius)
+    moved_src, moved_normals = src.points_f @ rotation.T + translation, cloud_normals(src) @ rotation.T
+    forward = _structure_one_way(moved_src, moved_normals, src, tgt, radius)
     backward = _structure_one_way((tgt.points_f - translation) @ rotation, cloud_normals(tgt) @ rotation,
                                   tgt, src, radius)
-    return {name: 0.5 * (a + b) for name, a, b in zip(STRUCTURE_FEATURES, forward, backward, strict=True)}
+    figures = [0.5 * (a + b) for a, b in zip(forward, backward, strict=True)]
+    symmetry = _self_symmetry(moved_src, moved_normals, src, tgt, radius)
+    return dict(zip(STRUCTURE_FEATURES, [*figures, *symmetry], strict=True))
 
 
 def _sensor_view(points_model: np.ndarray, origin_model: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
