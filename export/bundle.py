@@ -319,7 +319,9 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
                      " screened priors that agree with it, how far the returned chain turned its prior)"
                      + (", with the common view's structure (of the points off a plane, the share that meets such a"
                         " point of the other cloud and their share of the overlap; how firmly the overlap's normals pin"
-                        " the translation and its lever arms the rotation)," if c.uses_structure else "")
+                        " the translation and its lever arms the rotation; how much of the overlap still meets the"
+                        " other cloud under a quarter, half or three-quarter turn about its normals' principal"
+                        " directions)," if c.uses_structure else "")
                      + " joins the figures above in the flags that judge a result"
                      " of the default search (its hypotheses and runners-up as above, from the base's prior): "
                      + "; ".join(parts) + ". A single chain (`hypotheses=1`), another search or a caller's `init`"
