@@ -194,9 +194,10 @@ def test_a_view_that_matches_itself_under_a_turn_is_told_from_one_that_does_not(
         src, tgt = (prepare_encoding(scene + rng.normal(scale=0.002, size=scene.shape), runtime.manifest.preprocess)
                     for _ in range(2))
         figures[name] = structure_checks(src, tgt, np.eye(4), radius)
-    # here 0.999 and 1.0 against 0.72 and 0.49: the floor still meets the floor under the turn
-    assert figures["square"]["symmetric_structure"] > 0.9 > 0.6 > figures["ell"]["symmetric_structure"], figures
-    assert figures["square"]["symmetric_overlap"] > 0.9 > figures["ell"]["symmetric_overlap"], figures
+    # over eight noise draws 0.87-1.0 and 0.91-1.0 against 0.49-0.56 and 0.72-0.73 (the floor still
+    # meets the floor under the turn); the voxel grid and the noise keep the square short of exact
+    assert figures["square"]["symmetric_structure"] > 0.8 > 0.65 > figures["ell"]["symmetric_structure"], figures
+    assert figures["square"]["symmetric_overlap"] > 0.85 > 0.8 > figures["ell"]["symmetric_overlap"], figures
     assert min(f["structure_overlap"] for f in figures.values()) > 0.9  # both aligned as they are
 
 

@@ -59,10 +59,9 @@ SEARCH_FEATURES = ("first_accepted", "chains_refined", "rival_score", "rival_scr
 # rotation_constraint); and whether the common view matches itself under a quarter, half or
 # three-quarter turn about one of the principal directions of its normals (the floor's, the
 # walls'), through its off-plane part's centroid (a square or round table on a floor does: such a
-# view cannot tell the turn from the truth): the
-# largest share of the overlap (symmetric_overlap) and of its off-plane points
-# (symmetric_structure) that still meet the other cloud under such a turn. docs/RESULTS.md,
-# "Issue 16: the common view's structure".
+# view cannot tell the turn from the truth): the largest share of the overlap (symmetric_overlap)
+# and of its off-plane points (symmetric_structure) that still meet the other cloud under such a
+# turn. docs/RESULTS.md, "Issue 16: the common view's structure, session 21".
 STRUCTURE_FEATURES = ("structure_overlap", "structure_share", "translation_constraint", "rotation_constraint",
                       "symmetric_overlap", "symmetric_structure")
 STRUCTURE_VARIATION = 0.04
