@@ -1,5 +1,5 @@
-"""Session 21, issue 16: two thirds of the wrong answers that the search flag with viewpoints
-registers on validation are near misses (RRE 1-13 deg, RMSE 0.2-0.45 m), not flips. Would the
+"""Session 21, issue 16: most wrong answers that the search flag with viewpoints registers on
+validation are near misses (RRE 1-13 deg, RMSE 0.2-0.45 m), not flips. Would the
 runtime's classical refinement (`refine` icp / gicp, from the returned transform at the run's
 voxel) make them right, and what does it do to the right answers it registers? Validation only:
 the flag's probabilities out of fold by scene on the 6900 results (as structure_fit.py), the
