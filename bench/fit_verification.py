@@ -781,8 +781,8 @@ def search_arrays(results: list[tuple[dict, dict]], free_space: FreeSpace) -> np
 
 def _search_rows(paths: list[str], structure: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """flag_arrays of these runs' returned results, and their (R, 6) search evidence, with
-    (structure) their (R, 4) STRUCTURE_FEATURES after it (R, 10); refuses runs of another search
-    than the calibrated one."""
+    (structure) their STRUCTURE_FEATURES after it (R, 12); refuses runs of another search than the
+    calibrated one. The session-20 studies read it without the structure, as they ran."""
     results = returned_results(paths)
     figures, right, groups = flag_arrays(results)
     free_space = FreeSpace(None)
