@@ -199,8 +199,10 @@ def geometric_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.n
 
 
 def _structure_one_way(moved: np.ndarray, moved_normals: np.ndarray, cloud: EncodedCloud, other: EncodedCloud,
-                       radius: float) -> tuple[float, float, float, float]:
-    distances, indices = other.tree.query(moved, distance_upper_bound=radius)
+                       nearest: tuple[np.ndarray, np.ndarray]) -> tuple[float, float, float, float]:
+    """The first four STRUCTURE_FEATURES one way; nearest: (distances, indices) of the moved points'
+    neighbours in the other cloud within the radius (inf beyond it)."""
+    distances, indices = nearest
     found = np.isfinite(distances)
     structured = surface_variation(cloud) > STRUCTURE_VARIATION
     meets = np.zeros(len(moved), dtype=bool)
@@ -219,15 +221,13 @@ def _structure_one_way(moved: np.ndarray, moved_normals: np.ndarray, cloud: Enco
 
 
 def _self_symmetry(moved: np.ndarray, moved_normals: np.ndarray, cloud: EncodedCloud, other: EncodedCloud,
-                   radius: float) -> tuple[float, float]:
+                   found: np.ndarray, radius: float) -> tuple[float, float]:
     """(symmetric_overlap, symmetric_structure) of one cloud's points (N, 3) and normals moved into
-    the other's frame. The turns' axes are the eigenvectors of the overlap's normal scatter, which
-    man-made scenes align with their floor and walls (the points' own principal axes wander on
-    anything near isotropic, such as a cube)."""
+    the other's frame, found (N,) those with a neighbour there within radius. The turns' axes are
+    the eigenvectors of the overlap's normal scatter, which man-made scenes align with their floor
+    and walls (the points' own principal axes wander on anything near isotropic, such as a cube)."""
     from scipy.spatial.transform import Rotation
 
-    distances, _ = other.tree.query(moved, distance_upper_bound=radius)
-    found = np.isfinite(distances)
     overlap, normals = moved[found].astype(np.float64), moved_normals[found].astype(np.float64)
     structured = (surface_variation(cloud) > STRUCTURE_VARIATION)[found]
     if len(overlap) < 10:
@@ -252,11 +252,14 @@ def structure_checks(src: EncodedCloud, tgt: EncodedCloud, transform_model: np.n
     what finds the other cloud within radius (model units)."""
     rotation, translation = transform_model[:3, :3], transform_model[:3, 3]
     moved_src, moved_normals = src.points_f @ rotation.T + translation, cloud_normals(src) @ rotation.T
-    forward = _structure_one_way(moved_src, moved_normals, src, tgt, radius)
-    backward = _structure_one_way((tgt.points_f - translation) @ rotation, cloud_normals(tgt) @ rotation,
-                                  tgt, src, radius)
+    moved_tgt = (tgt.points_f - translation) @ rotation
+    # the forward neighbours serve both the forward figures and the symmetry's overlap
+    nearest_src = tgt.tree.query(moved_src, distance_upper_bound=radius)
+    forward = _structure_one_way(moved_src, moved_normals, src, tgt, nearest_src)
+    backward = _structure_one_way(moved_tgt, cloud_normals(tgt) @ rotation, tgt, src,
+                                  src.tree.query(moved_tgt, distance_upper_bound=radius))
     figures = [0.5 * (a + b) for a, b in zip(forward, backward, strict=True)]
-    symmetry = _self_symmetry(moved_src, moved_normals, src, tgt, radius)
+    symmetry = _self_symmetry(moved_src, moved_normals, src, tgt, np.isfinite(nearest_src[0]), radius)
     return dict(zip(STRUCTURE_FEATURES, [*figures, *symmetry], strict=True))
 
 
