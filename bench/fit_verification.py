@@ -87,6 +87,12 @@ SEARCH_FLAGS = (("flag_search_free_space.onnx", FEATURE_NAMES + SEARCH_FEATURES 
 # rows alone comes in under it on new scenes about half the time (session 19: 98.0% out of fold,
 # 97.3% on the xl test pairs)
 SEARCH_FLAG_Z = 1.645
+# Since session 22 their thresholds are set last, on validation results of the shipped search that no
+# flag was fitted on, for 98% precision in 95% of 2000 resamplings of their scenes
+# (scene_bootstrap_threshold; fit-thresholds): the rule above promised 98.3% out of fold and four
+# test sets of new scenes gave 97.5-98.0%, their wrong results clustered in a few scenes
+THRESHOLD_CONFIDENCE = 0.95
+THRESHOLD_DRAWS = 2000
 # `amr eval --option` names that make a search other than the calibrated one
 SEARCH_OPTIONS = ("hypotheses", "alternatives", "exhaustive", "init")
 
@@ -427,6 +433,13 @@ def registered_threshold(confidences: np.ndarray, right: np.ndarray, z: float = 
         if right[called].mean() < TARGET_PRECISION:
             break
         threshold = float(t)
+    return _gap_middle(threshold, confidences, right)
+
+
+def _gap_middle(threshold: float, confidences: np.ndarray, right: np.ndarray) -> float:
+    """threshold moved to the middle (in log-odds) of the gap below the lowest right result at
+    or above it, whose lower edge is the highest wrong result under that right one (see
+    registered_threshold)."""
     kept_right = confidences[right & (confidences >= threshold)]
     if not len(kept_right):
         return threshold
@@ -769,6 +782,35 @@ def write_trees(model, features: np.ndarray, names: tuple[str, ...], path: Path)
     return trees, difference
 
 
+def scene_bootstrap_threshold(confidences: np.ndarray, right: np.ndarray, groups: np.ndarray,
+                              confidence: float = THRESHOLD_CONFIDENCE, draws: int = THRESHOLD_DRAWS,
+                              seed: int = 0) -> float:
+    """The confidence threshold for `registered` from (R,) confidences of results the flag was not
+    fitted on, (R,) right, (R,) groups (scenes): the lowest one at which the precision of the
+    results called registered reaches TARGET_PRECISION in `confidence` of `draws` resamplings of
+    whole scenes with replacement, then moved to the middle of the gap below it as
+    registered_threshold does (1.0: none reaches it). Resampling scenes, not results, counts a
+    scene whose symmetric tables fool the flag on many of its pairs as the one draw of a room it
+    is: a Wilson bound over results takes those pairs as independent and promises too much."""
+    confidences, right = np.asarray(confidences, dtype=np.float64), np.asarray(right, dtype=bool)
+    scenes, scene_index = np.unique(np.asarray(groups), return_inverse=True)
+    levels = np.sort(np.unique(confidences))[::-1]  # (T,) the candidate thresholds, highest first
+    rank = np.searchsorted(-levels, -confidences)  # (R,) a result is called at levels[j] for j >= rank
+    called = np.zeros((len(scenes), len(levels)))
+    right_called = np.zeros((len(scenes), len(levels)))
+    np.add.at(called, (scene_index, rank), 1.0)
+    np.add.at(right_called, (scene_index, rank), right.astype(float))
+    called, right_called = np.cumsum(called, axis=1), np.cumsum(right_called, axis=1)  # (S, T)
+    weights = np.random.default_rng(seed).multinomial(len(scenes), np.full(len(scenes), 1.0 / len(scenes)),
+                                                      size=draws).astype(float)  # (B, S) times each scene is drawn
+    drawn_called, drawn_right = weights @ called, weights @ right_called  # (B, T)
+    precision = np.where(drawn_called > 0, drawn_right / np.maximum(drawn_called, 1.0), 0.0)
+    holds = np.quantile(precision, 1.0 - confidence, axis=0) >= TARGET_PRECISION  # (T,)
+    if not holds.any():
+        return 1.0
+    return _gap_middle(float(levels[np.flatnonzero(holds).max()]), confidences, right)
+
+
 def search_arrays(results: list[tuple[dict, dict]], free_space: FreeSpace) -> np.ndarray:
     """(R, 5) SEARCH_FEATURES of each (run, row) of `returned_results` (NaN for a run of
     another search than the calibrated one)."""
@@ -870,6 +912,56 @@ def fit_flag_search(args) -> None:
                                  provenance={**calibration.provenance, "flags": records})
     write_atomically(out, (json.dumps(result.to_dict(), indent=1) + "\n").encode())
     print(f"wrote {out} and {', '.join(r['file'] for r in records)} beside it")
+
+
+def fit_thresholds(args) -> None:
+    """Sets the thresholds of the calibration's search flags (SEARCH_FLAGS, as fit-flag-search
+    wrote them) on validation runs of the shipped search that no flag was fitted on: each one
+    judges the results it would judge in use (with viewpoints: those whose clouds both have one;
+    without: every result, the free-space checks left out, as it was fitted), and its threshold
+    becomes the higher of its fitted one and scene_bootstrap_threshold's on them, so that a
+    threshold is only ever raised. Refuses runs of a set a flag was fitted on."""
+    import dataclasses
+
+    calibration = Calibration.load(Path(args.calibration))
+    records = calibration.provenance.get("flags", [])
+    if len(calibration.flags) != len(SEARCH_FLAGS) or len(records) != len(SEARCH_FLAGS):
+        raise SystemExit(f"{args.calibration} has no search flags of fit-flag-search to set thresholds for")
+    figures, evidence, right, groups = _search_rows(args.runs)
+    sets = sorted({g.split("|")[0] for g in groups})
+    flags, updated = [], []
+    for flag, record, (file, names, needs_views, _) in zip(calibration.flags, records, SEARCH_FLAGS, strict=True):
+        if tuple(flag.model.features) != tuple(names):
+            raise SystemExit(f"{file} reads other features than SEARCH_FLAGS names; refit it with fit-flag-search")
+        fitted_on = set(record.get("fitted_on", [])) | set(record.get("checked_on", []))
+        if fitted_on & set(sets):
+            raise SystemExit(f"{file} was fitted or checked on {sorted(fitted_on & set(sets))}: "
+                             "set its threshold on validation pairs it has not seen")
+        columns = search_flag_columns(figures, evidence, needs_views)
+        judged = np.all(np.isfinite(columns), axis=1)
+        confidences = flag.model.probabilities(columns[judged])
+        labels, scenes = right[judged], groups[judged]
+        bootstrap = scene_bootstrap_threshold(confidences, labels, scenes, args.confidence, args.draws)
+        threshold = max(flag.threshold, bootstrap)
+        precision, recall = _precision_recall(confidences, labels, threshold)
+        fitted_precision, fitted_recall = _precision_recall(confidences, labels, flag.threshold)
+        print(f"{file}: {int(judged.sum())} results of {len(np.unique(scenes))} scenes, {labels.mean():.1%} right; "
+              f"at the fitted threshold {flag.threshold:.4f} precision {fitted_precision:.4f}, recall "
+              f"{fitted_recall:.4f}; scene bootstrap threshold {bootstrap:.4f}; set {threshold:.4f}: precision "
+              f"{precision:.4f}, recall {recall:.4f}", flush=True)
+        flags.append(dataclasses.replace(flag, threshold=threshold))
+        updated.append({**record, "threshold": threshold, "threshold_fitted": flag.threshold,
+                        "threshold_rule": record["threshold_rule"] + f"; then raised where lower than the threshold at "
+                                          f"which precision >= {TARGET_PRECISION} in {args.confidence:.0%} of "
+                                          f"{args.draws} resamplings of the scenes of results not fitted on",
+                        "thresholded_on": sets, "threshold_rows": int(judged.sum()),
+                        "threshold_scenes": int(len(np.unique(scenes))), "threshold_bootstrap": bootstrap,
+                        "threshold_precision": precision, "threshold_recall": recall,
+                        "date_threshold": time.strftime("%Y-%m-%d")})
+    result = dataclasses.replace(calibration, flags=tuple(flags),
+                                 provenance={**calibration.provenance, "flags": updated})
+    write_atomically(Path(args.out), (json.dumps(result.to_dict(), indent=1) + "\n").encode())
+    print(f"wrote {args.out} (the flags' graphs unchanged: copy them beside it)")
 
 
 def fit_flag_boosted(args) -> None:
@@ -1106,6 +1198,14 @@ def main() -> None:
                    help="validation runs not fitted on (e.g. turned sources) whose results must reach the precision too")
     p.add_argument("--out", required=True, help="the calibration written; the flags' graphs go beside it")
     p.set_defaults(func=fit_flag_search)
+    p = sub.add_parser("fit-thresholds", help="raise the search flags' thresholds on validation runs not fitted on")
+    p.add_argument("--calibration", required=True)
+    p.add_argument("--runs", nargs="+", required=True,
+                   help="amr eval --out runs of the shipped search on validation pairs no flag was fitted on")
+    p.add_argument("--confidence", type=float, default=THRESHOLD_CONFIDENCE)
+    p.add_argument("--draws", type=int, default=THRESHOLD_DRAWS)
+    p.add_argument("--out", required=True, help="the calibration written (the flags' graphs are not rewritten)")
+    p.set_defaults(func=fit_thresholds)
     p = sub.add_parser("fit-screen", help="refit the screens on records with runners-up; set alternatives, refine_top")
     p.add_argument("--calibration", required=True)
     p.add_argument("--records", nargs="+", required=True, help="later files' pairs replace earlier files' records")

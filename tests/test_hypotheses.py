@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -506,7 +507,7 @@ def test_the_replay_makes_only_the_candidates_the_policy_would_make():
 
 
 def _eval_runs(tmp_path, rng, names: tuple[str, ...], right, options: dict | None = None,
-               flipped: float = 0.005) -> list[str]:
+               flipped: float = 0.005, set_name: str = "set") -> list[str]:
     """Two `amr eval --out` runs of 600 results each over uniform features `names`, 40 scenes,
     labelled by right(features) with a share `flipped` of the labels flipped."""
     runs = []
@@ -519,7 +520,7 @@ def _eval_runs(tmp_path, rng, names: tuple[str, ...], right, options: dict | Non
                          "success": {"3dmatch_rmse": bool(right(features)) ^ bool(rng.uniform() < flipped)}})
         tmp_path.mkdir(parents=True, exist_ok=True)
         path = tmp_path / f"run_{part}.json"
-        path.write_text(json.dumps({"pairs": f"set{part}", "summary": {"primary": "3dmatch_rmse"},
+        path.write_text(json.dumps({"pairs": f"{set_name}{part}", "summary": {"primary": "3dmatch_rmse"},
                                     "options": options or {"extra": {}}, "rows": rows}))
         runs.append(str(path))
     return runs
@@ -844,3 +845,88 @@ def test_the_search_flags_are_fitted_on_default_searches_exported_and_installed(
     with pytest.raises(SystemExit, match="other than the calibrated one"):
         fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=other, check_runs=[],
                                               out=str(tmp_path / "x.json")))
+
+
+def test_the_scene_bootstrap_threshold_counts_a_scene_of_wrong_results_as_one_draw(rng):
+    """bench/fit_verification.py scene_bootstrap_threshold: 200 scenes of 10 results, every result
+    of two scenes wrong and fairly confident (as a room of square tables fools the flag on each of
+    its pairs): the threshold stands above the one a Wilson bound over results (z = 1.645) gives,
+    which takes those 20 results as independent, and its precision on the rows reaches the target;
+    with the classes apart it sits in the gap; where nothing is right it registers nothing."""
+    import sys
+
+    from conftest import REPO_ROOT
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    scenes = np.repeat(np.arange(200), 10).astype(str)
+    right = ~np.isin(scenes, ["5", "120"])
+    confidences = np.where(right, rng.uniform(0.5, 1.0, len(scenes)), rng.uniform(0.5, 0.8, len(scenes)))
+    wilson = fv.registered_threshold(confidences, right, 1.645)
+    bootstrap = fv.scene_bootstrap_threshold(confidences, right, scenes)
+    assert bootstrap > wilson
+    called = confidences >= bootstrap
+    assert right[called].mean() >= fv.TARGET_PRECISION and called.sum() > 1000
+    threshold = fv.scene_bootstrap_threshold(np.where(right, 0.9, 0.1), right, scenes)
+    assert 0.1 < threshold < 0.9
+    assert fv.scene_bootstrap_threshold(confidences, np.zeros(len(right), bool), scenes) == 1.0
+
+
+def test_fit_thresholds_raises_the_search_flags_thresholds_on_results_they_were_not_fitted_on(tiny, tmp_path, rng):
+    """`fit-thresholds` after `fit-flag-search`: on fresh runs where the flag's least sure
+    registered results are often wrong, its threshold rises to where the precision holds there
+    (never falls), the graphs are kept, and runs of a set a flag was fitted on are refused."""
+    import argparse
+    import sys
+
+    pytest.importorskip("sklearn")
+    pytest.importorskip("skl2onnx")
+    from conftest import REPO_ROOT
+
+    from amr.runtime.verification import FEATURE_NAMES, SEARCH_FEATURES, STRUCTURE_FEATURES
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    import fit_verification as fv
+
+    def right(features):
+        return features["inlier_ratio"] > 0.3 and features["rival_score"] < 0.5
+
+    names = FEATURE_NAMES + SEARCH_FEATURES + STRUCTURE_FEATURES
+    runs = _eval_runs(tmp_path / "fit", rng, names, right, flipped=0.001)
+    bundle = _calibrated_bundle(tiny, tmp_path / "searched", _calibration())
+    calibration_path = str(bundle / "calibration.json")
+    fv.fit_flag_search(argparse.Namespace(calibration=calibration_path, runs=runs, check_runs=[], out=calibration_path))
+    fitted = Calibration.load(bundle / "calibration.json")
+    # fresh runs where the results the flag with viewpoints is least sure of among those it
+    # registers are wrong one time in four (its fitted threshold promised 98%)
+    fresh = _eval_runs(tmp_path / "fresh", rng, names, right, flipped=0.0, set_name="fresh")
+    for path in fresh:
+        run = json.loads(Path(path).read_text())
+        confidences = fitted.flags[0].model.probabilities(np.array([[row["info"][n] for n in names]
+                                                                    for row in run["rows"]]))
+        unsure = (confidences >= fitted.flags[0].threshold) & (confidences < np.quantile(confidences, 0.75))
+        for row, wrong in zip(run["rows"], unsure & (rng.uniform(size=len(unsure)) < 0.25), strict=True):
+            row["success"]["3dmatch_rmse"] &= not wrong
+        Path(path).write_text(json.dumps(run))
+    out = tmp_path / "searched" / "thresholded.json"
+    fv.fit_thresholds(argparse.Namespace(calibration=calibration_path, runs=fresh, confidence=0.95, draws=500,
+                                         out=str(out)))
+    thresholded = Calibration.load(out)
+    figures, evidence, labels, _ = fv._search_rows(fresh)
+    for before, after, record, (file, _, needs_views, _) in zip(fitted.flags, thresholded.flags,
+                                                               thresholded.provenance["flags"], fv.SEARCH_FLAGS,
+                                                               strict=True):
+        assert after.model.file == before.model.file == file
+        assert after.threshold >= before.threshold and after.threshold == record["threshold"]
+        assert record["threshold_fitted"] == before.threshold and record["thresholded_on"] == ["fresh0", "fresh1"]
+        confidences = after.model.probabilities(fv.search_flag_columns(figures, evidence, needs_views))
+        if after.threshold > before.threshold:
+            assert labels[confidences >= after.threshold].mean() >= fv.TARGET_PRECISION
+    with_views_before, with_views_after = fitted.flags[0], thresholded.flags[0]
+    confidences = with_views_after.model.probabilities(fv.search_flag_columns(figures, evidence, True))
+    assert labels[confidences >= with_views_before.threshold].mean() < fv.TARGET_PRECISION
+    assert with_views_after.threshold > with_views_before.threshold
+    with pytest.raises(SystemExit, match="fitted or checked on"):
+        fv.fit_thresholds(argparse.Namespace(calibration=calibration_path, runs=runs, confidence=0.95, draws=500,
+                                             out=str(out)))
