@@ -956,6 +956,7 @@ def fit_thresholds(args) -> None:
                                           f"{args.draws} resamplings of the scenes of results not fitted on",
                         "thresholded_on": sets, "threshold_rows": int(judged.sum()),
                         "threshold_scenes": int(len(np.unique(scenes))), "threshold_bootstrap": bootstrap,
+                        "threshold_confidence": args.confidence, "threshold_draws": args.draws,
                         "threshold_precision": precision, "threshold_recall": recall,
                         "date_threshold": time.strftime("%Y-%m-%d")})
     result = dataclasses.replace(calibration, flags=tuple(flags),

@@ -313,7 +313,14 @@ def _calibration_lines(manifest: Manifest, directory: Path | None) -> list[str]:
                          + f", fitted {record.get('date', '?')} on"
                          f" {record.get('rows', '?')} returned validation results (out of fold by scene: precision"
                          f" {record.get('registered_precision', float('nan')):.3f}, recall"
-                         f" {record.get('registered_recall', float('nan')):.3f})")
+                         f" {record.get('registered_recall', float('nan')):.3f}"
+                         + (f" at its fitted threshold {record['threshold_fitted']:.3f}; the threshold then set"
+                            f" {record.get('date_threshold', '?')} on {record.get('threshold_rows', '?')} validation results of"
+                            f" {record.get('threshold_scenes', '?')} scenes it was not fitted on, for 98% precision in"
+                            f" {record.get('threshold_confidence', float('nan')):.0%} of"
+                            f" resamplings of those scenes: precision {record.get('threshold_precision', float('nan')):.3f},"
+                            f" recall {record.get('threshold_recall', float('nan')):.3f} there"
+                            if "threshold_fitted" in record else "") + ")")
         lines.append("- The search's own evidence (whether the first chain was accepted, the chains refined, the best"
                      " verdict and screening scores of candidates more than 10 deg or 12 voxels from the result, the"
                      " screened priors that agree with it, how far the returned chain turned its prior)"

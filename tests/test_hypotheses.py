@@ -927,6 +927,15 @@ def test_fit_thresholds_raises_the_search_flags_thresholds_on_results_they_were_
     confidences = with_views_after.model.probabilities(fv.search_flag_columns(figures, evidence, True))
     assert labels[confidences >= with_views_before.threshold].mean() < fv.TARGET_PRECISION
     assert with_views_after.threshold > with_views_before.threshold
+    # installed, the model card says on what and by which rule each threshold was set
+    from amr.export.bundle import _calibration_lines
+
+    (bundle / "calibration.json").write_text(out.read_text())
+    fv.install(argparse.Namespace(bundle=str(bundle)))
+    card = "\n".join(_calibration_lines(load_manifest(bundle), bundle))
+    assert f"confidence >= {with_views_after.threshold:.3f}" in card
+    assert "on 1200 validation results of 80 scenes it was not fitted on, for 98% precision in 95% of" in card
+    assert Runtime.load(bundle).calibration.flags[0].threshold == with_views_after.threshold
     with pytest.raises(SystemExit, match="fitted or checked on"):
         fv.fit_thresholds(argparse.Namespace(calibration=calibration_path, runs=runs, confidence=0.95, draws=500,
                                              out=str(out)))
