@@ -933,6 +933,9 @@ def fit_thresholds(args) -> None:
     for flag, record, (file, names, needs_views, _) in zip(calibration.flags, records, SEARCH_FLAGS, strict=True):
         if tuple(flag.model.features) != tuple(names):
             raise SystemExit(f"{file} reads other features than SEARCH_FLAGS names; refit it with fit-flag-search")
+        if "threshold_fitted" in record:
+            raise SystemExit(f"{file}'s threshold was already set on {record.get('thresholded_on')}: start from "
+                             "fit-flag-search's calibration, with every fresh run at once")
         fitted_on = set(record.get("fitted_on", [])) | set(record.get("checked_on", []))
         if fitted_on & set(sets):
             raise SystemExit(f"{file} was fitted or checked on {sorted(fitted_on & set(sets))}: "

@@ -913,6 +913,9 @@ def test_fit_thresholds_raises_the_search_flags_thresholds_on_results_they_were_
     fv.fit_thresholds(argparse.Namespace(calibration=calibration_path, runs=fresh, confidence=0.95, draws=500,
                                          out=str(out)))
     thresholded = Calibration.load(out)
+    with pytest.raises(SystemExit, match="fitted or checked on"):
+        fv.fit_thresholds(argparse.Namespace(calibration=calibration_path, runs=runs, confidence=0.95, draws=500,
+                                             out=str(tmp_path / "refused.json")))
     figures, evidence, labels, _ = fv._search_rows(fresh)
     for before, after, record, (file, _, needs_views, _) in zip(fitted.flags, thresholded.flags,
                                                                thresholded.provenance["flags"], fv.SEARCH_FLAGS,
@@ -936,6 +939,6 @@ def test_fit_thresholds_raises_the_search_flags_thresholds_on_results_they_were_
     assert f"confidence >= {with_views_after.threshold:.3f}" in card
     assert "on 1200 validation results of 80 scenes it was not fitted on, for 98% precision in 95% of" in card
     assert Runtime.load(bundle).calibration.flags[0].threshold == with_views_after.threshold
-    with pytest.raises(SystemExit, match="fitted or checked on"):
-        fv.fit_thresholds(argparse.Namespace(calibration=calibration_path, runs=runs, confidence=0.95, draws=500,
+    with pytest.raises(SystemExit, match="already set"):  # the installed one: the fitted threshold is gone
+        fv.fit_thresholds(argparse.Namespace(calibration=calibration_path, runs=fresh, confidence=0.95, draws=500,
                                              out=str(out)))
