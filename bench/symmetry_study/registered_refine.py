@@ -99,6 +99,26 @@ def main() -> None:
             sink.flush()
             if n % 200 == 0:
                 print(f"{n} of {len(chosen)}", flush=True)
+    summarise([json.loads(line) for line in out.read_text().splitlines()])
+
+
+def summarise(records: list[dict], thresholds=(0.753, 0.8, 0.85, 0.884, 0.9, 0.926)) -> None:
+    """Per flag and threshold: the results it registers, the wrong ones, and what each method makes
+    right and breaks among them, with the precision after it."""
+    for flag in ("with_views", "without"):
+        for threshold in thresholds:
+            registered = [r for r in records if r[flag] is not None and r[flag] >= threshold]
+            wrong = sum(not r["right"] for r in registered)
+            line = (f"{flag} t={threshold}: registered {len(registered)}, wrong {wrong} "
+                    f"({1 - wrong / max(len(registered), 1):.4f})")
+            for method in METHODS:
+                fixed = sum(not r["right"] and r[method]["right"] for r in registered)
+                broken = sum(r["right"] and not r[method]["right"] for r in registered)
+                after = 1 - (wrong - fixed + broken) / max(len(registered), 1)
+                line += f" | {method}: fixed {fixed} broken {broken} -> {after:.4f}"
+            print(line)
+    for method in METHODS:
+        print(f"{method}: median time {np.median([r[method]['time_s'] for r in records]):.3f} s")
 
 
 if __name__ == "__main__":
