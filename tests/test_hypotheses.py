@@ -876,7 +876,8 @@ def test_the_scene_bootstrap_threshold_counts_a_scene_of_wrong_results_as_one_dr
 def test_fit_thresholds_raises_the_search_flags_thresholds_on_results_they_were_not_fitted_on(tiny, tmp_path, rng):
     """`fit-thresholds` after `fit-flag-search`: on fresh runs where the flag's least sure
     registered results are often wrong, its threshold rises to where the precision holds there
-    (never falls), the graphs are kept, and runs of a set a flag was fitted on are refused."""
+    (never falls), the graphs are kept, the installed bundle's runtime and model card read it, and
+    runs of a set a flag was fitted on, or a calibration whose thresholds were set, are refused."""
     import argparse
     import sys
 
