@@ -846,6 +846,20 @@ def search_flag_columns(figures: np.ndarray, evidence: np.ndarray, needs_views: 
     return np.c_[figures if needs_views else figures[:, :len(CHECK_FEATURES)], evidence]
 
 
+def search_flag_confidences(calibration: Calibration, figures: np.ndarray,
+                            evidence: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For each of the calibration's search flags (SEARCH_FLAGS order): (R,) whether it can judge
+    each of `_search_rows`' results (its columns all there) and the confidences of those it can."""
+    judged_confidences = []
+    for flag, (file, names, needs_views, _) in zip(calibration.flags, SEARCH_FLAGS, strict=True):
+        if tuple(flag.model.features) != tuple(names):
+            raise SystemExit(f"{file} reads other features than SEARCH_FLAGS names; refit it with fit-flag-search")
+        columns = search_flag_columns(figures, evidence, needs_views)
+        judged = np.all(np.isfinite(columns), axis=1)
+        judged_confidences.append((judged, flag.model.probabilities(columns[judged])))
+    return judged_confidences
+
+
 def _precision_recall(confidences: np.ndarray, right: np.ndarray, threshold: float) -> tuple[float, float]:
     chosen = confidences >= threshold
     return (float(right[chosen].mean()) if chosen.any() else float("nan"),
@@ -930,9 +944,9 @@ def fit_thresholds(args) -> None:
     figures, evidence, right, groups = _search_rows(args.runs)
     sets = sorted({g.split("|")[0] for g in groups})
     flags, updated = [], []
-    for flag, record, (file, names, needs_views, _) in zip(calibration.flags, records, SEARCH_FLAGS, strict=True):
-        if tuple(flag.model.features) != tuple(names):
-            raise SystemExit(f"{file} reads other features than SEARCH_FLAGS names; refit it with fit-flag-search")
+    judged_confidences = search_flag_confidences(calibration, figures, evidence)
+    for flag, record, (file, *_), (judged, confidences) in zip(calibration.flags, records, SEARCH_FLAGS,
+                                                                judged_confidences, strict=True):
         if "threshold_fitted" in record:
             raise SystemExit(f"{file}'s threshold was already set on {record.get('thresholded_on')}: start from "
                              "fit-flag-search's calibration, with every fresh run at once")
@@ -940,15 +954,13 @@ def fit_thresholds(args) -> None:
         if fitted_on & set(sets):
             raise SystemExit(f"{file} was fitted or checked on {sorted(fitted_on & set(sets))}: "
                              "set its threshold on validation pairs it has not seen")
-        columns = search_flag_columns(figures, evidence, needs_views)
-        judged = np.all(np.isfinite(columns), axis=1)
-        confidences = flag.model.probabilities(columns[judged])
         labels, scenes = right[judged], groups[judged]
+        scene_count = len(np.unique(scenes))
         bootstrap = scene_bootstrap_threshold(confidences, labels, scenes, args.confidence, args.draws)
         threshold = max(flag.threshold, bootstrap)
         precision, recall = _precision_recall(confidences, labels, threshold)
         fitted_precision, fitted_recall = _precision_recall(confidences, labels, flag.threshold)
-        print(f"{file}: {int(judged.sum())} results of {len(np.unique(scenes))} scenes, {labels.mean():.1%} right; "
+        print(f"{file}: {int(judged.sum())} results of {scene_count} scenes, {labels.mean():.1%} right; "
               f"at the fitted threshold {flag.threshold:.4f} precision {fitted_precision:.4f}, recall "
               f"{fitted_recall:.4f}; scene bootstrap threshold {bootstrap:.4f}; set {threshold:.4f}: precision "
               f"{precision:.4f}, recall {recall:.4f}", flush=True)
@@ -958,7 +970,7 @@ def fit_thresholds(args) -> None:
                                           f"which precision >= {TARGET_PRECISION} in {args.confidence:.0%} of "
                                           f"{args.draws} resamplings of the scenes of results not fitted on",
                         "thresholded_on": sets, "threshold_rows": int(judged.sum()),
-                        "threshold_scenes": int(len(np.unique(scenes))), "threshold_bootstrap": bootstrap,
+                        "threshold_scenes": scene_count, "threshold_bootstrap": bootstrap,
                         "threshold_confidence": args.confidence, "threshold_draws": args.draws,
                         "threshold_precision": precision, "threshold_recall": recall,
                         "date_threshold": time.strftime("%Y-%m-%d")})

@@ -53,11 +53,9 @@ def main() -> None:
     results = fv.returned_results(args.runs)
     figures, evidence, right, groups = fv._search_rows(args.runs)
     confidences = []
-    for flag, (_, _, needs_views, _) in zip(calibration.flags, fv.SEARCH_FLAGS, strict=True):
-        columns = fv.search_flag_columns(figures, evidence, needs_views)
-        judged = np.all(np.isfinite(columns), axis=1)
+    for judged, judged_confidences in fv.search_flag_confidences(calibration, figures, evidence):
         confidence = np.full(len(right), np.nan)
-        confidence[judged] = flag.model.probabilities(columns[judged])
+        confidence[judged] = judged_confidences
         confidences.append(confidence)
     with_views, without = confidences
     chosen = np.flatnonzero(np.fmax(with_views, without) >= args.min_confidence)
@@ -117,8 +115,15 @@ def summarise(records: list[dict], thresholds=(0.753, 0.8, 0.85, 0.884, 0.9, 0.9
                 after = 1 - (wrong - fixed + broken) / max(len(registered), 1)
                 line += f" | {method}: fixed {fixed} broken {broken} -> {after:.4f}"
             print(line)
+    registered = [r for r in records if r["with_views"] is not None and r["with_views"] >= thresholds[0]]
     for method in METHODS:
-        print(f"{method}: median time {np.median([r[method]['time_s'] for r in records]):.3f} s")
+        kept = [r[method]["moved_deg"] for r in registered if r["right"] and r[method]["right"]]
+        fixed = [r[method]["moved_deg"] for r in registered if not r["right"] and r[method]["right"]]
+        broken = [r[method]["moved_deg"] for r in registered if r["right"] and not r[method]["right"]]
+        print(f"{method}: median time {np.median([r[method]['time_s'] for r in records]):.3f} s; moved (deg), "
+              f"registered with viewpoints at {thresholds[0]}: right kept right median {np.median(kept):.1f}, "
+              f"99th percentile {np.percentile(kept, 99):.1f}; fixed {min(fixed, default=np.nan):.1f}-"
+              f"{max(fixed, default=np.nan):.1f}; broken {min(broken, default=np.nan):.1f}-{max(broken, default=np.nan):.1f}")
 
 
 if __name__ == "__main__":
